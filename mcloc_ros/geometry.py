@@ -1,0 +1,306 @@
+"""Pose math and conventions: the one module that owns axis and quaternion conventions.
+
+Convention:
+    * Poses are 4x4 homogeneous matrices named by their frames: ``world_from_cam`` maps
+      camera coordinates to world coordinates, ``cam_from_world`` is its inverse.
+    * Camera axes are OpenCV / ROS optical (x right, y down, z forward) everywhere except
+      inside the renderer, which converts with :func:`opengl_from_opencv_pose` (OpenGL:
+      x right, y up, z backwards).
+    * Quaternions are (x, y, z, w), as in ``geometry_msgs/Quaternion`` and scipy.
+    * Every function takes arrays with a leading batch dimension (``(..., 4, 4)``,
+      ``(..., 3)``, ``(..., 4)``) and keeps the float dtype.
+    * Rotation noise is composed on the world-to-camera rotation: ``R_cw' = R_delta R_cw``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "Camera",
+    "OPENCV_FROM_OPENGL",
+    "quat_to_matrix",
+    "matrix_to_quat",
+    "rotvec_to_matrix",
+    "matrix_to_rotvec",
+    "make_pose",
+    "invert_pose",
+    "pose_from_pq",
+    "pose_to_pq",
+    "opengl_from_opencv_pose",
+    "up_vector",
+    "camera_centers",
+    "perturb_poses",
+    "offset_poses",
+    "pose_errors",
+    "pose_residuals",
+    "look_at",
+]
+
+# Right-multiplying a world_from_cam (OpenCV axes) by this gives world_from_cam (OpenGL axes):
+# p_cv = diag(1, -1, -1) p_gl. The matrix is its own inverse.
+OPENCV_FROM_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+_UP_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics in pixels (OpenCV: pixel centres at integer coordinates)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        vals = (self.fx, self.fy, self.cx, self.cy)
+        if not all(np.isfinite(v) for v in vals) or self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"invalid intrinsics fx={self.fx} fy={self.fy} cx={self.cx} cy={self.cy}")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise ValueError(f"invalid image size {self.width}x{self.height}")
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) calibration matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_K(cls, K: np.ndarray, width: int, height: int) -> "Camera":
+        K = np.asarray(K, dtype=float)
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+
+    def scaled(self, width: int, height: int) -> "Camera":
+        """The same camera for an image resized to ``width x height`` (pixel-centre aware)."""
+        sx, sy = width / self.width, height / self.height
+        return Camera(
+            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+            int(width), int(height),
+        )
+
+    def with_short_side(self, short_side: int) -> "Camera":
+        """Scaled so that the shorter image side has ``short_side`` pixels (aspect kept)."""
+        s = short_side / min(self.width, self.height)
+        return self.scaled(max(1, round(self.width * s)), max(1, round(self.height * s)))
+
+
+def _normalize(v: np.ndarray, axis: int = -1) -> np.ndarray:
+    n = np.linalg.norm(v, axis=axis, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def quat_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (x, y, z, w), normalised here -> (..., 3, 3) rotation matrices."""
+    q = _normalize(np.asarray(q_xyzw, dtype=float))
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 4) unit quaternions (x, y, z, w) with w >= 0."""
+    R = np.asarray(R, dtype=float)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    # Four candidate solutions; take the numerically largest (Shepperd's method).
+    cand = np.stack([
+        np.stack([1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0],
+                  R[..., 2, 1] - R[..., 1, 2]], -1),
+        np.stack([R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22, R[..., 1, 2] + R[..., 2, 1],
+                  R[..., 0, 2] - R[..., 2, 0]], -1),
+        np.stack([R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 - m00 - m11 + m22,
+                  R[..., 1, 0] - R[..., 0, 1]], -1),
+        np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1],
+                  1 + m00 + m11 + m22], -1),
+    ], -2)  # (..., 4 candidates, 4)
+    diag = np.stack([1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22, 1 + m00 + m11 + m22], -1)
+    best = np.argmax(diag, axis=-1)
+    q = np.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
+    q = _normalize(q)
+    return np.where(q[..., 3:4] < 0, -q, q)
+
+
+def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle vectors (radians) -> (..., 3, 3) rotations (Rodrigues)."""
+    v = np.asarray(v, dtype=float)
+    theta = np.linalg.norm(v, axis=-1)[..., None, None]
+    small = theta < 1e-8
+    k = v / np.where(small[..., 0], 1.0, theta[..., 0])
+    Kx = np.zeros(v.shape[:-1] + (3, 3))
+    Kx[..., 0, 1], Kx[..., 0, 2] = -k[..., 2], k[..., 1]
+    Kx[..., 1, 0], Kx[..., 1, 2] = k[..., 2], -k[..., 0]
+    Kx[..., 2, 0], Kx[..., 2, 1] = -k[..., 1], k[..., 0]
+    eye = np.broadcast_to(np.eye(3), Kx.shape)
+    R = eye + np.sin(theta) * Kx + (1 - np.cos(theta)) * (Kx @ Kx)
+    # First-order expansion for tiny angles, where k is ill-defined.
+    Vx = np.zeros_like(Kx)
+    Vx[..., 0, 1], Vx[..., 0, 2] = -v[..., 2], v[..., 1]
+    Vx[..., 1, 0], Vx[..., 1, 2] = v[..., 2], -v[..., 0]
+    Vx[..., 2, 0], Vx[..., 2, 1] = -v[..., 1], v[..., 0]
+    return np.where(small, eye + Vx, R)
+
+
+def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 3) axis-angle vectors (radians, angle in [0, pi])."""
+    q = matrix_to_quat(R)
+    s = np.linalg.norm(q[..., :3], axis=-1)
+    angle = 2 * np.arctan2(s, q[..., 3])
+    scale = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
+    return q[..., :3] * scale[..., None]
+
+
+def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation and (..., 3) translation -> (..., 4, 4) homogeneous pose."""
+    R, t = np.asarray(R, dtype=float), np.asarray(t, dtype=float)
+    T = np.zeros(np.broadcast_shapes(R.shape[:-2], t.shape[:-1]) + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) rigid transforms -> their inverses."""
+    T = np.asarray(T, dtype=float)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    return make_pose(Rt, -(Rt @ T[..., :3, 3:4])[..., 0])
+
+
+def pose_from_pq(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    """(..., 3) position and (..., 4) quaternion (x, y, z, w) -> (..., 4, 4) pose."""
+    return make_pose(quat_to_matrix(quat_xyzw), position)
+
+
+def pose_to_pq(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 4, 4) pose -> ((..., 3) position, (..., 4) quaternion (x, y, z, w), w >= 0)."""
+    T = np.asarray(T, dtype=float)
+    return T[..., :3, 3].copy(), matrix_to_quat(T[..., :3, :3])
+
+
+def opengl_from_opencv_pose(world_from_cam_cv: np.ndarray) -> np.ndarray:
+    """world_from_cam with OpenCV camera axes -> world_from_cam with OpenGL camera axes."""
+    return np.asarray(world_from_cam_cv, dtype=float) @ OPENCV_FROM_OPENGL
+
+
+def up_vector(axis: str) -> np.ndarray:
+    """'x', 'y', 'z', '-x', '-y' or '-z' -> (3,) unit vector of the scene's vertical."""
+    sign, name = (-1.0, axis[1:]) if axis.startswith("-") else (1.0, axis.lstrip("+"))
+    if name not in _UP_AXES:
+        raise ValueError(f"invalid up axis {axis!r}: expected one of x, y, z, -x, -y, -z")
+    v = np.zeros(3)
+    v[_UP_AXES[name]] = sign
+    return v
+
+
+def camera_centers(world_from_cam: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) world_from_cam -> (..., 3) camera centres in world coordinates."""
+    return np.asarray(world_from_cam, dtype=float)[..., :3, 3].copy()
+
+
+def _horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = np.eye(3)[np.argmin(np.abs(up))]
+    e1 = _normalize(np.cross(up, a))
+    return e1, np.cross(up, e1)
+
+
+def _random_axes(rng: np.random.Generator, n: int) -> np.ndarray:
+    return _normalize(rng.standard_normal((n, 3)))
+
+
+def perturb_poses(
+    world_from_cam: np.ndarray,
+    rng: np.random.Generator,
+    trans_std_m: float,
+    vert_std_m: float,
+    rot_max_deg: float,
+    up: np.ndarray | str = "z",
+) -> np.ndarray:
+    """Random perturbations of (N, 4, 4) world_from_cam poses (the particle-filter noise).
+
+    Centre: Gaussian in world coordinates, std ``trans_std_m`` on the two horizontal axes and
+    ``vert_std_m`` along ``up``. Rotation: axis uniform on the sphere, angle uniform in
+    [0, rot_max_deg], composed on the world-to-camera rotation (R_cw' = R_delta R_cw).
+    """
+    T = np.asarray(world_from_cam, dtype=float)
+    n = T.shape[0]
+    up_v = up_vector(up) if isinstance(up, str) else _normalize(np.asarray(up, dtype=float))
+    e1, e2 = _horizontal_basis(up_v)
+    g = rng.standard_normal((n, 3))
+    dc = trans_std_m * (g[:, :1] * e1 + g[:, 1:2] * e2) + vert_std_m * g[:, 2:3] * up_v
+    angle = rng.uniform(0.0, np.deg2rad(rot_max_deg), size=(n, 1))
+    R_delta = rotvec_to_matrix(_random_axes(rng, n) * angle)
+    out = T.copy()
+    # world_from_cam rotation is R_cw^T, so R_wc' = R_wc R_delta^T.
+    out[:, :3, :3] = T[:, :3, :3] @ np.swapaxes(R_delta, -1, -2)
+    out[:, :3, 3] = T[:, :3, 3] + dc
+    return out
+
+
+def offset_poses(
+    world_from_cam: np.ndarray,
+    rng: np.random.Generator,
+    trans_m: float,
+    rot_deg: float,
+    up: np.ndarray | str = "z",
+    vert_ratio: float = 0.1,
+) -> np.ndarray:
+    """(N, 4, 4) poses moved by exactly ``trans_m`` metres and rotated by exactly ``rot_deg``.
+
+    The centre moves along a random direction drawn from a Gaussian whose vertical std is
+    ``vert_ratio`` of the horizontal one (mostly horizontal, as for a ground robot); the
+    rotation axis is uniform on the sphere. Used to make initial guesses of known error.
+    """
+    T = np.asarray(world_from_cam, dtype=float)
+    n = T.shape[0]
+    up_v = up_vector(up) if isinstance(up, str) else _normalize(np.asarray(up, dtype=float))
+    e1, e2 = _horizontal_basis(up_v)
+    g = rng.standard_normal((n, 3))
+    d = _normalize(g[:, :1] * e1 + g[:, 1:2] * e2 + vert_ratio * g[:, 2:3] * up_v)
+    R_delta = rotvec_to_matrix(_random_axes(rng, n) * np.deg2rad(rot_deg))
+    out = T.copy()
+    out[:, :3, :3] = T[:, :3, :3] @ np.swapaxes(R_delta, -1, -2)
+    out[:, :3, 3] = T[:, :3, 3] + trans_m * d
+    return out
+
+
+def pose_errors(world_from_cam_est: np.ndarray, world_from_cam_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation error (m, distance of camera centres) and rotation error (deg, angle of
+    R_est^T R_gt) for (..., 4, 4) poses."""
+    A = np.asarray(world_from_cam_est, dtype=float)
+    B = np.asarray(world_from_cam_gt, dtype=float)
+    dt = np.linalg.norm(A[..., :3, 3] - B[..., :3, 3], axis=-1)
+    Rrel = np.swapaxes(A[..., :3, :3], -1, -2) @ B[..., :3, :3]
+    cos = np.clip((np.trace(Rrel, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    return dt, np.rad2deg(np.arccos(cos))
+
+
+def pose_residuals(world_from_cam: np.ndarray, world_from_cam_ref: np.ndarray) -> np.ndarray:
+    """(..., 6) residuals of poses about a reference: (centre - centre_ref, rotvec) where
+    ``rotvec`` is about the fixed world axes: R_wc = exp(rotvec) R_wc_ref. This is the
+    parameterisation of the ROS pose covariance (x, y, z, rot_x, rot_y, rot_z)."""
+    T = np.asarray(world_from_cam, dtype=float)
+    Tr = np.asarray(world_from_cam_ref, dtype=float)
+    dR = T[..., :3, :3] @ np.swapaxes(Tr[..., :3, :3], -1, -2)
+    return np.concatenate([T[..., :3, 3] - Tr[..., :3, 3], matrix_to_rotvec(dR)], axis=-1)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | str = "z") -> np.ndarray:
+    """(..., 3) eye and target points -> (..., 4, 4) world_from_cam, OpenCV axes, no roll."""
+    eye, target = np.asarray(eye, dtype=float), np.asarray(target, dtype=float)
+    up_v = up_vector(up) if isinstance(up, str) else _normalize(np.asarray(up, dtype=float))
+    z = _normalize(target - eye)
+    x = _normalize(np.cross(z, np.broadcast_to(up_v, z.shape)))
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=-1)  # columns are camera axes in world coordinates
+    return make_pose(R, eye)
