@@ -1,0 +1,250 @@
+"""Renderer tests on real meshes rendered by pyrender over EGL."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+from scipy.ndimage import binary_dilation
+
+from mcloc_ros.geometry import Camera, invert_pose, look_at
+from mcloc_ros.render import MeshLoadError, Renderer, RendererError, RenderOutput, load_mesh
+
+CAM = Camera(200.0, 200.0, 80.0, 60.0, 161, 121)  # centre pixel (80, 60) on the optical axis
+
+
+def _quad(center: np.ndarray, half: float, normal_axis: int = 1) -> trimesh.Trimesh:
+    """Square of side 2*half centred at ``center``, perpendicular to ``normal_axis``."""
+    a, b = [i for i in range(3) if i != normal_axis]
+    v = np.tile(np.asarray(center, dtype=float), (4, 1))
+    for k, (sa, sb) in enumerate([(-1, -1), (1, -1), (1, 1), (-1, 1)]):
+        v[k, a] += sa * half
+        v[k, b] += sb * half
+    return trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+
+
+def _textured_quad() -> tuple[trimesh.Trimesh, np.ndarray]:
+    """Quad in the plane y = 0 (x in [-1, 1], z in [0, 2]) with a 2x2 colour checker texture."""
+    colours = np.array([[[220, 40, 30], [30, 200, 60]], [[40, 60, 230], [240, 220, 30]]], dtype=np.uint8)
+    tex = np.kron(colours, np.ones((32, 32, 1), dtype=np.uint8))  # (64, 64, 3), rows top to bottom
+    mesh = _quad(np.array([0.0, 0.0, 1.0]), 1.0, normal_axis=1)
+    # Vertex order: (x-, z-), (x+, z-), (x+, z+), (x-, z+). uv: u along x, v up along z.
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(tex))
+    return mesh, colours
+
+
+def _front_view() -> np.ndarray:
+    """cam_from_world looking along +y at the quad of _textured_quad from 2.5 m, z up."""
+    return invert_pose(look_at(np.array([0.0, -2.5, 1.0]), np.array([0.0, 0.0, 1.0])))
+
+
+def _check_checker(rgb: np.ndarray, colours: np.ndarray) -> None:
+    # Image x grows with world x, image y down is world z down; texture row 0 is the top (z+).
+    q = 25  # pixels from the centre into each quadrant (the quad spans +-80 px)
+    cx, cy = 80, 60
+    got = {
+        "top-left": rgb[cy - q, cx - q], "top-right": rgb[cy - q, cx + q],
+        "bottom-left": rgb[cy + q, cx - q], "bottom-right": rgb[cy + q, cx + q],
+    }
+    want = {"top-left": colours[0, 0], "top-right": colours[0, 1],
+            "bottom-left": colours[1, 0], "bottom-right": colours[1, 1]}
+    for k in want:
+        np.testing.assert_allclose(got[k].astype(int), want[k].astype(int), atol=3, err_msg=k)
+
+
+def test_cube_depth_equals_analytic_distance():
+    cube = trimesh.creation.box((1.0, 1.0, 1.0))
+    cube.apply_translation([2.0, 1.0, 0.5])
+    eye = np.array([2.0, -3.0, 0.5])  # looking along +y at the face y = 0.5: 3.5 m away
+    with Renderer(cube) as r:
+        out = r.render(invert_pose(look_at(eye, np.array([2.0, 1.0, 0.5]))), CAM)
+    assert isinstance(out, RenderOutput)
+    assert out.rgb.shape == (1, 121, 161, 3) and out.rgb.dtype == np.uint8
+    assert out.depth.shape == (1, 121, 161) and out.depth.dtype == np.float32
+    assert out.depth[0, 60, 80] == pytest.approx(3.5, abs=2e-3)
+    # A pixel off-centre on the same face: depth is along the optical axis, not the ray.
+    assert out.depth[0, 60, 100] == pytest.approx(3.5, abs=2e-3)
+    assert out.depth[0, 0, 0] == 0.0  # nothing hit in the corner (the face spans +-29 px)
+
+
+def test_projection_matches_opencv_with_asymmetric_principal_point():
+    cam = Camera(310.0, 290.0, 123.4, 148.6, 320, 240)
+    world_from_cam = look_at(np.array([0.5, -1.0, 1.4]), np.array([1.0, 6.0, 1.2]))
+    cam_from_world = invert_pose(world_from_cam)
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    for X in [np.array([1.7, 5.0, 2.0]), np.array([-0.4, 4.0, 0.6]), np.array([1.0, 6.0, 1.2])]:
+        # A small quad facing the camera (perpendicular to the optical axis) centred at X.
+        Xc = R @ X + t
+        half = 0.06 * Xc[2] / 5.0
+        corners_cam = Xc + half * np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]])
+        corners_world = (corners_cam - t) @ R  # R^T (p - t)
+        quad = trimesh.Trimesh(corners_world, [[0, 1, 2], [0, 2, 3]], process=False)
+        quad.visual.face_colors = [255, 255, 255, 255]
+        with Renderer(quad) as r:
+            img = r.render(cam_from_world, cam).rgb[0, ..., 0].astype(float)
+        ys, xs = np.nonzero(img)
+        w = img[ys, xs]
+        uvw = cam.K @ Xc
+        u, v = uvw[:2] / uvw[2]
+        assert (w * xs).sum() / w.sum() == pytest.approx(u, abs=0.25)
+        assert (w * ys).sum() / w.sum() == pytest.approx(v, abs=0.25)
+
+
+def test_opencv_axes_y_down_x_right():
+    cam_from_world = np.eye(4)  # camera = world: x right, y down, z forward
+    for centre, where in [((0.0, 0.8, 4.0), "lower"), ((0.0, -0.8, 4.0), "upper"),
+                          ((0.8, 0.0, 4.0), "right"), ((-0.8, 0.0, 4.0), "left")]:
+        quad = _quad(np.array(centre), 0.2, normal_axis=2)
+        quad.visual.face_colors = [255, 255, 255, 255]
+        with Renderer(quad) as r:
+            img = r.render(cam_from_world, CAM).rgb[0, ..., 0]
+        ys, xs = np.nonzero(img)
+        assert len(xs) > 0
+        if where == "lower":
+            assert ys.min() > 60
+        elif where == "upper":
+            assert ys.max() < 60
+        elif where == "right":
+            assert xs.min() > 80
+        else:
+            assert xs.max() < 80
+
+
+def test_batch_returns_one_distinct_frame_per_pose():
+    mesh, _ = _textured_quad()
+    base = look_at(np.array([0.0, -2.5, 1.0]), np.array([0.0, 0.0, 1.0]))
+    poses = np.repeat(base[None], 4, axis=0)
+    poses[:, 0, 3] += np.array([-0.3, -0.1, 0.1, 0.3])
+    with Renderer(mesh) as r:
+        out = r.render(invert_pose(poses), CAM)
+        singles = [r.render(invert_pose(p), CAM) for p in poses]
+    assert out.rgb.shape == (4, 121, 161, 3) and out.depth.shape == (4, 121, 161) and len(out) == 4
+    for i in range(4):
+        np.testing.assert_array_equal(out.rgb[i], singles[i].rgb[0])
+        for j in range(i):
+            assert np.abs(out.rgb[i].astype(int) - out.rgb[j]).mean() > 1.0
+
+
+def test_glb_with_texture_survives_round_trip(tmp_path):
+    mesh, colours = _textured_quad()
+    path = tmp_path / "quad.glb"
+    mesh.export(path)
+    scene = load_mesh(path)
+    assert isinstance(scene, trimesh.Scene)
+    with Renderer(path) as r:
+        assert r.shading == "flat"
+        rgb = r.render(_front_view(), CAM).rgb[0]
+    _check_checker(rgb, colours)
+
+
+def test_obj_with_mtl_texture(tmp_path):
+    mesh, colours = _textured_quad()
+    path = tmp_path / "quad.obj"
+    mesh.export(path)
+    assert list(tmp_path.glob("*.mtl")) and list(tmp_path.glob("*.png"))
+    with Renderer(path) as r:
+        assert r.shading == "flat"
+        rgb = r.render(_front_view(), CAM).rgb[0]
+    _check_checker(rgb, colours)
+
+
+def test_ply_vertex_colours_render_as_they_are(tmp_path):
+    cube = trimesh.creation.box((1.0, 1.0, 1.0))
+    cube.apply_translation([0.0, 1.0, 1.0])
+    cube.visual.vertex_colors = [200, 30, 40, 255]
+    path = tmp_path / "cube.ply"
+    cube.export(path)
+    with Renderer(path) as r:
+        assert r.shading == "flat"
+        rgb = r.render(_front_view(), CAM).rgb[0]
+    np.testing.assert_allclose(rgb[60, 80].astype(int), [200, 30, 40], atol=1)
+
+
+def test_raw_geometry_renders_lit_grey_with_shape(tmp_path):
+    cube = trimesh.creation.box((1.0, 1.0, 1.0))
+    cube.apply_translation([0.0, 1.0, 1.0])
+    path = tmp_path / "raw.ply"
+    cube.export(path)
+    # Seen from a corner direction: three faces at different angles to the headlight.
+    eye = np.array([2.0, -1.5, 2.6])
+    with Renderer(path) as r:
+        assert r.shading == "lit"
+        out = r.render(invert_pose(look_at(eye, np.array([0.0, 1.0, 1.0]))), CAM)
+    rgb, depth = out.rgb[0].astype(int), out.depth[0]
+    hit = depth > 0
+    assert hit.sum() > 1000
+    px = rgb[hit]
+    assert px.min() > 20  # nothing on the object is black
+    assert np.all(np.abs(px[:, 0] - px[:, 1]) <= 2) and np.all(np.abs(px[:, 1] - px[:, 2]) <= 2)  # grey
+    levels = np.unique(px[:, 0] // 8)
+    assert len(levels) >= 3  # different faces, different brightness: the shape shows
+    assert np.all(rgb[~binary_dilation(hit, iterations=2)] == 0)  # background (edges are anti-aliased)
+
+
+def test_shading_can_be_forced_and_is_validated():
+    cube = trimesh.creation.box()
+    cube.visual.vertex_colors = [10, 200, 10, 255]
+    with Renderer(cube, shading="lit") as r:
+        assert r.shading == "lit"
+    with pytest.raises(ValueError, match="shading 'shiny'"):
+        Renderer(cube, shading="shiny")
+
+
+def test_mesh_load_errors_name_the_path(tmp_path):
+    missing = tmp_path / "nope.glb"
+    with pytest.raises(MeshLoadError, match="nope.glb"):
+        load_mesh(missing)
+    garbage = tmp_path / "garbage.glb"
+    garbage.write_bytes(b"this is not a mesh \x00\x01\x02" * 10)
+    with pytest.raises(MeshLoadError, match="garbage.glb") as info:
+        Renderer(garbage)
+    assert info.value.__cause__ is not None
+    assert isinstance(info.value, ValueError)
+    empty = tmp_path / "empty.ply"
+    trimesh.PointCloud(np.random.default_rng(0).random((10, 3))).export(empty)
+    with pytest.raises(MeshLoadError, match="empty.ply"):
+        load_mesh(empty)
+
+
+def test_one_context_reused_across_resolutions():
+    mesh, colours = _textured_quad()
+    big = Camera(400.0, 400.0, 160.0, 120.0, 321, 241)
+    with Renderer(mesh) as r:
+        first = r.render(_front_view(), CAM)
+        gl = r._gl
+        second = r.render(_front_view(), big)
+        third = r.render(_front_view(), CAM)
+        assert r._gl is gl  # same OffscreenRenderer, hence the same EGL context
+    assert first.rgb.shape == (1, 121, 161, 3) and second.rgb.shape == (1, 241, 321, 3)
+    np.testing.assert_array_equal(first.rgb, third.rgb)
+    _check_checker(second.rgb[0, ::2, ::2], colours)  # same view at twice the resolution
+
+
+def test_use_from_another_thread_raises():
+    with Renderer(trimesh.creation.box()) as r:
+        r.render(np.eye(4), CAM)
+        errors = []
+
+        def work():
+            try:
+                r.render(np.eye(4), CAM)
+            except RendererError as err:
+                errors.append(err)
+
+        t = threading.Thread(target=work)
+        t.start()
+        t.join()
+        assert len(errors) == 1 and "thread" in str(errors[0])
+    with pytest.raises(RendererError, match="closed"):
+        r.render(np.eye(4), CAM)
+
+
+def test_bad_inputs_raise_naming_the_value():
+    with Renderer(trimesh.creation.box()) as r:
+        with pytest.raises(ValueError, match=r"\(3, 4\)"):
+            r.render(np.eye(4)[:3], CAM)
+    with pytest.raises(TypeError, match="int"):
+        Renderer(42)
