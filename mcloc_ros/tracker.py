@@ -1,0 +1,557 @@
+"""Frame-by-frame localization logic shared by the ROS node and ``mcloc refine-bag``.
+
+No rclpy here: inputs are arrays and integer-nanosecond stamps, so offline runs on a bag
+reproduce what the node does online.
+
+Frames:
+    * ``world_from_cam``: (4, 4) camera optical frame (OpenCV axes) in the global frame.
+    * ``odom_from_base``: (4, 4) odometry pose of the robot base.
+    * ``base_from_cam``: (4, 4) camera extrinsic (identity by default).
+    * Covariances: (6, 6), (x, y, z, rot_x, rot_y, rot_z), m^2 / rad^2, rotations about the
+      fixed world axes (the ROS convention, see :func:`mcloc_ros.geometry.pose_residuals`).
+
+Which prior a frame gets, in order:
+    1. a pending relocalization request (``initialpose`` or ``~/relocalize``) -> standalone;
+    2. a ``prior_pose`` within ``prior_tolerance_s`` of the image stamp -> standalone, with
+       the prior's covariance passed on to the refiner (``tracking_uses_priors`` decides
+       whether this also happens while tracking);
+    3. tracking: the last good pose moved by the odometry motion between the two image
+       stamps -> tracking preset; lost with ``auto_relocalize``: the same propagated pose
+       with a widened covariance -> standalone;
+    4. otherwise the frame is skipped ("no prior").
+"""
+from __future__ import annotations
+
+import bisect
+import collections
+import enum
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+
+from .geometry import Camera, invert_pose, make_pose, matrix_to_quat, quat_to_matrix
+
+__all__ = [
+    "TrackerState",
+    "TrackerConf",
+    "FrameOutcome",
+    "TrackerStats",
+    "InputError",
+    "Tracker",
+    "LocalizerLike",
+    "frame_seed",
+    "interpolate_pose",
+    "slerp",
+    "camera_motion",
+    "validate_pose",
+    "validate_covariance",
+    "floor_covariance",
+    "cam_to_base",
+    "base_to_cam",
+    "position_heading_std",
+]
+
+_NS = 1_000_000_000
+
+
+class TrackerState(str, enum.Enum):
+    """Localization state reported in diagnostics."""
+
+    WAITING = "waiting for input"
+    RELOCALIZING = "relocalizing"
+    TRACKING = "tracking"
+    LOST = "lost"
+
+
+class InputError(ValueError):
+    """An input (prior, odometry, image stamp) was rejected; the message names the value."""
+
+
+class LocalizerLike(Protocol):
+    """What the tracker needs from :class:`mcloc_ros.refiner.Localizer`."""
+
+    def refine(self, image: np.ndarray, camera: Camera, world_from_cam_init: np.ndarray, preset_or_conf: Any,
+               seed: int = 0, prior_cov: np.ndarray | None = None, up: str = "z") -> Any: ...
+
+
+@dataclass(frozen=True)
+class TrackerConf:
+    """Tracker parameters (each is also a ROS parameter of the node, same name)."""
+
+    prior_tolerance_s: float = 0.1       # prior_pose accepted within this of the image stamp
+    tracking_uses_priors: bool = True    # a prior_pose while tracking runs the standalone preset
+    auto_relocalize: bool = True         # when lost, relocalize from the propagated last pose
+    odom_tolerance_s: float = 0.25       # odometry may end this long before an image stamp
+    seed: int = 0
+    up_axis: str = "z"
+    cov_floor_trans_m: float = 0.01      # std floor on position (m)
+    cov_floor_rot_deg: float = 0.1       # std floor on rotation (deg)
+    gate_window: int = 10                # scores kept for the gate
+    gate_min_history: int = 3            # gate only once this many scores are known
+    gate_k: float = 6.0                  # reject score > median + k * max(1.4826 MAD, rel * |median|)
+    gate_rel_floor: float = 0.05
+    lost_trans_std_m: float = 1.0        # prior std when relocalizing from the propagated last pose
+    lost_rot_deg: float = 10.0
+    tracking_preset: str = "tracking"
+    standalone_preset: str = "standalone"
+    base_from_cam: tuple[float, ...] = tuple(np.eye(4).ravel())  # (16,) row-major
+
+    def base_from_cam_matrix(self) -> np.ndarray:
+        return np.asarray(self.base_from_cam, dtype=float).reshape(4, 4)
+
+
+@dataclass(frozen=True)
+class FrameOutcome:
+    """What happened to one image.
+
+    status: "published" (pose and covariance valid and trusted), "failed" (refined but not
+    trusted: not converged, gated, invalid, error) or "skipped" (not refined). ``reason``
+    says why for the last two. ``world_from_cam`` / ``covariance`` are set when published
+    (and for "failed" when a result exists, for reporting only).
+    """
+
+    stamp_ns: int
+    status: str
+    reason: str
+    state: TrackerState
+    preset: str | None = None
+    prior_source: str | None = None
+    result: Any = None
+    world_from_cam: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    seconds: float = 0.0
+    request_ids: tuple[int, ...] = ()
+
+    @property
+    def published(self) -> bool:
+        return self.status == "published"
+
+
+# --------------------------------------------------------------------------- pure helpers
+def frame_seed(base_seed: int, stamp_ns: int) -> int:
+    """Deterministic 32-bit seed for the frame at ``stamp_ns``."""
+    s = int(stamp_ns)
+    ss = np.random.SeedSequence([int(base_seed) & 0xFFFFFFFF, s & 0xFFFFFFFF, (s >> 32) & 0xFFFFFFFF])
+    return int(ss.generate_state(1)[0])
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions (x, y, z, w), shortest path, a in [0, 1]."""
+    q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
+    d = float(np.dot(q0, q1))
+    if d < 0.0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + a * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = math.acos(min(1.0, d))
+    return (math.sin((1 - a) * th) * q0 + math.sin(a * th) * q1) / math.sin(th)
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, a: float) -> np.ndarray:
+    """(4, 4) poses -> pose at fraction ``a``: linear position, slerp rotation."""
+    q = slerp(matrix_to_quat(T0[:3, :3]), matrix_to_quat(T1[:3, :3]), a)
+    return make_pose(quat_to_matrix(q), (1 - a) * T0[:3, 3] + a * T1[:3, 3])
+
+
+def camera_motion(odom_from_base_0: np.ndarray, odom_from_base_1: np.ndarray, base_from_cam: np.ndarray) -> np.ndarray:
+    """cam0_from_cam1 = (odom_from_base_0 base_from_cam)^-1 odom_from_base_1 base_from_cam."""
+    c0 = odom_from_base_0 @ base_from_cam
+    c1 = odom_from_base_1 @ base_from_cam
+    return invert_pose(c0) @ c1
+
+
+def validate_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
+    """Check a (4, 4) rigid transform: finite, orthonormal rotation with det +1, last row 0 0 0 1."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise InputError(f"{what}: expected shape (4, 4), got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{what}: not finite: {T.ravel().tolist()}")
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > 1e-3 or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise InputError(f"{what}: not a rigid transform (orthonormality error {err:.2e}): {T.ravel().tolist()}")
+    return T
+
+
+def validate_covariance(cov: np.ndarray, what: str = "covariance") -> np.ndarray:
+    """Check a (6, 6) covariance: finite, symmetric, positive definite (all eigenvalues > 0)."""
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (6, 6):
+        raise InputError(f"{what}: expected shape (6, 6), got {cov.shape}")
+    if not np.all(np.isfinite(cov)):
+        raise InputError(f"{what}: not finite: {cov.ravel().tolist()}")
+    if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
+        raise InputError(f"{what}: not symmetric (max asymmetry {float(np.abs(cov - cov.T).max()):.3g})")
+    ev = np.linalg.eigvalsh(cov)
+    if ev.min() <= 0.0:
+        raise InputError(f"{what}: not positive definite (smallest eigenvalue {ev.min():.3g})")
+    return cov
+
+
+def floor_covariance(cov: np.ndarray, trans_std_m: float, rot_std_rad: float) -> np.ndarray:
+    """Symmetrise a (6, 6) covariance and raise it so that cov >= diag(floor^2) (Loewner order)."""
+    cov = np.asarray(cov, dtype=float)
+    cov = 0.5 * (cov + cov.T)
+    f = np.array([trans_std_m] * 3 + [rot_std_rad] * 3, dtype=float)
+    if np.any(f <= 0):
+        w, V = np.linalg.eigh(cov)
+        return (V * np.maximum(w, 1e-12)) @ V.T
+    S = cov / np.outer(f, f)
+    w, V = np.linalg.eigh(S)
+    S = (V * np.maximum(w, 1.0)) @ V.T
+    out = S * np.outer(f, f)
+    return 0.5 * (out + out.T)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _offset_jacobian(world_from_cam: np.ndarray, cam_from_x: np.ndarray) -> np.ndarray:
+    # world_from_x = world_from_cam cam_from_x. Under (dc, w) with R' = exp(w) R and c' = c + dc,
+    # the position of x moves by dc + w x (R t) = dc - [R t]x w; its rotation by the same w.
+    lever = world_from_cam[:3, :3] @ cam_from_x[:3, 3]
+    J = np.eye(6)
+    J[:3, 3:] = -_skew(lever)
+    return J
+
+
+def cam_to_base(world_from_cam: np.ndarray, cov: np.ndarray | None, base_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Camera pose and covariance -> world_from_base and its covariance (first order)."""
+    cam_from_base = invert_pose(base_from_cam)
+    T = world_from_cam @ cam_from_base
+    if cov is None:
+        return T, None
+    J = _offset_jacobian(world_from_cam, cam_from_base)
+    return T, J @ cov @ J.T
+
+
+def base_to_cam(world_from_base: np.ndarray, cov: np.ndarray | None, base_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """world_from_base and its covariance -> world_from_cam and its covariance (first order)."""
+    T = world_from_base @ base_from_cam
+    if cov is None:
+        return T, None
+    J = _offset_jacobian(world_from_base, base_from_cam)
+    return T, J @ cov @ J.T
+
+
+def position_heading_std(cov: np.ndarray, up: str = "z") -> tuple[float, float]:
+    """(6, 6) covariance -> (position std in m = sqrt(trace of the 3x3 block), heading std in
+    deg = std of the rotation about the up axis)."""
+    from .geometry import up_vector
+
+    cov = np.asarray(cov, dtype=float)
+    u = up_vector(up)
+    pos = math.sqrt(max(0.0, float(np.trace(cov[:3, :3]))))
+    head = math.sqrt(max(0.0, float(u @ cov[3:, 3:] @ u)))
+    return pos, math.degrees(head)
+
+
+# --------------------------------------------------------------------------- the tracker
+@dataclass
+class _Request:
+    rid: int
+    world_from_cam: np.ndarray | None
+    cov: np.ndarray | None
+    source: str
+
+
+@dataclass
+class TrackerStats:
+    """Counters for diagnostics."""
+
+    frames_in: int = 0
+    processed: int = 0
+    published: int = 0
+    failed: int = 0
+    skipped: collections.Counter = field(default_factory=collections.Counter)
+    failed_reasons: collections.Counter = field(default_factory=collections.Counter)
+    rejected_inputs: collections.Counter = field(default_factory=collections.Counter)
+    last_score: float = float("nan")
+    last_seconds: float = float("nan")
+    last_reason: str = ""
+    position_std_m: float = float("nan")
+    heading_std_deg: float = float("nan")
+
+
+def _reason_key(reason: str) -> str:
+    return reason.split(":", 1)[0].strip()
+
+
+class Tracker:
+    """Stateful per-frame localization over a :class:`LocalizerLike`.
+
+    ``refiner_confs`` maps preset names to refiner configurations (``RefinerConf``) and is
+    passed to ``localizer.refine`` as is; a name missing there is passed as the name.
+    Thread-safe: inputs may be added from other threads while ``process_frame`` runs.
+    """
+
+    def __init__(self, localizer: LocalizerLike | None, conf: TrackerConf = TrackerConf(),
+                 refiner_confs: Mapping[str, Any] | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.localizer = localizer
+        self.conf = conf
+        self.refiner_confs = dict(refiner_confs or {})
+        self._clock = clock
+        self._lock = threading.RLock()
+        self._priors: list[tuple[int, np.ndarray, np.ndarray | None]] = []   # sorted by stamp
+        self._odom: list[tuple[int, np.ndarray]] = []                       # sorted by stamp
+        self._requests: list[_Request] = []
+        self._next_rid = 1
+        self._last_good: tuple[int, np.ndarray, np.ndarray] | None = None   # stamp, pose, cov
+        self._last_stamp: int | None = None
+        self._scores: collections.deque = collections.deque(maxlen=max(1, conf.gate_window))
+        self._state = TrackerState.WAITING
+        self._disabled_reason = ""
+        self._running: str | None = None
+        self.stats = TrackerStats()
+
+    # ------------------------------------------------------------------ inputs
+    @property
+    def state(self) -> TrackerState:
+        with self._lock:
+            if self._requests or (self._running is not None and self._running != self.conf.tracking_preset):
+                return TrackerState.RELOCALIZING
+            return self._state
+
+    @property
+    def last_good(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """(stamp ns, world_from_cam, covariance) of the last published pose, or None."""
+        with self._lock:
+            return self._last_good
+
+    def disable(self, reason: str) -> None:
+        """Refuse to localize (e.g. unreadable mesh): every frame is skipped with ``reason``."""
+        with self._lock:
+            self._disabled_reason = reason
+
+    def note_rejected(self, kind: str, reason: str) -> None:
+        """Count an input rejected before it reached the tracker (node-side conversion errors)."""
+        with self._lock:
+            self.stats.rejected_inputs[kind] += 1
+            self.stats.last_reason = f"{kind}: {reason}"
+
+    def note_skipped(self, reason: str) -> None:
+        """Count an image skipped before it reached the tracker (no camera_info, bad encoding...)."""
+        with self._lock:
+            self.stats.frames_in += 1
+            self.stats.skipped[_reason_key(reason)] += 1
+            self.stats.last_reason = reason
+
+    def _check_cov(self, cov: np.ndarray | None, what: str) -> np.ndarray | None:
+        if cov is None:
+            return None
+        try:
+            return validate_covariance(cov, what)
+        except InputError:
+            # A covariance that is symmetric PSD but singular still tells the scale: floor it.
+            cov = np.asarray(cov, dtype=float)
+            if cov.shape == (6, 6) and np.all(np.isfinite(cov)) and np.allclose(cov, cov.T) \
+                    and np.linalg.eigvalsh(cov).min() >= -1e-12 and np.any(cov):
+                return floor_covariance(cov, self.conf.cov_floor_trans_m, math.radians(self.conf.cov_floor_rot_deg))
+            raise
+
+    def add_prior(self, stamp_ns: int, world_from_cam: np.ndarray, cov: np.ndarray | None = None) -> None:
+        """A prior camera pose (e.g. from retrieval) at ``stamp_ns``; raises InputError when invalid."""
+        try:
+            T = validate_pose(world_from_cam, "prior_pose")
+            cov = self._check_cov(cov, "prior_pose covariance")
+        except InputError as err:
+            self.note_rejected("prior_pose", str(err))
+            raise
+        with self._lock:
+            bisect.insort(self._priors, (int(stamp_ns), T.copy(), cov), key=lambda e: e[0])
+            if len(self._priors) > 1000:
+                del self._priors[: len(self._priors) - 1000]
+
+    def add_odom(self, stamp_ns: int, odom_from_base: np.ndarray) -> None:
+        """An odometry pose of the base at ``stamp_ns``; raises InputError when invalid."""
+        try:
+            T = validate_pose(odom_from_base, "odometry")
+        except InputError as err:
+            self.note_rejected("odom", str(err))
+            raise
+        with self._lock:
+            bisect.insort(self._odom, (int(stamp_ns), T.copy()), key=lambda e: e[0])
+            if len(self._odom) > 20000:
+                del self._odom[: len(self._odom) - 20000]
+
+    def request_relocalization(self, world_from_cam: np.ndarray | None = None, cov: np.ndarray | None = None,
+                               source: str = "relocalize") -> int:
+        """Make the next frame run the standalone preset, around ``world_from_cam`` when given,
+        else around the frame's prior or the propagated last pose. Returns a request id that
+        appears in the outcome's ``request_ids``."""
+        if world_from_cam is not None:
+            try:
+                world_from_cam = validate_pose(world_from_cam, source).copy()
+                cov = self._check_cov(cov, f"{source} covariance")
+            except InputError as err:
+                self.note_rejected(source, str(err))
+                raise
+        with self._lock:
+            rid = self._next_rid
+            self._next_rid += 1
+            self._requests.append(_Request(rid, world_from_cam, cov, source))
+            return rid
+
+    # ------------------------------------------------------------------ prior selection
+    def _nearest_prior(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray | None] | None:
+        if not self._priors:
+            return None
+        tol = int(self.conf.prior_tolerance_s * _NS)
+        stamps = [e[0] for e in self._priors]
+        i = bisect.bisect_left(stamps, stamp_ns)
+        best = None
+        for j in (i - 1, i):
+            if 0 <= j < len(stamps) and abs(stamps[j] - stamp_ns) <= tol:
+                if best is None or abs(stamps[j] - stamp_ns) < abs(stamps[best] - stamp_ns):
+                    best = j
+        if best is None:
+            return None
+        return self._priors[best][1], self._priors[best][2]
+
+    def odom_at(self, stamp_ns: int) -> np.ndarray | None:
+        """Odometry pose interpolated at ``stamp_ns`` (held within ``odom_tolerance_s`` of the ends)."""
+        with self._lock:
+            if not self._odom:
+                return None
+            stamps = [e[0] for e in self._odom]
+            tol = int(self.conf.odom_tolerance_s * _NS)
+            i = bisect.bisect_left(stamps, stamp_ns)
+            if i < len(stamps) and stamps[i] == stamp_ns:
+                return self._odom[i][1].copy()
+            if i == 0:
+                return self._odom[0][1].copy() if stamps[0] - stamp_ns <= tol else None
+            if i == len(stamps):
+                return self._odom[-1][1].copy() if stamp_ns - stamps[-1] <= tol else None
+            (t0, T0), (t1, T1) = self._odom[i - 1], self._odom[i]
+            return interpolate_pose(T0, T1, (stamp_ns - t0) / (t1 - t0))
+
+    def _propagated_last(self, stamp_ns: int) -> tuple[np.ndarray, str] | None:
+        if self._last_good is None:
+            return None
+        t0, T0, _ = self._last_good
+        o0, o1 = self.odom_at(t0), self.odom_at(stamp_ns)
+        if o0 is None or o1 is None:
+            return T0.copy(), "last_pose"
+        return T0 @ camera_motion(o0, o1, self.conf.base_from_cam_matrix()), "odometry"
+
+    # ------------------------------------------------------------------ frames
+    def _skip(self, stamp_ns: int, reason: str, rids: tuple[int, ...] = ()) -> FrameOutcome:
+        self.stats.skipped[_reason_key(reason)] += 1
+        self.stats.last_reason = reason
+        return FrameOutcome(stamp_ns, "skipped", reason, self.state, request_ids=rids)
+
+    def _lost_cov(self) -> np.ndarray:
+        c = self.conf
+        return np.diag([c.lost_trans_std_m ** 2] * 3 + [math.radians(c.lost_rot_deg) ** 2] * 3)
+
+    def _conf_for(self, name: str) -> Any:
+        return self.refiner_confs.get(name, name)
+
+    def process_frame(self, stamp_ns: int, image: np.ndarray, camera: Camera) -> FrameOutcome:
+        """Localize one (H, W, 3) uint8 RGB image taken at ``stamp_ns`` with ``camera``."""
+        stamp_ns = int(stamp_ns)
+        with self._lock:
+            self.stats.frames_in += 1
+            if self._disabled_reason:
+                return self._skip(stamp_ns, self._disabled_reason)
+            if self._last_stamp is not None and stamp_ns <= self._last_stamp:
+                return self._skip(stamp_ns, f"stamp went backwards: {stamp_ns} ns is not after the last frame "
+                                            f"{self._last_stamp} ns")
+            img = np.asarray(image)
+            if img.dtype != np.uint8 or img.shape != (camera.height, camera.width, 3):
+                return self._skip(stamp_ns, f"image size mismatch: image {img.shape} {img.dtype}, camera "
+                                            f"{camera.width}x{camera.height}")
+            self._last_stamp = stamp_ns
+            if self.localizer is None:
+                return self._skip(stamp_ns, "no localizer")
+            requests, self._requests = self._requests, []
+            rids = tuple(r.rid for r in requests)
+            c = self.conf
+            prior = self._nearest_prior(stamp_ns)
+            init = cov = None
+            preset = source = None
+            req = requests[-1] if requests else None
+            if req is not None and req.world_from_cam is not None:
+                init, cov, preset, source = req.world_from_cam, req.cov, c.standalone_preset, req.source
+            elif prior is not None and (req is not None or self._state != TrackerState.TRACKING or c.tracking_uses_priors):
+                init, cov, preset, source = prior[0], prior[1], c.standalone_preset, "prior_pose"
+            else:
+                prop = self._propagated_last(stamp_ns)
+                if prop is not None and req is not None:
+                    init, cov, preset, source = prop[0], self._last_good[2], c.standalone_preset, f"relocalize ({prop[1]})"
+                elif prop is not None and self._state == TrackerState.TRACKING:
+                    init, cov, preset, source = prop[0], None, c.tracking_preset, prop[1]
+                elif prop is not None and self._state == TrackerState.LOST and c.auto_relocalize:
+                    init, cov, preset, source = prop[0], self._lost_cov(), c.standalone_preset, f"auto relocalize ({prop[1]})"
+            if init is None:
+                if self._state == TrackerState.LOST and not c.auto_relocalize:
+                    return self._skip(stamp_ns, "no prior: lost, waiting for prior_pose or initialpose", rids)
+                return self._skip(stamp_ns, "no prior", rids)
+            self._running = preset
+        seed = frame_seed(c.seed, stamp_ns)
+        t0 = self._clock()
+        try:
+            res = self.localizer.refine(img, camera, init, self._conf_for(preset), seed=seed, prior_cov=cov,
+                                        up=c.up_axis)
+            err = None
+        except Exception as e:  # noqa: BLE001 - reported, the caller keeps running
+            res, err = None, e
+        secs = self._clock() - t0
+        with self._lock:
+            self._running = None
+            return self._judge(stamp_ns, res, err, preset, source, secs, rids)
+
+    def _judge(self, stamp_ns: int, res: Any, err: Exception | None, preset: str, source: str, secs: float,
+               rids: tuple[int, ...]) -> FrameOutcome:
+        c = self.conf
+        self.stats.processed += 1
+        self.stats.last_seconds = secs
+
+        def fail(reason: str, T=None, cov=None) -> FrameOutcome:
+            self.stats.failed += 1
+            self.stats.failed_reasons[_reason_key(reason)] += 1
+            self.stats.last_reason = reason
+            self._state = TrackerState.LOST
+            return FrameOutcome(stamp_ns, "failed", reason, self.state, preset, source, res, T, cov, secs, rids)
+
+        if err is not None:
+            return fail(f"refiner error: {type(err).__name__}: {err}")
+        T = np.asarray(res.world_from_cam, dtype=float)
+        score = float(res.score)
+        self.stats.last_score = score
+        try:
+            validate_pose(T, "refined pose")
+            raw = np.asarray(res.covariance, dtype=float)
+            if raw.shape != (6, 6) or not np.all(np.isfinite(raw)):
+                raise InputError(f"refined covariance: not a finite (6, 6) matrix (shape {raw.shape})")
+            cov = validate_covariance(floor_covariance(raw, c.cov_floor_trans_m, math.radians(c.cov_floor_rot_deg)),
+                                      "refined covariance")
+        except InputError as e:
+            return fail(f"invalid result: {e}")
+        if not math.isfinite(score):
+            return fail(f"invalid result: score {score} is not finite", T, cov)
+        if not bool(res.converged):
+            return fail(f"not converged: score {score:.4g} (initial {float(res.initial_score):.4g})", T, cov)
+        if preset == c.tracking_preset and len(self._scores) >= max(1, c.gate_min_history):
+            s = np.asarray(self._scores, dtype=float)
+            med = float(np.median(s))
+            spread = max(1.4826 * float(np.median(np.abs(s - med))), c.gate_rel_floor * abs(med))
+            thr = med + c.gate_k * spread
+            if score > thr:
+                return fail(f"score gated: {score:.4g} > {thr:.4g} (median {med:.4g} of last {len(s)})", T, cov)
+        if preset != c.tracking_preset:
+            self._scores.clear()
+        self._scores.append(score)
+        self._last_good = (stamp_ns, T.copy(), cov.copy())
+        self._state = TrackerState.TRACKING
+        self.stats.published += 1
+        self.stats.position_std_m, self.stats.heading_std_deg = position_heading_std(cov, c.up_axis)
+        return FrameOutcome(stamp_ns, "published", "", self.state, preset, source, res, T, cov, secs, rids)
