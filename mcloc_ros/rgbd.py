@@ -117,11 +117,15 @@ def read_intrinsics(path: str | Path) -> np.ndarray:
 
 
 def read_pose(path: str | Path) -> np.ndarray:
-    """(4, 4) world_from_cam from a text file; checks the rotation is orthonormal."""
+    """(4, 4) world_from_cam from a text file; checks the rotation is orthonormal (to 1e-3)
+    and returns it snapped to the nearest rotation matrix."""
     T = _read_matrix(Path(path), (4, 4), "pose")
     R = T[:3, :3]
     if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(R.T @ R, np.eye(3), atol=1e-3):
         raise RGBDError(f"pose file '{path}': not a rigid 4x4 transform: {T.tolist()}")
+    # Files keep ~6 decimals: snap R to the nearest rotation so that pose math stays exact.
+    U, _, Vt = np.linalg.svd(R)
+    T[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     return T
 
 
