@@ -150,8 +150,12 @@ def _pose_arrays(poses: list[PoseStamp]) -> tuple[np.ndarray, np.ndarray]:
 
 
 class TopicSummary(NamedTuple):
+    """A topic of a bag: message type, count and the QoS profiles its recorder was offered
+    (rosbags ``Qos`` tuples; empty when the bag records none)."""
+
     msgtype: str
     count: int
+    offered_qos: tuple[Any, ...] = ()
 
 
 class RawMessage(NamedTuple):
@@ -416,10 +420,20 @@ def _open_reader(path: Path) -> Any:
 
 
 def bag_topics(path: str | Path) -> dict[str, TopicSummary]:
-    """{topic: (msgtype, message count)} of a bag."""
+    """{topic: (msgtype, message count, offered QoS)} of a bag."""
     reader = _open_reader(Path(path))
     try:
-        return {c.topic: TopicSummary(c.msgtype, c.msgcount) for c in reader.connections}
+        out: dict[str, TopicSummary] = {}
+        for c in reader.connections:
+            qos = tuple(getattr(c.ext, "offered_qos_profiles", ()) or ())
+            prev = out.get(c.topic)
+            if prev is None:
+                out[c.topic] = TopicSummary(c.msgtype, c.msgcount, qos)
+            elif prev.msgtype != c.msgtype:
+                raise BagError(f"bag '{path}': topic {c.topic!r} has two types, {prev.msgtype} and {c.msgtype}")
+            else:  # several connections (recorders / publishers) on one topic
+                out[c.topic] = TopicSummary(c.msgtype, prev.count + c.msgcount, prev.offered_qos + qos)
+        return out
     finally:
         reader.close()
 
