@@ -53,7 +53,11 @@ __all__ = [
     "cam_to_base",
     "base_to_cam",
     "position_heading_std",
+    "ROLES",
+    "build_refiner_confs",
 ]
+
+ROLES = ("tracking", "standalone")
 
 _NS = 1_000_000_000
 
@@ -118,7 +122,7 @@ class FrameOutcome:
     status: str
     reason: str
     state: TrackerState
-    preset: str | None = None
+    preset: str | None = None        # role that ran: "tracking" or "standalone"
     prior_source: str | None = None
     result: Any = None
     world_from_cam: np.ndarray | None = None
@@ -253,6 +257,23 @@ def position_heading_std(cov: np.ndarray, up: str = "z") -> tuple[float, float]:
     return pos, math.degrees(head)
 
 
+def build_refiner_confs(tracking_preset: str = "tracking", standalone_preset: str = "standalone",
+                        overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """{"tracking": RefinerConf, "standalone": RefinerConf} from preset names and flat keys
+    prefixed by the role (``tracking.stages.0.steps``, ``standalone.beams``). Unknown roles
+    or keys raise ``presets.ConfError`` naming them."""
+    from .presets import ConfError, get_preset
+
+    per_role: dict[str, dict[str, Any]] = {r: {} for r in ROLES}
+    for key, value in (overrides or {}).items():
+        role, sep, rest = key.partition(".")
+        if not sep or role not in per_role:
+            raise ConfError(f"refiner override {key!r}: expected '<role>.<flat key>' with role in {ROLES}")
+        per_role[role][rest] = value
+    names = {"tracking": tracking_preset, "standalone": standalone_preset}
+    return {r: get_preset(names[r]).replace_flat(per_role[r]) for r in ROLES}
+
+
 # --------------------------------------------------------------------------- the tracker
 @dataclass
 class _Request:
@@ -287,8 +308,9 @@ def _reason_key(reason: str) -> str:
 class Tracker:
     """Stateful per-frame localization over a :class:`LocalizerLike`.
 
-    ``refiner_confs`` maps preset names to refiner configurations (``RefinerConf``) and is
-    passed to ``localizer.refine`` as is; a name missing there is passed as the name.
+    ``refiner_confs`` maps the roles "tracking" and "standalone" to refiner configurations
+    (``RefinerConf``, see :func:`build_refiner_confs`); a role missing there is passed to
+    ``localizer.refine`` as the preset name of ``conf.tracking_preset`` / ``standalone_preset``.
     Thread-safe: inputs may be added from other threads while ``process_frame`` runs.
     """
 
@@ -316,7 +338,7 @@ class Tracker:
     @property
     def state(self) -> TrackerState:
         with self._lock:
-            if self._requests or (self._running is not None and self._running != self.conf.tracking_preset):
+            if self._requests or (self._running is not None and self._running != "tracking"):
                 return TrackerState.RELOCALIZING
             return self._state
 
@@ -452,8 +474,11 @@ class Tracker:
         c = self.conf
         return np.diag([c.lost_trans_std_m ** 2] * 3 + [math.radians(c.lost_rot_deg) ** 2] * 3)
 
-    def _conf_for(self, name: str) -> Any:
-        return self.refiner_confs.get(name, name)
+    def _conf_for(self, role: str) -> Any:
+        return self.refiner_confs.get(role, self._preset_name(role))
+
+    def _preset_name(self, role: str) -> str:
+        return self.conf.tracking_preset if role == "tracking" else self.conf.standalone_preset
 
     def process_frame(self, stamp_ns: int, image: np.ndarray, camera: Camera) -> FrameOutcome:
         """Localize one (H, W, 3) uint8 RGB image taken at ``stamp_ns`` with ``camera``."""
@@ -480,17 +505,17 @@ class Tracker:
             preset = source = None
             req = requests[-1] if requests else None
             if req is not None and req.world_from_cam is not None:
-                init, cov, preset, source = req.world_from_cam, req.cov, c.standalone_preset, req.source
+                init, cov, preset, source = req.world_from_cam, req.cov, "standalone", req.source
             elif prior is not None and (req is not None or self._state != TrackerState.TRACKING or c.tracking_uses_priors):
-                init, cov, preset, source = prior[0], prior[1], c.standalone_preset, "prior_pose"
+                init, cov, preset, source = prior[0], prior[1], "standalone", "prior_pose"
             else:
                 prop = self._propagated_last(stamp_ns)
                 if prop is not None and req is not None:
-                    init, cov, preset, source = prop[0], self._last_good[2], c.standalone_preset, f"relocalize ({prop[1]})"
+                    init, cov, preset, source = prop[0], None, "standalone", f"relocalize ({prop[1]})"
                 elif prop is not None and self._state == TrackerState.TRACKING:
-                    init, cov, preset, source = prop[0], None, c.tracking_preset, prop[1]
+                    init, cov, preset, source = prop[0], None, "tracking", prop[1]
                 elif prop is not None and self._state == TrackerState.LOST and c.auto_relocalize:
-                    init, cov, preset, source = prop[0], self._lost_cov(), c.standalone_preset, f"auto relocalize ({prop[1]})"
+                    init, cov, preset, source = prop[0], self._lost_cov(), "standalone", f"auto relocalize ({prop[1]})"
             if init is None:
                 if self._state == TrackerState.LOST and not c.auto_relocalize:
                     return self._skip(stamp_ns, "no prior: lost, waiting for prior_pose or initialpose", rids)
@@ -540,14 +565,14 @@ class Tracker:
             return fail(f"invalid result: score {score} is not finite", T, cov)
         if not bool(res.converged):
             return fail(f"not converged: score {score:.4g} (initial {float(res.initial_score):.4g})", T, cov)
-        if preset == c.tracking_preset and len(self._scores) >= max(1, c.gate_min_history):
+        if preset == "tracking" and len(self._scores) >= max(1, c.gate_min_history):
             s = np.asarray(self._scores, dtype=float)
             med = float(np.median(s))
             spread = max(1.4826 * float(np.median(np.abs(s - med))), c.gate_rel_floor * abs(med))
             thr = med + c.gate_k * spread
             if score > thr:
                 return fail(f"score gated: {score:.4g} > {thr:.4g} (median {med:.4g} of last {len(s)})", T, cov)
-        if preset != c.tracking_preset:
+        if preset != "tracking":
             self._scores.clear()
         self._scores.append(score)
         self._last_good = (stamp_ns, T.copy(), cov.copy())
