@@ -1,0 +1,125 @@
+"""Benchmark of the core refiner (issue 2): accuracy and cost on the synthetic scenes.
+
+Per scene (street, room): median translation and rotation error before and after,
+recall at (0.25 m, 2 deg) / (0.5 m, 5 deg), time per query, and the time per candidate split
+into render, features, score and the rest. It also measures, in the same run, one render
+plus one feature pass per candidate in isolation (same batch sizes, resolutions and levels
+as the preset's stages) and prints the ratio of the refiner's cost per candidate to it.
+
+    python bench/bench_refiner.py [--scenes street room] [--n 20] [--preset standalone] [--device cpu]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mcloc_ros.geometry import invert_pose, pose_errors
+from mcloc_ros.metrics import recall
+from mcloc_ros.presets import get_preset
+from mcloc_ros.queries import load_image, load_queries
+from mcloc_ros.refiner import Localizer, resize_image
+
+
+def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -> float:
+    """Seconds per candidate of one render plus one feature pass, weighted like the preset."""
+    r = loc.refiner
+    total, count = 0.0, 0
+    for st in conf.stages:
+        cam = camera.with_short_side(st.short_side_px)
+        n = conf.beams * st.kept_per_beam * st.new_per_kept
+        poses = invert_pose(np.broadcast_to(pose, (n, 4, 4)).copy())
+        r.extractor.extract(resize_image(image, cam.width, cam.height)[None], st.level)  # warm-up
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = r.renderer.render(poses, cam)
+            r.extractor.extract(out.rgb, st.level)
+            times.append((time.perf_counter() - t0) / n)
+        total += float(np.median(times)) * n * st.steps
+        count += n * st.steps
+    return total / count
+
+
+def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed: int) -> dict:
+    from mcloc_ros.scenes import make_scene
+
+    qpath = make_scene(kind, workdir / kind, n_queries=n, seed=seed, init_trans_m=1.5, init_rot_deg=10.0,
+                       width=320, height=240)
+    queries = load_queries(qpath)
+    conf = get_preset(preset)
+    loc = Localizer(workdir / kind / "mesh.glb", device=device)
+    rows = []
+    for i, q in enumerate(tqdm(queries, desc=f"{kind} {preset}", unit="query")):
+        image = load_image(q.image, q.camera)
+        res = loc.refine(image, q.camera, q.world_from_cam, conf, seed=i)
+        gt = q.gt_world_from_cam
+        t0, r0 = pose_errors(q.world_from_cam, gt)
+        t1, r1 = pose_errors(res.world_from_cam, gt)
+        rows.append({"t0": float(t0), "r0": float(r0), "t1": float(t1), "r1": float(r1),
+                     "converged": res.converged, "candidates": res.n_candidates, **res.timings})
+    q0 = queries[0]
+    iso = isolated_cost(loc, load_image(q0.image, q0.camera), q0.camera, q0.gt_world_from_cam, conf)
+    loc.close()
+    t0, r0 = np.array([r["t0"] for r in rows]), np.array([r["r0"] for r in rows])
+    t1, r1 = np.array([r["t1"] for r in rows]), np.array([r["r1"] for r in rows])
+    n_cand = sum(r["candidates"] for r in rows)
+    per_cand = {k: sum(r[k] for r in rows) / n_cand for k in ("render", "features", "score", "other", "total")}
+    return {
+        "scene": kind, "preset": preset, "n": len(rows),
+        "median_before": [float(np.median(t0)), float(np.median(r0))],
+        "median_after": [float(np.median(t1)), float(np.median(r1))],
+        "recall_before": recall(t0, r0, ((0.25, 2.0), (0.5, 5.0))),
+        "recall_after": recall(t1, r1, ((0.25, 2.0), (0.5, 5.0))),
+        "converged": float(np.mean([r["converged"] for r in rows])),
+        "median_seconds_per_query": float(np.median([r["total"] for r in rows])),
+        "candidates_per_query": n_cand / len(rows),
+        "per_candidate_ms": {k: 1e3 * v for k, v in per_cand.items()},
+        "isolated_render_plus_features_ms": 1e3 * iso,
+        "ratio_to_isolated": per_cand["total"] / iso,
+        "rows": rows,
+    }
+
+
+def print_report(r: dict) -> None:
+    pc = r["per_candidate_ms"]
+    print(f"\n== {r['scene']} ({r['n']} queries, preset {r['preset']})")
+    print(f"median error before: {r['median_before'][0]:.3f} m / {r['median_before'][1]:.2f} deg")
+    print(f"median error after:  {r['median_after'][0]:.3f} m / {r['median_after'][1]:.2f} deg")
+    print(f"recall (0.25 m, 2 deg) / (0.5 m, 5 deg): before {r['recall_before'][0]:.2f} / {r['recall_before'][1]:.2f}"
+          f", after {r['recall_after'][0]:.2f} / {r['recall_after'][1]:.2f}; converged {r['converged']:.2f}")
+    print(f"time per query (median): {r['median_seconds_per_query']:.1f} s, "
+          f"{r['candidates_per_query']:.0f} candidates per query")
+    print(f"per candidate: render {pc['render']:.2f} ms, features {pc['features']:.2f} ms, score {pc['score']:.3f} ms,"
+          f" other {pc['other']:.2f} ms, total {pc['total']:.2f} ms")
+    print(f"isolated render + feature pass per candidate: {r['isolated_render_plus_features_ms']:.2f} ms; "
+          f"ratio {r['ratio_to_isolated']:.3f}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenes", nargs="+", default=["street", "room"], choices=["street", "room"])
+    p.add_argument("--n", type=int, default=20)
+    p.add_argument("--preset", default="standalone")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = p.parse_args()
+    import torch
+
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}")
+    with tempfile.TemporaryDirectory() as tmp:
+        reports = [bench_scene(k, args.n, args.preset, args.device, Path(tmp), args.seed) for k in args.scenes]
+    for r in reports:
+        print_report(r)
+    if args.json:
+        args.json.write_text(json.dumps(reports, indent=1))
+
+
+if __name__ == "__main__":
+    main()
