@@ -32,6 +32,7 @@ topic                                   type                                    
 API::
 
     write_sequence(path, seq, storage="mcap", image_format="raw", overwrite=False) -> Path
+    write_poses(path, {topic: poses}, msgtype=POSE_COV_T, storage="mcap", overwrite=False) -> Path
     read_sequence(path, image_topic=None, ...) -> Sequence
     read_poses(path, topic) -> list[PoseStamp]       # PoseStamped / PoseWithCovarianceStamped / Odometry
     bag_topics(path) -> dict[topic, TopicSummary]
@@ -69,6 +70,7 @@ __all__ = [
     "RawMessage",
     "get_typestore",
     "write_sequence",
+    "write_poses",
     "read_sequence",
     "read_poses",
     "bag_topics",
@@ -400,6 +402,52 @@ def write_sequence(
             for stamp, k, i in order:
                 _, msgtype, _, make = streams[k]
                 writer.write(conns[k], stamp, ts.serialize_cdr(make(i), msgtype))
+    except WriterError as err:
+        raise BagError(f"cannot write bag '{path}': {err}") from err
+    return path
+
+
+def write_poses(
+    path: str | Path,
+    topics: dict[str, list[PoseStamp]],
+    msgtype: str = POSE_COV_T,
+    storage: Literal["mcap", "sqlite3"] = "mcap",
+    overwrite: bool = False,
+) -> Path:
+    """A bag of pose topics only (e.g. a recorded ``/mcloc/pose``): each topic's PoseStamps as
+    ``geometry_msgs/msg/PoseWithCovarianceStamped`` (default) or ``PoseStamped``."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.errors import WriterError
+
+    path = Path(path)
+    if storage not in _STORAGES:
+        raise BagError(f"unknown storage {storage!r}: expected one of {', '.join(_STORAGES)}")
+    if msgtype not in (POSE_COV_T, POSE_T):
+        raise BagError(f"write_poses: msgtype must be {POSE_COV_T} or {POSE_T}, got {msgtype!r}")
+    ts = get_typestore()
+    T = ts.types
+    blobs: list[tuple[int, int, bytes]] = []
+    for k, (topic, poses) in enumerate(topics.items()):
+        for i, o in enumerate(poses):
+            what = f"{topic} pose {i}"
+            if int(o.stamp_ns) != o.stamp_ns or o.stamp_ns < 0:
+                raise BagError(f"{what}: stamp must be a non-negative integer in ns, got {o.stamp_ns!r}")
+            pose = _pose_msg(ts, _check_pose(o.world_from_cam, what))
+            header = _header(ts, o.stamp_ns, o.frame_id)
+            if msgtype == POSE_COV_T:
+                msg = T[POSE_COV_T](header=header, pose=T["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=pose, covariance=_cov36(o.covariance, what)))
+            else:
+                msg = T[POSE_T](header=header, pose=pose)
+            blobs.append((int(o.stamp_ns), k, ts.serialize_cdr(msg, msgtype)))
+    blobs.sort(key=lambda b: (b[0], b[1]))
+    _prepare_target(path, overwrite)
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    try:
+        with Writer(path, version=9, storage_plugin=plugin) as writer:
+            conns = [writer.add_connection(t, msgtype, typestore=ts, offered_qos_profiles=_qos()) for t in topics]
+            for stamp, k, data in blobs:
+                writer.write(conns[k], stamp, data)
     except WriterError as err:
         raise BagError(f"cannot write bag '{path}': {err}") from err
     return path
