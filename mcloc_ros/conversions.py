@@ -25,7 +25,7 @@ from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
-from .geometry import Camera, matrix_to_quat, pose_from_pq, pose_to_pq
+from .geometry import Camera, pose_from_pq, pose_to_pq
 
 __all__ = [
     "QUAT_NORM_TOL",
