@@ -1,0 +1,213 @@
+"""Tracker: pose math of the odometry prior, covariance handling, input validation, and the
+state machine over the real refiner on a rendered synthetic scene."""
+import math
+
+import numpy as np
+import pytest
+
+from mcloc_ros.geometry import (invert_pose, make_pose, pose_errors, pose_residuals, rotvec_to_matrix)
+from mcloc_ros.tracker import (InputError, Tracker, TrackerConf, TrackerState, base_to_cam, build_refiner_confs,
+                               cam_to_base, camera_motion, floor_covariance, frame_seed, interpolate_pose,
+                               position_heading_std, slerp, validate_covariance, validate_pose)
+
+# Camera mounted on a robot base (x forward, y left, z up), looking forward: optical z = base x,
+# optical x = -base y, optical y = -base z.
+R_BASE_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def _rz(deg):
+    return rotvec_to_matrix(np.array([0.0, 0.0, math.radians(deg)]))
+
+
+def test_frame_seed_is_deterministic_and_varies():
+    assert frame_seed(0, 1_000) == frame_seed(0, 1_000)
+    seeds = {frame_seed(0, s) for s in range(0, 10_000_000_000, 200_000_000)}
+    assert len(seeds) == 50
+    assert frame_seed(1, 1_000) != frame_seed(0, 1_000)
+
+
+def test_slerp_and_interpolation():
+    s = math.sqrt(0.5)
+    q = slerp(np.array([0, 0, 0, 1.0]), np.array([0, 0, s, s]), 0.5)  # identity -> 90 deg about z
+    assert np.allclose(q, [0, 0, math.sin(math.pi / 8), math.cos(math.pi / 8)])
+    T0 = make_pose(np.eye(3), [0.0, 0.0, 0.0])
+    T1 = make_pose(_rz(90), [2.0, 4.0, 0.0])
+    Tm = interpolate_pose(T0, T1, 0.25)
+    assert np.allclose(Tm[:3, 3], [0.5, 1.0, 0.0])
+    assert np.allclose(Tm[:3, :3], _rz(22.5))
+
+
+def test_camera_motion_through_the_extrinsic():
+    B = make_pose(R_BASE_CAM, [0.3, 0.0, 1.2])
+    O0 = make_pose(np.eye(3), [0.0, 0.0, 0.0])
+    O1 = make_pose(np.eye(3), [1.0, 0.0, 0.0])  # robot drives 1 m forward
+    M = camera_motion(O0, O1, B)
+    assert np.allclose(M, make_pose(np.eye(3), [0.0, 0.0, 1.0]))  # camera moves 1 m along its optical axis
+    O2 = make_pose(_rz(90), [0.0, 0.0, 0.0])  # robot turns left in place
+    M2 = camera_motion(O0, O2, B)
+    # The camera, 0.3 m ahead of the base centre, swings to the left (-x optical) and back (-z).
+    assert np.allclose(M2[:3, 3], [-0.3, 0.0, -0.3], atol=1e-12)
+    # Its rotation: 90 deg about the optical -y axis (base up = optical -y).
+    assert np.allclose(M2[:3, :3], rotvec_to_matrix(np.array([0.0, -math.pi / 2, 0.0])), atol=1e-12)
+
+
+def test_covariance_through_the_extrinsic_matches_sampling():
+    rng = np.random.default_rng(3)
+    B = make_pose(R_BASE_CAM, [0.5, 0.2, 1.0])
+    W = make_pose(_rz(30), [3.0, -1.0, 1.5])  # world_from_cam
+    A = rng.standard_normal((6, 6)) * np.array([0.05] * 3 + [0.01] * 3)
+    cov = A @ A.T + np.diag([1e-4] * 3 + [1e-5] * 3)
+    L = np.linalg.cholesky(cov)
+    d = rng.standard_normal((20000, 6)) @ L.T
+    samples = make_pose(rotvec_to_matrix(d[:, 3:]) @ W[:3, :3], W[:3, 3] + d[:, :3])
+    Wb, cov_b = cam_to_base(W, cov, B)
+    assert np.allclose(Wb, W @ invert_pose(B))
+    emp = np.cov(pose_residuals(samples @ invert_pose(B), Wb).T)
+    assert np.allclose(cov_b, emp, atol=0.06 * np.abs(cov_b).max())
+    Wc, cov_c = base_to_cam(Wb, cov_b, B)
+    assert np.allclose(Wc, W) and np.allclose(cov_c, cov, atol=1e-12)
+
+
+def test_floor_and_validation():
+    f_t, f_r = 0.02, math.radians(0.5)
+    c = floor_covariance(np.zeros((6, 6)), f_t, f_r)
+    assert np.allclose(np.diag(c), [f_t ** 2] * 3 + [f_r ** 2] * 3)
+    big = np.diag([1.0] * 3 + [0.1] * 3)
+    assert np.allclose(floor_covariance(big, f_t, f_r), big)
+    # A rank-deficient covariance becomes SPD and dominates the floor (Loewner order).
+    v = np.ones(6)
+    c = floor_covariance(np.outer(v, v) * 1e-3, f_t, f_r)
+    assert np.linalg.eigvalsh(c - np.diag([f_t ** 2] * 3 + [f_r ** 2] * 3)).min() > -1e-12
+    validate_covariance(c)
+    with pytest.raises(InputError, match="positive definite"):
+        validate_covariance(np.diag([1.0, 1, 1, 1, 1, 0]))
+    with pytest.raises(InputError, match="symmetric"):
+        validate_covariance(np.eye(6) + np.triu(np.ones((6, 6)), 1))
+    with pytest.raises(InputError, match="not finite"):
+        validate_covariance(np.full((6, 6), np.nan))
+    with pytest.raises(InputError, match="rigid"):
+        validate_pose(np.diag([2.0, 1.0, 1.0, 1.0]))
+    with pytest.raises(InputError, match="not finite"):
+        validate_pose(np.full((4, 4), np.inf))
+
+
+def test_position_heading_std():
+    cov = np.diag([0.01, 0.04, 0.0001, 1e-4, 1e-4, math.radians(2.0) ** 2])
+    pos, head = position_heading_std(cov, "z")
+    assert math.isclose(pos, math.sqrt(0.0501)) and math.isclose(head, 2.0)
+
+
+def test_inputs_are_validated_and_counted():
+    tr = Tracker(None, TrackerConf())
+    with pytest.raises(InputError, match="prior_pose"):
+        tr.add_prior(0, np.full((4, 4), np.nan))
+    with pytest.raises(InputError, match="covariance"):
+        tr.add_prior(0, np.eye(4), np.full((6, 6), np.nan))
+    with pytest.raises(InputError, match="odometry"):
+        tr.add_odom(0, np.diag([1.0, 1.0, 3.0, 1.0]))
+    assert tr.stats.rejected_inputs["prior_pose"] == 2 and tr.stats.rejected_inputs["odom"] == 1
+    # A valid prior with a singular PSD covariance is kept with a floored covariance.
+    tr.add_prior(5, np.eye(4), np.diag([1.0, 1.0, 0.0, 0.0, 0.0, 0.01]))
+
+
+def test_odometry_lookup_interpolates_and_holds():
+    tr = Tracker(None, TrackerConf(odom_tolerance_s=0.1))
+    tr.add_odom(2_000_000_000, make_pose(_rz(90), [2.0, 0.0, 0.0]))
+    tr.add_odom(1_000_000_000, make_pose(np.eye(3), [0.0, 0.0, 0.0]))  # out of order on purpose
+    T = tr.odom_at(1_500_000_000)
+    assert np.allclose(T, make_pose(_rz(45), [1.0, 0.0, 0.0]))
+    assert np.allclose(tr.odom_at(2_050_000_000), make_pose(_rz(90), [2.0, 0.0, 0.0]))
+    assert tr.odom_at(2_200_000_000) is None
+    assert tr.odom_at(800_000_000) is None
+
+
+def test_build_refiner_confs_roles():
+    confs = build_refiner_confs("tracking", "standalone", {"tracking.stages.0.steps": 3, "standalone.beams": 1})
+    assert confs["tracking"].stages[0].steps == 3 and confs["standalone"].beams == 1
+    from mcloc_ros.presets import ConfError
+
+    with pytest.raises(ConfError, match="nope"):
+        build_refiner_confs(overrides={"nope.beams": 1})
+    with pytest.raises(ConfError, match="bogus"):
+        build_refiner_confs(overrides={"tracking.bogus": 1})
+
+
+# ----------------------------------------------------------------------------- with the real refiner
+FAST = {
+    "standalone.stages.0.steps": 6, "standalone.stages.1.steps": 4, "standalone.stages.2.steps": 4,
+    "standalone.beams": 2, "standalone.stages.2.short_side_px": 120,
+    "tracking.stages.0.steps": 4, "tracking.stages.1.steps": 4, "tracking.beams": 1,
+    "tracking.stages.1.short_side_px": 120,
+}
+
+
+@pytest.fixture(scope="module")
+def street():
+    """A rendered street: mesh, camera, a short camera path and its images."""
+    scenes = pytest.importorskip("mcloc_ros.scenes")
+    from mcloc_ros.geometry import Camera
+    from mcloc_ros.render import Renderer
+
+    scene = scenes.build_scene("street", seed=0)
+    rng = np.random.default_rng(0)
+    start = scenes.sample_camera_poses("street", 1, rng)[0]
+    cam = Camera(100.0, 100.0, 79.5, 59.5, 160, 120)
+    # Walk 0.2 m per frame along the optical axis projected on the ground.
+    fwd = start[:3, 2].copy()
+    fwd[2] = 0.0
+    fwd /= np.linalg.norm(fwd)
+    poses = np.stack([make_pose(start[:3, :3], start[:3, 3] + 0.2 * i * fwd) for i in range(4)])
+    with Renderer(scene) as r:
+        rgb = r.render(invert_pose(poses), cam).rgb
+    return scene, cam, poses, rgb
+
+
+def test_tracker_states_over_the_real_refiner(street):
+    from mcloc_ros.refiner import Localizer
+
+    scene, cam, poses, rgb = street
+    loc = Localizer(scene)
+    confs = build_refiner_confs(overrides=FAST)
+    tr = Tracker(loc, TrackerConf(), confs)
+    ns = [1_000_000_000 + 200_000_000 * i for i in range(len(poses))]
+    try:
+        o = tr.process_frame(ns[0], rgb[0], cam)
+        assert (o.status, o.reason, tr.state) == ("skipped", "no prior", TrackerState.WAITING)
+        # odometry of the camera itself (identity extrinsic), with a drift of 2 cm per frame
+        for i, s in enumerate(ns):
+            drift = make_pose(np.eye(3), [0.02 * i, 0.0, 0.0])
+            tr.add_odom(s, drift @ poses[i])
+        prior = make_pose(_rz(3) @ poses[1][:3, :3], poses[1][:3, 3] + [0.3, -0.2, 0.0])
+        tr.add_prior(ns[1] + 20_000_000, prior, np.diag([0.1] * 3 + [math.radians(5) ** 2] * 3))
+        o1 = tr.process_frame(ns[1], rgb[1], cam)
+        assert o1.preset == "standalone" and o1.prior_source == "prior_pose"
+        assert o1.published, o1.reason
+        assert tr.state == TrackerState.TRACKING
+        t1, r1 = pose_errors(o1.world_from_cam, poses[1])
+        assert t1 < 0.25 and r1 < 2.5
+        o2 = tr.process_frame(ns[2], rgb[2], cam)
+        assert (o2.preset, o2.prior_source) == ("tracking", "odometry") and o2.published, o2.reason
+        t2, r2 = pose_errors(o2.world_from_cam, poses[2])
+        assert t2 < 0.25 and r2 < 2.5
+        validate_covariance(o2.covariance)
+        # Same seed and inputs -> the same result (determinism by stamp).
+        again = Tracker(Localizer(scene), TrackerConf(), confs)
+        for i, s in enumerate(ns):
+            again.add_odom(s, make_pose(np.eye(3), [0.02 * i, 0.0, 0.0]) @ poses[i])
+        again.add_prior(ns[1] + 20_000_000, prior, np.diag([0.1] * 3 + [math.radians(5) ** 2] * 3))
+        assert np.allclose(again.process_frame(ns[1], rgb[1], cam).world_from_cam, o1.world_from_cam)
+        again.localizer.close()
+        # Stamps going backwards are skipped with the reason.
+        o = tr.process_frame(ns[1], rgb[1], cam)
+        assert o.status == "skipped" and "backwards" in o.reason
+        assert tr.stats.skipped["stamp went backwards"] == 1
+        # A tracking result that cannot converge (max_score below any score) -> lost, then the
+        # next frame relocalizes by itself with the standalone preset.
+        tr.refiner_confs = build_refiner_confs(overrides={**FAST, "tracking.max_score": 1e-6})
+        o3 = tr.process_frame(ns[3], rgb[3], cam)
+        assert o3.status == "failed" and o3.reason.startswith("not converged") and tr.state == TrackerState.LOST
+        assert o3.world_from_cam is not None  # reported, not published
+        o4 = tr.process_frame(ns[3] + 100_000_000, rgb[3], cam)
+        assert o4.preset == "standalone" and o4.prior_source.startswith("auto relocalize")
+    finally:
+        loc.close()
