@@ -52,8 +52,8 @@ LEVELS = ("coarse", "mid", "fine")
 # Per-channel RGB normalisation in uint8 units: x_net = (x_uint8 - mean) / std.
 IMAGENET_MEAN = (0.485 * 255, 0.456 * 255, 0.406 * 255)
 IMAGENET_STD = (0.229 * 255, 0.224 * 255, 0.225 * 255)
-# EfficientNet-Lite input scaling, (x - 127) / 128, i.e. [-1, 1]. Chosen empirically: the 100
-# SUN3D photos (640x480, every 5th) through `_conv_stem` give per-channel output statistics
+# EfficientNet-Lite input scaling, (x - 127) / 128, i.e. [-1, 1]. Chosen empirically: 20 SUN3D
+# photos (every 5th of the 100, 640x480) through `_conv_stem` give per-channel output statistics
 # closest to `_bn0.running_mean/var` with it (28 live channels; mean over channels of the
 # Gaussian KL(batch || running) 0.21 vs 0.67 for ImageNet mean/std and 0.77 for [0, 1];
 # mean |d mean| / running std 0.15 vs 0.32 / 0.44; mean |log var ratio| 0.83 vs 0.96 / 2.04).
@@ -473,6 +473,11 @@ class FeatureExtractor:
     def device(self) -> torch.device:
         """Device of the weights and of the returned features."""
         return self._device
+
+    @property
+    def network(self) -> nn.Module:
+        """The backbone module in use (BatchNorm folded, on ``device``), for inspection."""
+        return self._net
 
     @property
     def dtype(self) -> torch.dtype:
