@@ -24,7 +24,9 @@ from .geometry import Camera, invert_pose, opengl_from_opencv_pose
 
 __all__ = ["MeshLoadError", "RendererError", "RenderOutput", "Renderer", "load_mesh", "SHADINGS"]
 
-SHADINGS = ("auto", "flat", "lit")
+SHADINGS = ("auto", "flat", "lit", "baked")
+# Weights of |normal x|, |y|, |z| in the fixed light rig of "baked" shading.
+_BAKED_WEIGHTS = np.array([0.5, 0.75, 1.0])
 _EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
 
 
@@ -93,6 +95,16 @@ def _has_colour(geom: trimesh.Trimesh) -> bool:
     return bool(geom.visual.defined)
 
 
+def _baked_grey(geom: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Copy of the geometry with grey face colours from a fixed light rig (|n| weighted per
+    axis), so that faces of different orientation differ in brightness."""
+    n = np.abs(np.asarray(geom.face_normals, dtype=float))
+    shade = 0.3 + 0.7 * np.clip(n @ _BAKED_WEIGHTS / np.linalg.norm(_BAKED_WEIGHTS) * 1.2, 0.0, 1.0)
+    grey = np.clip(0.8 * shade * 255 + 0.5, 0, 255).astype(np.uint8)
+    colours = np.concatenate([np.repeat(grey[:, None], 3, 1), np.full((len(grey), 1), 255, np.uint8)], 1)
+    return trimesh.Trimesh(geom.vertices, geom.faces, face_colors=colours, process=False)
+
+
 def _import_pyrender():
     # PyOpenGL picks its platform when first imported: choose headless EGL before that.
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -112,7 +124,9 @@ class Renderer:
     shading: "flat" (unlit, the texture / vertex / face colours as they are; a material's
     colour factor is ignored where it has a texture), "lit" (uniform
     grey, lit by a headlight that follows the camera, so that the shape of raw geometry
-    shows) or "auto" (flat when any geometry has colours, else lit).
+    shows), "baked" (uniform grey shaded per face by a fixed, view-independent light rig and
+    rendered unlit: as fast as "flat", where "lit" costs several times more on CPU / llvmpipe)
+    or "auto" (flat when any geometry has colours, else lit).
     bg_color: RGB in [0, 1] for pixels where nothing is hit. znear, zfar: clip planes (m).
     cull_faces: skip back faces (faster; needs consistent winding). Off by default, so that
     walls seen from either side render.
@@ -151,7 +165,7 @@ class Renderer:
         self._size = (0, 0)
 
         lit = self.shading == "lit"
-        self._scene = pyrender.Scene(bg_color=np.r_[bg, 1.0], ambient_light=np.full(3, 0.15 if lit else 0.0))
+        self._scene = pyrender.Scene(bg_color=np.r_[bg, 1.0], ambient_light=np.full(3, 0.1 if lit else 0.0))
         grey = pyrender.MetallicRoughnessMaterial(
             baseColorFactor=(0.75, 0.75, 0.75, 1.0), metallicFactor=0.0, roughnessFactor=1.0,
             alphaMode="OPAQUE", doubleSided=True)
@@ -162,6 +176,10 @@ class Renderer:
                 continue
             if lit:
                 pm = pyrender.Mesh.from_trimesh(g, material=grey, smooth=False)
+            elif self.shading == "baked":
+                pm = pyrender.Mesh.from_trimesh(_baked_grey(g), smooth=False)
+                for prim in pm.primitives:
+                    prim.material.alphaMode = "OPAQUE"
             else:
                 # Flat shading ignores normals: keep indexed vertices (cheaper) unless the
                 # colours are per face, which need unshared vertices.
@@ -182,11 +200,11 @@ class Renderer:
         if lit:
             # Headlight along the view direction, and one against it so that back faces (seen
             # through double-sided rendering) are lit as if their normal were flipped.
-            self._light_nodes.append(self._scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=3.0)))
-            self._light_nodes.append(self._scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=3.0)))
+            self._light_nodes.append(self._scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=2.0)))
+            self._light_nodes.append(self._scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=2.0)))
             self._flip = np.diag([-1.0, 1.0, -1.0, 1.0])  # rotates the light to look backwards
         flags = pyrender.RenderFlags
-        self._flags = flags.FLAT if not lit else flags.NONE
+        self._flags = flags.NONE if lit else flags.FLAT
         if not cull_faces:
             self._flags |= flags.SKIP_CULL_FACES
 
