@@ -56,12 +56,13 @@ class MakeBagError(ValueError):
 
 @dataclass(frozen=True)
 class OdomModel:
-    """Odometry error model (multiplied by ``odom_drift``): relative scale error (1 = 100 %)
-    drawn once per bag with this std, constant heading drift (deg/s, sign random), white noise
-    per step on translation (m) and rotation (deg)."""
+    """Odometry error model (multiplied by ``odom_drift``): relative scale error drawn once per
+    bag, uniform in ``scale_error_range`` (0.01 = 1 %) with a random sign; constant heading
+    drift (deg/s, random sign; 0.05 deg/s = 3 deg/min); white noise per step on translation (m)
+    and rotation (deg)."""
 
-    scale_error_std: float = 0.02
-    heading_drift_deg_s: float = 0.3
+    scale_error_range: tuple[float, float] = (0.01, 0.03)
+    heading_drift_deg_s: float = 0.05
     trans_noise_m: float = 0.003
     rot_noise_deg: float = 0.05
 
@@ -212,7 +213,8 @@ def simulate_odometry(
     drawn {"scale_error", "heading_drift_deg_s"}."""
     T = np.asarray(map_from_cam, dtype=float)
     up_v = up_vector(up)
-    scale_err = drift * model.scale_error_std * float(rng.standard_normal())
+    lo, hi = model.scale_error_range
+    scale_err = drift * float(rng.uniform(lo, hi)) * float(rng.choice([-1.0, 1.0]))
     heading = drift * model.heading_drift_deg_s * float(rng.choice([-1.0, 1.0]))
     sig_t, sig_r = drift * model.trans_noise_m, np.deg2rad(drift * model.rot_noise_deg)
     out = np.empty_like(T)
@@ -234,7 +236,7 @@ def simulate_odometry(
         # Nominal 1-sigma growth of the model: scale and heading drift on the distance run,
         # random walk of the white noise.
         elapsed = float(stamps_s[k + 1] - stamps_s[0])
-        s_pos = (drift * model.scale_error_std * dist + dist * np.deg2rad(abs(heading)) * elapsed / 2
+        s_pos = (abs(scale_err) * dist + dist * np.deg2rad(abs(heading)) * elapsed / 2
                  + sig_t * np.sqrt(k + 1))
         s_yaw = np.deg2rad(abs(heading)) * elapsed + sig_r * np.sqrt(k + 1)
         s_tilt = sig_r * np.sqrt(k + 1)
@@ -385,7 +387,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-trans-std-m", type=float, default=0.5, help="prior position noise std (per axis)")
     parser.add_argument("--prior-rot-std-deg", type=float, default=5.0, help="prior rotation noise std (per axis)")
     parser.add_argument("--odom-drift", type=float, default=1.0,
-                        help="multiplier of the odometry error model (scale 2 %% std, heading 0.3 deg/s); 0 = exact")
+                        help="multiplier of the odometry error model (scale error 1-3 %%, heading drift "
+                        "0.05 deg/s, white noise); 0 = exact odometry")
     parser.add_argument("--odom-rate-hz", type=float, default=None, help="odometry rate (default 2x image rate)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--image-format", choices=("raw", "jpeg", "png"), default="raw")
