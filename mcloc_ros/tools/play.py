@@ -174,7 +174,7 @@ def main(
 
             total = sum(s.count for s in info.values())
             bar = tqdm(total=None if loop else total, unit="msg", desc=f"play {bag.name}")
-        t_wall0 = time.monotonic()
+        t_wall0: float | None = None  # first publish
         while not stop.is_set():
             t_loop0 = time.monotonic()
             first_ns: int | None = None
@@ -182,14 +182,17 @@ def main(
             for msg in iter_raw(bag, list(info)):
                 if msg.timestamp_ns < start_ns:
                     continue
-                if first_ns is None:
+                if first_ns is None:  # the schedule starts with the first message read
                     first_ns = msg.timestamp_ns
+                    t_loop0 = time.monotonic()
                 target = t_loop0 + (msg.timestamp_ns - first_ns) / 1e9 / rate
                 if not _sleep_until(target, stop, rate, first_ns, t_loop0,
                                     publish_clock if clock_pub is not None else None, clock_hz):
                     break
                 publish_clock(msg.timestamp_ns)
                 pubs[msg.topic].publish(msg.data)
+                if t_wall0 is None:
+                    t_wall0 = time.monotonic()
                 stats.max_late_s = max(stats.max_late_s, time.monotonic() - target)
                 stats.counts[msg.topic] += 1
                 stats.wall_s = time.monotonic() - t_wall0
