@@ -138,3 +138,9 @@ def test_cli_and_errors(tmp_path: Path) -> None:
         ground_truth=[bagio.PoseStamp(int(s * 1e9), t) for s, t in zip(stamps, T)]))
     with pytest.raises(evaluate.EvaluateError, match="/mcloc/pose"):
         evaluate.main(tmp_path / "gt.tum", bag, tmp_path / "x")
+    # A bag recorded from mcloc_node without namespace: its ~/pose is /mcloc_node/pose.
+    node_bag = bagio.write_poses(tmp_path / "node_bag", {"/mcloc_node/pose": [
+        bagio.PoseStamp(int(round(s * 1e9)), t, np.eye(6) * 0.01) for s, t in zip(stamps, T)]})
+    m = evaluate.main(bag, node_bag, tmp_path / "y")
+    assert m["est"].endswith("/mcloc_node/pose") and m["n_paired"] == 10
+    assert m["calibration"]["fraction"] == 1.0

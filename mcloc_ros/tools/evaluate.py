@@ -6,8 +6,8 @@ Inputs, each a rosbag2 folder (or its .mcap / .db3 file) or a TUM file
 * ``--gt``: a bag's ``--gt-topic`` (default /ground_truth; PoseStamped,
   PoseWithCovarianceStamped or Odometry) or a TUM file.
 * ``--est``: a TUM file (``mcloc refine-bag``'s ``OUT/poses.tum``) or a bag recorded from the
-  node (``--est-topic``, default /mcloc/pose, PoseWithCovarianceStamped; its covariances are
-  used for calibration).
+  node (``--est-topic``, default /mcloc/pose, else /mcloc_node/pose, the node's ``~/pose``
+  without namespace; PoseWithCovarianceStamped; its covariances are used for calibration).
 * ``--results``: ``results.json`` of ``mcloc refine-bag`` (``{"frames": [{"stamp_ns" or
   "stamp" (s), "covariance": 36 floats or null, ...}]}``, a bare list of such entries is
   accepted too), source of the covariances for a TUM estimate.
@@ -31,13 +31,15 @@ from typing import Any
 
 import numpy as np
 
-from ..bagio import GT_TOPIC, BagError, read_poses
+from ..bagio import GT_TOPIC, BagError, bag_topics, read_poses
 from ..metrics import CHI2_6DOF_95, THRESHOLDS, mahalanobis_sq, read_tum, recall, summarize_errors
 
-__all__ = ["EST_TOPIC", "EvaluateError", "Trajectory", "is_bag", "load_trajectory", "load_results_covariances",
+__all__ = ["EST_TOPIC", "EST_TOPIC_FALLBACKS", "EvaluateError", "Trajectory", "is_bag", "load_trajectory", "load_results_covariances",
            "associate", "format_table", "main", "add_arguments", "run"]
 
 EST_TOPIC = "/mcloc/pose"
+# Tried in turn when the default topic is absent: mcloc_node publishes "~/pose".
+EST_TOPIC_FALLBACKS = ("/mcloc_node/pose",)
 _OUTPUTS = ("metrics.json", "errors_over_time.png", "error_cdf.png")
 
 
@@ -150,6 +152,14 @@ def main(
         raise EvaluateError(f"max_dt_s must be >= 0, got {max_dt_s!r}")
     _check_out(out, overwrite)
     g = load_trajectory(gt, gt_topic)
+    est_p = Path(est)
+    if est_topic == EST_TOPIC and est_p.exists() and is_bag(est_p):
+        try:
+            have = bag_topics(est_p)
+        except BagError as err:
+            raise EvaluateError(str(err)) from err
+        if EST_TOPIC not in have:
+            est_topic = next((t for t in EST_TOPIC_FALLBACKS if t in have), est_topic)
     e = load_trajectory(est, est_topic)
     if len(g) == 0:
         raise EvaluateError(f"ground truth {g.source} holds no poses")
