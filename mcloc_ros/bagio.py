@@ -2,17 +2,13 @@
 
 Topics and frames (REP-103 / REP-105), the contract every bag tool shares:
 
-======================================  ==========================================  ====================
-topic                                   type                                        header.frame_id
-======================================  ==========================================  ====================
-``/camera/image_raw``                   ``sensor_msgs/msg/Image`` (rgb8, step 3 W)  camera_optical_frame
-``/camera/image_raw/compressed``        ``sensor_msgs/msg/CompressedImage``         camera_optical_frame
-``/camera/camera_info``                 ``sensor_msgs/msg/CameraInfo`` (plumb_bob,  camera_optical_frame
-                                        zero d, identity r), one per image
-``/odom``                               ``nav_msgs/msg/Odometry``                   odom
-``/prior_pose``                         ``geometry_msgs/msg/PoseWithCovarianceStamped``  map
-``/ground_truth``                       ``geometry_msgs/msg/PoseStamped``           map
-======================================  ==========================================  ====================
+* ``/camera/image_raw``: ``sensor_msgs/msg/Image``, rgb8, step 3 W, frame camera_optical_frame
+  (or ``/camera/image_raw/compressed``: ``sensor_msgs/msg/CompressedImage``, png / jpeg);
+* ``/camera/camera_info``: ``sensor_msgs/msg/CameraInfo``, one per image, same stamp and frame,
+  plumb_bob with zero ``d``, identity ``r``, ``k`` and ``p`` from the pinhole;
+* ``/odom``: ``nav_msgs/msg/Odometry``, frame odom, child camera_optical_frame;
+* ``/prior_pose``: ``geometry_msgs/msg/PoseWithCovarianceStamped``, frame map;
+* ``/ground_truth``: ``geometry_msgs/msg/PoseStamped``, frame map.
 
 * Odometry: ``child_frame_id`` is ``camera_optical_frame``, i.e. the odometry pose is
   ``odom_from_cam`` of the camera itself, so a node's default identity base-to-camera

@@ -180,3 +180,22 @@ def test_cli_subprocess_with_clock(small_bag: tuple[Path, bagio.Sequence]) -> No
     assert len(clocks) >= N_FRAMES
     assert clocks == sorted(clocks)
     assert clocks[0] >= 1_000 * 10**9 and clocks[-1] <= 1_000 * 10**9 + (N_FRAMES - 1) * DT_NS
+
+
+def test_ctrl_c_stops_cleanly(small_bag: tuple[Path, bagio.Sequence]) -> None:
+    import signal
+
+    path, _ = small_bag
+    env = {**os.environ, "ROS_DOMAIN_ID": str(DOMAIN_ID), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    proc = subprocess.Popen([sys.executable, "-m", "mcloc_ros.cli", "play", str(path), "--rate", "0.02", "--loop",
+                             "--wait-for-subscribers", "0"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(4.0)  # imports, DDS start, a few messages
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted:" in out and "Traceback" not in err
