@@ -1018,7 +1018,8 @@ def colour_only(scene: trimesh.Scene, target_faces: int = 50000) -> trimesh.Scen
             H, W = tex.shape[:2]
             # Per-face footprint in texels -> per-vertex mip level.
             px = uv[faces] * [W, H]
-            uv_area = 0.5 * np.abs(np.cross(px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]))
+            e1, e2 = px[:, 1] - px[:, 0], px[:, 2] - px[:, 0]
+            uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
             foot = np.zeros(len(verts))
             np.maximum.at(foot, faces.ravel(), np.repeat(np.sqrt(2 * uv_area), 3))
             level = np.clip(np.floor(np.log2(np.maximum(foot, 1.0))), 0, 10).astype(int)

@@ -248,3 +248,21 @@ def test_bad_inputs_raise_naming_the_value():
             r.render(np.eye(4)[:3], CAM)
     with pytest.raises(TypeError, match="int"):
         Renderer(42)
+
+
+def test_baked_shading_is_grey_view_independent_and_matches_lit_silhouette(tmp_path):
+    cube = trimesh.creation.box((1.0, 1.0, 1.0))
+    cube.apply_translation([0.0, 1.0, 1.0])
+    view = invert_pose(look_at(np.array([2.0, -1.5, 2.6]), np.array([0.0, 1.0, 1.0])))
+    with Renderer(cube, shading="baked") as r:
+        baked = r.render(view, CAM)
+    with Renderer(cube, shading="lit") as r:
+        lit = r.render(view, CAM)
+    hit = baked.depth[0] > 0
+    assert np.mean(hit == (lit.depth[0] > 0)) > 0.995
+    np.testing.assert_allclose(baked.depth[0][hit], lit.depth[0][hit], atol=1e-4)
+    px = baked.rgb[0][binary_dilation(~hit, iterations=2) == 0].astype(int)
+    assert np.all(px[:, 0] == px[:, 1]) and np.all(px[:, 1] == px[:, 2])
+    values, counts = np.unique(px[:, 0], return_counts=True)
+    top3 = np.sort(counts)[-3:]
+    assert top3.sum() > 0.95 * len(px) and top3.min() > 0.1 * len(px)  # three faces, three uniform shades
