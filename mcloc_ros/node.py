@@ -121,6 +121,9 @@ def params_yaml(node_name: str = NODE_NAME) -> str:
         v = json.dumps(s.default) if not isinstance(s.default, bool) else ("true" if s.default else "false")
         if isinstance(s.default, float):
             v = repr(float(s.default))
+            if "e" in v and "." not in v.split("e")[0]:  # YAML 1.1 floats need a dot: 1.0e-06
+                m, e = v.split("e")
+                v = f"{m}.0e{e}"
         lines.append(f"    {s.name}: {v}  # {s.description}")
     return "\n".join(lines) + "\n"
 
@@ -438,7 +441,7 @@ def _make_node_class():
                     if wait > 0 and self._stop.wait(wait):
                         break
                     try:
-                        self._handle(msg)
+                        self._handle(msg, arrived)
                     except Exception as err:  # noqa: BLE001 - the node must keep running
                         self.get_logger().error(f"frame failed: {type(err).__name__}: {err}")
             finally:
@@ -479,7 +482,7 @@ def _make_node_class():
                                  f"{cam.camera.width}x{cam.camera.height}")
             return cv.stamp_to_ns(msg.header.stamp), cam.undistort(rgb), cam
 
-        def _handle(self, msg: Any) -> None:
+        def _handle(self, msg: Any, arrived: float) -> None:
             try:
                 stamp, rgb, cam = self._frame_from_msg(msg)
             except ValueError as err:
@@ -491,7 +494,10 @@ def _make_node_class():
                 return
             o = self.tracker.process_frame(stamp, rgb, cam.camera)
             if o.published:
+                self.get_logger().info(f"frame {stamp * 1e-9:.3f}: {o.preset} from {o.prior_source}, score "
+                                       f"{o.result.score:.4f}, {o.seconds:.2f} s")
                 self._publish(o, msg, rgb, cam)
+                self._last_latency_s = time.monotonic() - arrived
             elif o.status == "failed":
                 self.get_logger().warning(f"frame {stamp * 1e-9:.3f} not published: {o.reason}")
             else:
@@ -513,8 +519,6 @@ def _make_node_class():
             cov = 0.5 * (cov + cov.T)
             self._pose_pub.publish(cv.pose_with_cov_to_msg(wfb, cov, o.stamp_ns, self._global_frame))
             self._last_publish_stamp_ns = o.stamp_ns
-            now_ns = self.get_clock().now().nanoseconds
-            self._last_latency_s = (now_ns - o.stamp_ns) * 1e-9
             if self._p["publish_particles"] and o.result is not None and getattr(o.result, "particles", None) is not None:
                 parts = np.asarray(o.result.particles, dtype=float).reshape(-1, 4, 4) @ invert_pose(self._base_from_cam)
                 self._particles_pub.publish(cv.poses_to_pose_array(parts, o.stamp_ns, self._global_frame))
@@ -539,6 +543,8 @@ def _make_node_class():
                 level, message = DiagnosticStatus.OK, state.value
             values: list[tuple[str, Any]] = [
                 ("state", state.value),
+                ("localizer", "ready" if self.tracker.localizer is not None
+                 else (self._mesh_error or "loading")),
                 ("mesh_path", self._p["mesh_path"]),
                 ("pose frame", self._p["base_frame_id"] or "camera optical frame"),
                 ("image rate (Hz)", self._rates["image"].hz()),
@@ -552,7 +558,7 @@ def _make_node_class():
                 ("frames dropped", self._dropped),
                 ("frames skipped", sum(st.skipped.values())),
                 ("refinement time (s)", st.last_seconds),
-                ("latency (s)", self._last_latency_s),
+                ("latency (s)", self._last_latency_s),  # image arrival -> pose published, wall clock
                 ("last score", st.last_score),
                 ("position std (m)", st.position_std_m),
                 ("heading std (deg)", st.heading_std_deg),

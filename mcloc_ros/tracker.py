@@ -564,7 +564,8 @@ class Tracker:
         if not math.isfinite(score):
             return fail(f"invalid result: score {score} is not finite", T, cov)
         if not bool(res.converged):
-            return fail(f"not converged: score {score:.4g} (initial {float(res.initial_score):.4g})", T, cov)
+            why = getattr(res, "reason", "") or "refiner says so"
+            return fail(f"not converged: {why} (score {score:.4g}, initial {float(res.initial_score):.4g})", T, cov)
         if preset == "tracking" and len(self._scores) >= max(1, c.gate_min_history):
             s = np.asarray(self._scores, dtype=float)
             med = float(np.median(s))
