@@ -26,6 +26,7 @@ from .geometry import Camera, invert_pose, look_at, offset_poses
 
 __all__ = [
     "SCENE_KINDS",
+    "QUERY_APPEARANCES",
     "STREET_LENGTH_M",
     "ROAD_HALF_WIDTH_M",
     "FACADE_MIN_Y_M",
@@ -550,7 +551,6 @@ def _street(rng: np.random.Generator) -> trimesh.Scene:
         walk = B.tile(_pavement(rng, L, F + 2.5 - R, 20.0))
         ya, yb = sorted((s * R, s * (F + 2.5)))
         z = kerb_h
-        # Texture rows run top = +y: for the -y side rotate the mapping by ordering corners.
         B.quad([(-L / 2, ya, z), (L / 2, ya, z), (L / 2, yb, z), (-L / 2, yb, z)], walk)
         # The curb face looks at the road (towards y = 0).
         yc = s * R
