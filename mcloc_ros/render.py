@@ -207,6 +207,8 @@ class Renderer:
         self._flags = flags.NONE if lit else flags.FLAT
         if not cull_faces:
             self._flags |= flags.SKIP_CULL_FACES
+        # Create the context now, so that a missing EGL fails here and not at the first render.
+        self._ensure_context(64, 64)
 
     # -- context -----------------------------------------------------------------------------
     def _check_thread(self, what: str) -> None:

@@ -266,3 +266,19 @@ def test_baked_shading_is_grey_view_independent_and_matches_lit_silhouette(tmp_p
     values, counts = np.unique(px[:, 0], return_counts=True)
     top3 = np.sort(counts)[-3:]
     assert top3.sum() > 0.95 * len(px) and top3.min() > 0.1 * len(px)  # three faces, three uniform shades
+
+
+def test_failed_egl_context_raises_renderer_error_naming_packages():
+    """A real EGL failure (no such device) in a fresh process, not a mock."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import trimesh\nfrom mcloc_ros.render import Renderer, RendererError\n"
+            "try:\n    Renderer(trimesh.creation.box())\nexcept RendererError as err:\n    print('ERR', err)\n")
+    env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "EGL_DEVICE_ID": "97"}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("ERR") and "libegl1 libegl-mesa0 libgl1-mesa-dri" in out.stdout
