@@ -282,3 +282,23 @@ def test_failed_egl_context_raises_renderer_error_naming_packages():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("ERR") and "libegl1 libegl-mesa0 libgl1-mesa-dri" in out.stdout
+
+
+def test_import_has_no_gl_side_effects_and_first_renderer_picks_egl():
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, sys, numpy as np, trimesh\nimport mcloc_ros.render as R\n"
+            "print('before', os.environ.get('PYOPENGL_PLATFORM'), 'pyrender' in sys.modules, 'OpenGL' in sys.modules)\n"
+            "from mcloc_ros.geometry import Camera\n"
+            "r = R.Renderer(trimesh.creation.box())\n"
+            "out = r.render(np.eye(4), Camera(50.0, 50.0, 15.5, 11.5, 32, 24))\n"
+            "print('after', os.environ.get('PYOPENGL_PLATFORM'), out.rgb.shape)\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "before None False False" in out.stdout
+    assert "after egl (1, 24, 32, 3)" in out.stdout
