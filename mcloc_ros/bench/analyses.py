@@ -1,0 +1,316 @@
+"""The benchmark's experiments. Each returns a JSON-able dict that the plots and the report
+read; poses are world_from_cam (4, 4), OpenCV axes, metres; errors in metres and degrees."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from ..geometry import Camera, invert_pose, offset_poses, pose_errors, rotvec_to_matrix, up_vector
+from ..metrics import THRESHOLDS, summarize_errors
+from ..presets import RefinerConf, get_preset
+from ..queries import load_image
+from ..refiner import Refiner, feature_distance, resize_image
+from ..tools.make_queries import prior_covariance
+from .scene import BenchScene
+
+__all__ = [
+    "BenchConf",
+    "QUICK",
+    "FULL",
+    "PhotometricExtractor",
+    "bench_schedule",
+    "scaled_preset",
+    "run_accuracy",
+    "run_convergence",
+    "run_basin",
+    "run_score_ablation",
+    "run_beams_ablation",
+    "run_backbone_ablation",
+    "run_cost",
+]
+
+LEVELS = ("coarse", "mid", "fine")
+_STRIDES = {"coarse": 16, "mid": 8, "fine": 4}
+
+
+@dataclass(frozen=True)
+class BenchConf:
+    """Sizes of the experiments. Translations of the convergence grid are multiplied by the
+    scene's scale; ``steps_scale`` shrinks the presets' step counts and ``short_side_px`` caps
+    their working resolution (CPU budget), both stated in the report."""
+
+    n_queries: int = 4
+    presets: tuple[str, ...] = ("standalone", "tracking", "refine")
+    steps_scale: float = 0.5
+    short_side_px: int = 120
+    grid_trans_m: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 5.0)
+    grid_rot_deg: tuple[float, ...] = (5.0, 10.0, 20.0, 30.0)
+    seeds: int = 2
+    conv_steps: tuple[int, int, int] = (8, 4, 4)   # coarse, mid, fine steps of the bench schedule
+    conv_beams: int = 2
+    conv_new_per_kept: int = 8
+    basin_points: int = 21
+    basin_yaw_deg: float = 30.0
+    basin_trans_m: float = 5.0                       # x scene scale
+    basin_queries: int = 2
+    ablation_queries: int = 3
+    beams_list: tuple[int, ...] = (1, 2, 3, 5)
+    cand_list: tuple[int, ...] = (8, 16, 32, 64)
+    res_list: tuple[int, ...] = (60, 120, 240, 480)
+    cost_repeats: int = 2
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+QUICK = BenchConf(n_queries=1, steps_scale=0.15, seeds=1, conv_steps=(2, 1, 1), conv_new_per_kept=4,
+                  basin_points=9, basin_queries=1, ablation_queries=1, cand_list=(8, 32), res_list=(60, 120, 240),
+                  cost_repeats=1)
+FULL = BenchConf()
+
+
+class PhotometricExtractor:
+    """A pixel-intensity "feature" for the score ablation, usable in place of FeatureExtractor.
+
+    Grey level g in [0, 1] (mean of RGB, averaged over stride x stride cells of the level)
+    maps to the unit 2-vector (cos(g pi/2), sin(g pi/2)); eq. 2 on it is then
+    2 - 2 cos(pi/2 (g_a - g_b)), about (pi/2)^2 (g_a - g_b)^2: a photometric squared error.
+    """
+
+    def __init__(self, device: str = "cpu") -> None:
+        self.device = device
+
+    def stride(self, level: str) -> int:
+        return _STRIDES[level]
+
+    def extract(self, images, level: str):
+        import torch
+
+        x = torch.as_tensor(np.asarray(images), device=self.device).float()  # (N, H, W, 3)
+        g = x.mean(dim=-1, keepdim=True).permute(0, 3, 1, 2) / 255.0
+        s = _STRIDES[level]
+        g = torch.nn.functional.avg_pool2d(g, s, s)
+        a = g * (np.pi / 2)
+        return torch.cat([torch.cos(a), torch.sin(a)], dim=1)
+
+
+def _cap(conf: RefinerConf, short_side_px: int, steps_scale: float) -> RefinerConf:
+    upd: dict[str, Any] = {}
+    for i, st in enumerate(conf.stages):
+        upd[f"stages.{i}.short_side_px"] = min(st.short_side_px, short_side_px)
+        upd[f"stages.{i}.steps"] = max(1, int(round(st.steps * steps_scale)))
+        if st.restart_every:
+            upd[f"stages.{i}.restart_every"] = max(1, int(round(st.restart_every * steps_scale)))
+    return conf.replace_flat(upd)
+
+
+def scaled_preset(name: str, bc: BenchConf) -> RefinerConf:
+    """A named preset with its steps scaled by ``bc.steps_scale`` and resolution capped."""
+    return _cap(get_preset(name), bc.short_side_px, bc.steps_scale)
+
+
+def bench_schedule(bc: BenchConf, beams: int | None = None) -> RefinerConf:
+    """The convergence / ablation schedule: the standalone preset's three stages (coarse,
+    mid, fine) with ``bc.conv_steps`` steps, one elite per beam, ``conv_new_per_kept`` new
+    candidates each, at ``bc.short_side_px``."""
+    base = get_preset("standalone")
+    upd: dict[str, Any] = {"beams": int(beams or bc.conv_beams), "pool_every": max(2, sum(bc.conv_steps) // 3)}
+    for i, n in enumerate(bc.conv_steps):
+        upd[f"stages.{i}.steps"] = int(n)
+        upd[f"stages.{i}.short_side_px"] = bc.short_side_px
+        upd[f"stages.{i}.kept_per_beam"] = 1
+        upd[f"stages.{i}.new_per_kept"] = bc.conv_new_per_kept
+        upd[f"stages.{i}.restart_every"] = 0
+    return base.replace_flat(upd)
+
+
+def _images(scene: BenchScene, n: int | None = None) -> list[np.ndarray]:
+    qs = scene.queries if n is None else scene.queries[:n]
+    return [load_image(q.image, q.camera) for q in qs]
+
+
+def _timing_summary(results: list) -> dict:
+    keys = ("render", "features", "score", "other", "total")
+    n_cand = sum(r.n_candidates for r in results)
+    per_q = {k: float(np.mean([r.timings[k] for r in results])) for k in keys}
+    per_c = {k: float(sum(r.timings[k] for r in results) / max(n_cand, 1)) for k in keys}
+    return {"per_query_s": per_q, "per_candidate_s": per_c,
+            "candidates_per_query": float(n_cand / max(len(results), 1))}
+
+
+def run_accuracy(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Callable) -> dict:
+    """Each preset on each query from the scene's initial poses (prior covariance matched to
+    the start error): median errors before / after, recall, timings."""
+    images = _images(scene)
+    gt = scene.gt
+    cov = prior_covariance(scene.start_trans_m, scene.start_rot_deg, scene.up)
+    before = summarize_errors(scene.initial, gt)
+    out: dict[str, Any] = {"start_trans_m": scene.start_trans_m, "start_rot_deg": scene.start_rot_deg,
+                           "thresholds": [list(t) for t in THRESHOLDS], "before": before, "presets": {}}
+    for name in bc.presets:
+        conf = scaled_preset(name, bc)
+        res = []
+        for i, (q, img) in enumerate(zip(scene.queries, images)):
+            res.append(refiner.refine(img, q.camera, scene.initial[i], conf, seed=i, prior_cov=cov, up=scene.up))
+            progress()
+        est = np.stack([r.world_from_cam for r in res])
+        out["presets"][name] = {
+            "after": summarize_errors(est, gt),
+            "steps": conf.total_steps,
+            "converged": float(np.mean([r.converged for r in res])),
+            "timing": _timing_summary(res),
+            "config": conf.to_flat(),
+        }
+    return out
+
+
+def run_convergence(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Callable) -> dict:
+    """Paper supplementary: initial error grid (translation x scene scale, rotation), several
+    seeds per cell, median final error of the bench schedule."""
+    conf = bench_schedule(bc)
+    images = _images(scene)
+    gt = scene.gt
+    T = [t * scene.scale for t in bc.grid_trans_m]
+    R = list(bc.grid_rot_deg)
+    med_t = np.zeros((len(T), len(R)))
+    med_r = np.zeros_like(med_t)
+    succ = np.zeros_like(med_t)
+    tol_t = 0.25 * scene.scale
+    for i, t0 in enumerate(T):
+        for j, r0 in enumerate(R):
+            et, er = [], []
+            for s in range(bc.seeds):
+                k = s % len(images)
+                rng = np.random.default_rng(10_000 + 97 * i + 13 * j + s)
+                init = offset_poses(gt[k][None], rng, t0, r0, up=scene.up)[0]
+                res = refiner.refine(images[k], scene.queries[k].camera, init, conf, seed=s,
+                                     prior_cov=prior_covariance(t0, r0, scene.up), up=scene.up)
+                a, b = pose_errors(res.world_from_cam, gt[k])
+                et.append(float(a))
+                er.append(float(b))
+                progress()
+            med_t[i, j], med_r[i, j] = np.median(et), np.median(er)
+            succ[i, j] = np.mean((np.array(et) <= tol_t) & (np.array(er) <= 2.0))
+    return {"trans_m": T, "rot_deg": R, "median_trans_m": med_t.tolist(), "median_rot_deg": med_r.tolist(),
+            "success": succ.tolist(), "success_def": [tol_t, 2.0], "seeds": bc.seeds,
+            "steps": conf.total_steps, "candidates_per_step": conf.beams * bc.conv_new_per_kept,
+            "config": conf.to_flat()}
+
+
+def _yaw_poses(T: np.ndarray, up: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:
+    """(N, 4, 4): world_from_cam T rotated about the world vertical through its centre."""
+    R = rotvec_to_matrix(up[None] * np.deg2rad(angles_deg)[:, None])
+    out = np.repeat(T[None], len(angles_deg), 0)
+    out[:, :3, :3] = R @ T[:3, :3]
+    return out
+
+
+def _slide_poses(T: np.ndarray, up: np.ndarray, offsets_m: np.ndarray) -> np.ndarray:
+    """(N, 4, 4): world_from_cam T moved sideways (camera x made horizontal) by offsets_m."""
+    x = T[:3, 0] - (T[:3, 0] @ up) * up
+    x /= max(np.linalg.norm(x), 1e-12)
+    out = np.repeat(T[None], len(offsets_m), 0)
+    out[:, :3, 3] = T[:3, 3] + offsets_m[:, None] * x
+    return out
+
+
+def run_basin(scene: BenchScene, renderers: dict, extractor, bc: BenchConf, progress: Callable) -> dict:
+    """Papers' Fig. 3 / 4: eq. 2 score against yaw and sideways offsets from the true pose,
+    per feature level and per mesh variant (textured / colour-only / raw), averaged over
+    ``bc.basin_queries`` queries; also the score at the true pose (the domain gap)."""
+    up = up_vector(scene.up)
+    yaw = np.linspace(-bc.basin_yaw_deg, bc.basin_yaw_deg, bc.basin_points)
+    tr = np.linspace(-bc.basin_trans_m, bc.basin_trans_m, bc.basin_points) * scene.scale
+    images = _images(scene, bc.basin_queries)
+    out: dict[str, Any] = {"yaw_deg": yaw.tolist(), "trans_m": tr.tolist(), "variants": {}}
+    for variant, r in renderers.items():
+        curves = {lv: {"yaw": np.zeros(len(yaw)), "trans": np.zeros(len(tr))} for lv in LEVELS}
+        for q, img in zip(scene.queries, images):
+            cam = q.camera.with_short_side(bc.short_side_px)
+            small = resize_image(img, cam.width, cam.height)
+            Tgt = q.gt_world_from_cam
+            for kind, poses in (("yaw", _yaw_poses(Tgt, up, yaw)), ("trans", _slide_poses(Tgt, up, tr))):
+                rgb = r.render(invert_pose(poses), cam).rgb
+                for lv in LEVELS:
+                    fq = extractor.extract(small[None], lv)[0]
+                    s = feature_distance(fq, extractor.extract(rgb, lv)).cpu().numpy()
+                    curves[lv][kind] += s / len(images)
+                progress()
+        out["variants"][variant] = {lv: {k: v.tolist() for k, v in c.items()} for lv, c in curves.items()}
+        mid = len(yaw) // 2
+        out["variants"][variant]["at_true_pose"] = {lv: float(curves[lv]["yaw"][mid]) for lv in LEVELS}
+    return out
+
+
+def _refine_set(scene: BenchScene, refiner: Refiner, conf: RefinerConf, n: int, progress: Callable) -> dict:
+    images = _images(scene, n)
+    cov = prior_covariance(scene.start_trans_m, scene.start_rot_deg, scene.up)
+    res = []
+    for i, (q, img) in enumerate(zip(scene.queries, images)):
+        res.append(refiner.refine(img, q.camera, scene.initial[i], conf, seed=i, prior_cov=cov, up=scene.up))
+        progress()
+    s = summarize_errors(np.stack([r.world_from_cam for r in res]), scene.gt[:len(res)])
+    return {"median_trans_m": s["median_trans_m"], "median_rot_deg": s["median_rot_deg"],
+            "recall": s["recall"], "trans_m": s["trans_m"], "rot_deg": s["rot_deg"],
+            "seconds_per_query": float(np.mean([r.timings["total"] for r in res])),
+            "candidates_per_query": float(np.mean([r.n_candidates for r in res]))}
+
+
+def run_score_ablation(scene: BenchScene, renderer, extractor, bc: BenchConf, progress: Callable) -> dict:
+    """Dense CNN features (eq. 2) against a photometric grey-level score, same schedule."""
+    conf = bench_schedule(bc)
+    n = bc.ablation_queries
+    return {"features": _refine_set(scene, Refiner(renderer, extractor), conf, n, progress),
+            "photometric": _refine_set(scene, Refiner(renderer, PhotometricExtractor()), conf, n, progress),
+            "n_queries": min(n, len(scene.queries)), "steps": conf.total_steps}
+
+
+def run_beams_ablation(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Callable) -> dict:
+    """Number of beams (independent particle sets), same per-beam candidates and steps."""
+    out = {}
+    for b in bc.beams_list:
+        out[str(b)] = _refine_set(scene, refiner, bench_schedule(bc, beams=b), bc.ablation_queries, progress)
+    return {"beams": out, "n_queries": min(bc.ablation_queries, len(scene.queries)),
+            "steps": bench_schedule(bc).total_steps}
+
+
+def run_backbone_ablation(scene: BenchScene, renderer, extractors: dict, bc: BenchConf,
+                          progress: Callable) -> dict:
+    """Each available backbone on the same queries and schedule."""
+    conf = bench_schedule(bc)
+    return {name: _refine_set(scene, Refiner(renderer, fx), conf, bc.ablation_queries, progress)
+            for name, fx in extractors.items()}
+
+
+def run_cost(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Callable) -> dict:
+    """Seconds per step against candidates per step (one beam, fixed short side) and
+    against the working resolution (fixed candidates), split into render / features /
+    score / rest; one 2-step mid-level stage per measurement."""
+    q = scene.queries[0]
+    img = load_image(q.image, q.camera)
+    base = get_preset("refine")
+    steps = 2
+
+    def measure(new: int, short: int) -> dict:
+        conf = base.replace_flat({"beams": 1, "stages.0.steps": steps, "stages.0.kept_per_beam": 1,
+                                  "stages.0.new_per_kept": new, "stages.0.short_side_px": short,
+                                  "stages.0.level": "mid"})
+        acc = {k: 0.0 for k in ("render", "features", "score", "other", "total")}
+        n = 0
+        for rep in range(bc.cost_repeats):
+            r = refiner.refine(img, q.camera, scene.initial[0], conf, seed=rep, up=scene.up)
+            for k in acc:
+                acc[k] += r.timings[k]
+            n += r.n_candidates
+            progress()
+        return {"per_candidate_s": {k: v / n for k, v in acc.items()},
+                "per_step_s": {k: v / (steps * bc.cost_repeats) for k, v in acc.items()}}
+
+    cand = {str(c): measure(c, bc.short_side_px) for c in bc.cand_list}
+    res = {}
+    for s in bc.res_list:
+        cam = q.camera.with_short_side(s)
+        res[f"{cam.width}x{cam.height}"] = measure(16, s)
+    return {"candidates": cand, "resolution": res, "resolution_candidates": 16,
+            "short_side_px": bc.short_side_px, "time_s": time.time()}
