@@ -96,8 +96,11 @@ class TrackerConf:
     cov_floor_rot_deg: float = 0.1       # std floor on rotation (deg)
     gate_window: int = 10                # scores kept for the gate
     gate_min_history: int = 3            # gate only once this many scores are known
-    gate_k: float = 6.0                  # reject score > median + k * max(1.4826 MAD, rel * |median|)
-    gate_rel_floor: float = 0.05
+    # Reject a tracking score > median + k * max(1.4826 MAD, rel * |median|) of the recent ones.
+    # Scores change with the view by up to 2x between frames of a normal track (measured on the
+    # synthetic street), so the default threshold is never below 2.5x the median.
+    gate_k: float = 3.0
+    gate_rel_floor: float = 0.5
     lost_trans_std_m: float = 1.0        # prior std when relocalizing from the propagated last pose
     lost_rot_deg: float = 10.0
     tracking_preset: str = "tracking"

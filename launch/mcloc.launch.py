@@ -1,0 +1,41 @@
+"""Launch mcloc_node with a parameters file.
+
+    ros2 launch mcloc_ros mcloc.launch.py params_file:=/path/to/mcloc.yaml namespace:=robot1 use_sim_time:=true
+
+Arguments:
+    params_file   parameters YAML (default: share/mcloc_ros/config/mcloc.yaml; its
+                  '/**/mcloc_node' key matches the node in any namespace)
+    namespace     namespace of the node and of its relative topics (image, camera_info,
+                  prior_pose, odom, initialpose, ~/pose, ...)
+    use_sim_time  use /clock (e.g. while a bag plays with --clock)
+"""
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
+
+
+def generate_launch_description() -> LaunchDescription:
+    default_params = os.path.join(get_package_share_directory("mcloc_ros"), "config", "mcloc.yaml")
+    params_file = LaunchConfiguration("params_file")
+    namespace = LaunchConfiguration("namespace")
+    use_sim_time = LaunchConfiguration("use_sim_time")
+    return LaunchDescription([
+        DeclareLaunchArgument("params_file", default_value=default_params,
+                              description="parameters YAML of mcloc_node"),
+        DeclareLaunchArgument("namespace", default_value="", description="namespace of the node and its topics"),
+        DeclareLaunchArgument("use_sim_time", default_value="false", description="use /clock"),
+        Node(
+            package="mcloc_ros",
+            executable="mcloc_node",
+            name="mcloc_node",
+            namespace=namespace,
+            output="screen",
+            emulate_tty=True,
+            parameters=[params_file, {"use_sim_time": ParameterValue(use_sim_time, value_type=bool)}],
+        ),
+    ])
