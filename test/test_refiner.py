@@ -1,0 +1,126 @@
+"""The refiner on the real renderer, real pre-trained features and the synthetic street scene."""
+import numpy as np
+import pytest
+
+from mcloc_ros.geometry import offset_poses, pose_errors
+from mcloc_ros.presets import ConfError, RefinerConf, StageConf, get_preset
+from mcloc_ros.queries import load_image, load_queries
+from mcloc_ros.refiner import Localizer, RefineError, _noise_scales, feature_distance
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    from mcloc_ros.scenes import make_scene
+
+    out = tmp_path_factory.mktemp("street")
+    qpath = make_scene("street", out, n_queries=10, seed=7, init_trans_m=1.5, init_rot_deg=10.0)
+    return out / "mesh.glb", load_queries(qpath)
+
+
+@pytest.fixture(scope="module")
+def localizer(street):
+    loc = Localizer(street[0])
+    yield loc
+    loc.close()
+
+
+def _quick(conf: RefinerConf) -> RefinerConf:
+    return conf.replace_flat({"stages.0.steps": 4, "stages.1.steps": 3, "stages.2.steps": 3})
+
+
+def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):
+    """Issue 2: 10 seeded queries, every one ends closer, median < 0.15 m and 1.5 deg."""
+    _, queries = street
+    before, after = [], []
+    for i, q in enumerate(queries):
+        gt = q.gt_world_from_cam
+        res = localizer.refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "standalone", seed=i)
+        before.append(pose_errors(q.world_from_cam, gt))
+        after.append(pose_errors(res.world_from_cam, gt))
+    before, after = np.array(before), np.array(after)
+    print("before (m, deg):", before.round(3).tolist())
+    print("after (m, deg):", after.round(3).tolist())
+    assert np.allclose(before[:, 0], 1.5) and np.allclose(before[:, 1], 10.0)
+    assert np.all(after[:, 0] < before[:, 0]) and np.all(after[:, 1] < before[:, 1])
+    assert np.median(after[:, 0]) < 0.15
+    assert np.median(after[:, 1]) < 1.5
+
+
+def test_result_is_typed_deterministic_and_spd(street, localizer):
+    _, queries = street
+    q = queries[0]
+    image = load_image(q.image, q.camera)
+    conf = _quick(get_preset("standalone"))
+    a = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
+    b = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
+    np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
+    assert a.score == b.score and a.n_candidates == b.n_candidates
+    assert a.steps == 10
+    # per step: beams x kept x new, plus the re-scoring at stage starts
+    expected = 1 + 4 * 3 * 2 * 8 + 3 * 2 + 3 * 3 * 2 * 6 + (3 * 2 + 1) + 3 * 3 * 1 * 12
+    assert a.n_candidates == expected
+    C = a.covariance
+    assert C.shape == (6, 6) and np.all(np.isfinite(C))
+    np.testing.assert_allclose(C, C.T)
+    floor = np.array([conf.cov_floor_trans_m**2] * 3 + [np.deg2rad(conf.cov_floor_rot_deg) ** 2] * 3)
+    assert np.all(np.linalg.eigvalsh(C) >= floor.min() * 0.999)
+    assert set(a.timings) == {"render", "features", "score", "other", "total"}
+    assert a.timings["total"] >= a.timings["render"] + a.timings["features"] + a.timings["score"]
+    assert a.timings["render"] > 0 and a.timings["features"] > 0
+    # elitism: within the last stage (one level), the best score never gets worse
+    last = a.history[-3:]
+    assert all(x >= y for x, y in zip(last, last[1:]))
+    c = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=4)
+    assert not np.array_equal(c.world_from_cam, a.world_from_cam)
+
+
+def test_true_pose_scores_best_and_refine_preset_stays(street, localizer):
+    _, queries = street
+    q = queries[1]
+    gt = q.gt_world_from_cam
+    image = load_image(q.image, q.camera)
+    res = localizer.refine(image, q.camera, gt, "refine", seed=0)
+    t, r = pose_errors(res.world_from_cam, gt)
+    assert t < 0.1 and r < 1.0
+    assert res.score <= res.initial_score
+    # the score (eq. 2) grows away from the truth at every level
+    rng = np.random.default_rng(0)
+    far = offset_poses(np.broadcast_to(gt, (4, 4, 4)), rng, 1.0, 5.0)
+    refiner = localizer.refiner
+    for level in ("coarse", "mid", "fine"):
+        cam = q.camera
+        qf = refiner.extractor.extract(image[None], level)[0]
+        from mcloc_ros.geometry import invert_pose
+
+        rend = refiner.renderer.render(invert_pose(np.concatenate([gt[None], far])), cam)
+        s = feature_distance(qf, refiner.extractor.extract(rend.rgb, level)).numpy()
+        assert np.all(s[0] < s[1:]), (level, s)
+
+
+def test_bad_inputs_raise_clear_errors(street, localizer):
+    _, queries = street
+    q = queries[0]
+    image = load_image(q.image, q.camera)
+    with pytest.raises(RefineError, match="uint8"):
+        localizer.refine(image.astype(np.float32), q.camera, q.world_from_cam, "refine")
+    with pytest.raises(RefineError, match="160x120"):
+        localizer.refine(image[:120, :160], q.camera, q.world_from_cam, "refine")
+    bad = q.world_from_cam.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(RefineError, match="finite"):
+        localizer.refine(image, q.camera, bad, "refine")
+    with pytest.raises(RefineError, match="positive definite"):
+        localizer.refine(image, q.camera, q.world_from_cam, "refine", prior_cov=-np.eye(6))
+    with pytest.raises(ConfError, match="nope"):
+        get_preset("nope")
+
+
+def test_prior_covariance_scales_the_noise():
+    conf = RefinerConf(stages=(StageConf(trans_std_m=1.0, rot_max_deg=10.0),))
+    cov = np.diag([0.25**2, 0.25**2, 0.01, np.deg2rad(2.0) ** 2, np.deg2rad(2.0) ** 2, np.deg2rad(2.0) ** 2])
+    k_t, k_r = _noise_scales(conf, cov, np.array([0.0, 0.0, 1.0]))
+    assert k_t == pytest.approx(0.25)
+    assert k_r == pytest.approx(2.0 * np.sqrt(3) / 10.0)
+    assert _noise_scales(conf, None, np.array([0.0, 0.0, 1.0])) == (1.0, 1.0)
+    huge = np.diag([100.0] * 3 + [1.0] * 3)
+    assert _noise_scales(conf, huge, np.array([0.0, 0.0, 1.0]))[0] == conf.prior_scale_max
