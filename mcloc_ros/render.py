@@ -25,6 +25,8 @@ from .geometry import Camera, invert_pose, opengl_from_opencv_pose
 __all__ = ["MeshLoadError", "RendererError", "RenderOutput", "Renderer", "load_mesh", "SHADINGS"]
 
 SHADINGS = ("auto", "flat", "lit", "baked")
+# OffscreenRenderers of Renderers collected outside their thread (never freed, see __del__).
+_ORPHANS: list[Any] = []
 # Weights of |normal x|, |y|, |z| in the fixed light rig of "baked" shading.
 _BAKED_WEIGHTS = np.array([0.5, 0.75, 1.0])
 _EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
@@ -115,6 +117,26 @@ def _import_pyrender():
             f"cannot import pyrender with PYOPENGL_PLATFORM={os.environ['PYOPENGL_PLATFORM']}: {err}. "
             f"Headless rendering needs EGL: apt-get install {_EGL_PACKAGES}") from err
     return pyrender
+
+
+def _delete_context(gl: Any) -> None:
+    """Free an OffscreenRenderer's GL objects and its EGL context, but keep the EGL display:
+    pyrender's own delete() calls eglTerminate on the display that every context of the
+    process shares, which breaks all other live renderers (EGL_BAD_DISPLAY)."""
+    platform = gl._platform
+    if type(platform).__name__ != "EGLPlatform":
+        gl.delete()
+        return
+    from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglDestroyContext, eglMakeCurrent
+
+    platform.make_current()
+    gl._renderer.delete()
+    eglMakeCurrent(platform._egl_display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+    eglDestroyContext(platform._egl_display, platform._egl_context)
+    # The platform's and the OffscreenRenderer's __del__ would terminate the display: disarm.
+    platform._egl_context = None
+    platform._egl_display = None
+    gl._renderer = gl._platform = None
 
 
 class Renderer:
@@ -287,7 +309,7 @@ class Renderer:
         self._closed = True
         if self._gl is not None:
             gl, self._gl = self._gl, None
-            gl.delete()
+            _delete_context(gl)
 
     def __enter__(self) -> "Renderer":
         return self
@@ -296,9 +318,17 @@ class Renderer:
         self.close()
 
     def __del__(self) -> None:
-        # Only free GL resources from the owning thread; elsewhere the process exit does it.
+        # Free GL resources only from the owning thread. Collected elsewhere, leak the context
+        # (freed at process exit) rather than let pyrender terminate the shared EGL display.
         try:
-            if not getattr(self, "_closed", True) and threading.get_ident() == self._thread:
+            if getattr(self, "_closed", True) or self._gl is None:
+                return
+            if threading.get_ident() == self._thread:
                 self.close()
+            else:
+                # pyrender's own __del__ methods would delete GL objects in whatever context
+                # is current in this thread, and terminate the shared display: keep it alive.
+                _ORPHANS.append(self._gl)
+                self._gl = None
         except Exception:
             pass

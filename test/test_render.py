@@ -302,3 +302,39 @@ def test_import_has_no_gl_side_effects_and_first_renderer_picks_egl():
     assert out.returncode == 0, out.stderr
     assert "before None False False" in out.stdout
     assert "after egl (1, 24, 32, 3)" in out.stdout
+
+
+def test_closing_one_renderer_keeps_the_others_working():
+    mesh, colours = _textured_quad()
+    a, b = Renderer(mesh), Renderer(mesh)
+    first = a.render(_front_view(), CAM).rgb
+    b.render(_front_view(), CAM)
+    b.close()
+    np.testing.assert_array_equal(a.render(_front_view(), CAM).rgb, first)
+    with Renderer(mesh) as c:  # a new one after a close
+        np.testing.assert_array_equal(c.render(_front_view(), CAM).rgb, first)
+    np.testing.assert_array_equal(a.render(_front_view(), CAM).rgb, first)
+    a.close()
+    _check_checker(first[0], colours)
+
+
+def test_renderer_dropped_in_another_thread_leaves_others_working():
+    mesh, _ = _textured_quad()
+    keep = Renderer(mesh)
+    first = keep.render(_front_view(), CAM).rgb
+    holder = []
+
+    def work():
+        r = Renderer(mesh)
+        r.render(_front_view(), CAM)
+        holder.append(r)  # not closed: collected later, in the main thread
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    holder.clear()
+    import gc
+
+    gc.collect()
+    np.testing.assert_array_equal(keep.render(_front_view(), CAM).rgb, first)
+    keep.close()
