@@ -180,7 +180,7 @@ class Probe:
         NS = namespace
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=DOMAIN_ID)
-        self.node = rclpy.create_node("mcloc_test_probe", context=self.ctx)
+        self.node = rclpy.create_node(f"mcloc_test_probe_{os.getpid()}_{id(self) % 10000}", context=self.ctx)
         self.lock = threading.Lock()
         self.poses: list = []
         self.particles: list = []
