@@ -8,7 +8,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..geometry import Camera, invert_pose, offset_poses, pose_errors, rotvec_to_matrix, up_vector
+from ..geometry import invert_pose, offset_poses, pose_errors, rotvec_to_matrix, up_vector
 from ..metrics import THRESHOLDS, summarize_errors
 from ..presets import RefinerConf, get_preset
 from ..queries import load_image
@@ -87,7 +87,7 @@ class PhotometricExtractor:
     def extract(self, images, level: str):
         import torch
 
-        x = torch.as_tensor(np.asarray(images), device=self.device).float()  # (N, H, W, 3)
+        x = torch.as_tensor(np.array(images), device=self.device).float()  # (N, H, W, 3)
         g = x.mean(dim=-1, keepdim=True).permute(0, 3, 1, 2) / 255.0
         s = _STRIDES[level]
         g = torch.nn.functional.avg_pool2d(g, s, s)
@@ -307,6 +307,11 @@ def run_cost(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Calla
         return {"per_candidate_s": {k: v / n for k, v in acc.items()},
                 "per_step_s": {k: v / (steps * bc.cost_repeats) for k, v in acc.items()}}
 
+    # Warm-up at every resolution (first calls pay for allocations and lazy initialisation).
+    for s in bc.res_list:
+        refiner.refine(img, q.camera, scene.initial[0], base.replace_flat(
+            {"beams": 1, "stages.0.steps": 1, "stages.0.kept_per_beam": 1, "stages.0.new_per_kept": 2,
+             "stages.0.short_side_px": s, "stages.0.level": "mid"}), seed=0, up=scene.up)
     cand = {str(c): measure(c, bc.short_side_px) for c in bc.cand_list}
     res = {}
     for s in bc.res_list:

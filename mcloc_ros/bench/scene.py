@@ -89,7 +89,7 @@ def _synthetic(kind: str, work: Path, n_queries: int, width: int, height: int, s
         from ..scenes import make_scene
     except ImportError as err:
         raise BenchSceneError(f"synthetic scenes need mcloc_ros.scenes ({err})") from err
-    d = work / kind
+    d = work / f"{kind}_{width}x{height}_n{n_queries}_s{seed}"
     if not (d / "queries.json").is_file():
         res = Path(_call_with_supported(make_scene, kind, d, seed=seed, n_queries=n_queries,
                                         width=width, height=height, overwrite=True))
@@ -98,7 +98,11 @@ def _synthetic(kind: str, work: Path, n_queries: int, width: int, height: int, s
     for key, name in (("textured", "mesh.glb"), ("colour", "mesh_colour.ply"), ("raw", "mesh_raw.ply")):
         if (d / name).is_file():
             meshes[key] = d / name
-    return meshes, _with_gt(load_queries(d / "queries.json"), d / "queries.json"), "z", []
+    up = "z"
+    if (d / "scene.json").is_file():
+        sj = json.loads((d / "scene.json").read_text())
+        up = sj.get("up") or sj.get("up_axis") or up
+    return meshes, _with_gt(load_queries(d / "queries.json"), d / "queries.json"), up, []
 
 
 def _sun3d(work: Path, data: Path, width: int, height: int, seed: int, simplify_to: int) -> tuple:
