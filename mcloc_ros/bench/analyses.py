@@ -67,7 +67,10 @@ class BenchConf:
 QUICK = BenchConf(n_queries=1, steps_scale=0.15, seeds=1, conv_steps=(2, 1, 1), conv_new_per_kept=4,
                   basin_points=9, basin_queries=1, ablation_queries=1, cand_list=(8, 32), res_list=(60, 120, 240),
                   cost_repeats=1)
-FULL = BenchConf()
+# The full run: sized to about 12k candidate renders per scene (about 15 min per scene on
+# the 2 shared cores of the development machine).
+FULL = BenchConf(n_queries=5, steps_scale=0.4, conv_steps=(4, 3, 3), conv_new_per_kept=6,
+                 ablation_queries=2, cand_list=(8, 16, 32), seeds=2, basin_queries=2)
 
 
 class PhotometricExtractor:

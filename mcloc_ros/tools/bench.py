@@ -3,7 +3,7 @@
 For each scene (street, room, sun3d or a folder with queries.json), writes
 OUT/<scene>/*.png, and for all of them OUT/report.md and OUT/results.json (every number of
 the report comes from results.json). ``--quick`` shrinks everything to a few minutes on a
-2-core CPU; the full run takes about 10-15 minutes per scene there.
+2-core CPU; the full run takes about 15 minutes per scene there.
 """
 from __future__ import annotations
 
@@ -187,7 +187,7 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
     t_all = time.perf_counter()
     for s in scenes:
         scene = prepare_scene(s, work, n_queries=bc.n_queries, width=w, height=h, sun3d_dir=sun3d_dir,
-                              simplify_to=15000 if quick else 30000)
+                              simplify_to=15000 if quick else 20000)
         sdir = out / scene.name
         sdir.mkdir(parents=True, exist_ok=True)
         r = _bench_scene(scene, bc, analyses, sdir, device, resnet18_checkpoint, progress)
