@@ -528,7 +528,9 @@ class FeatureExtractor:
         """(N, H, W, 3) or (H, W, 3) uint8 RGB -> (N, C, h, w) features of ``dtype`` on ``device``.
 
         Each descriptor (along C) has unit L2 norm (an all-zero one stays zero);
-        ``h, w`` are about ``H / stride(level)``, ``W / stride(level)``.
+        ``h, w`` are ``ceil(H / stride)``, ``ceil(W / stride)`` for efficientnet-lite0. The
+        result is an inference-mode tensor: use it freely, but clone it before any in-place
+        update made outside ``torch.inference_mode()``.
         """
         self._check_level(level)
         images = self._as_tensor(images)
