@@ -10,7 +10,7 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-PNGS = ("accuracy", "convergence", "basin_levels", "basin_variants", "ablations", "cost")
+PNGS = ("views", "accuracy", "convergence", "basin_levels", "basin_variants", "ablations", "cost")
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,7 @@ __all__ = [
     "run_beams_ablation",
     "run_backbone_ablation",
     "run_cost",
+    "run_views",
 ]
 
 LEVELS = ("coarse", "mid", "fine")
@@ -322,3 +323,18 @@ def run_cost(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Calla
         res[f"{cam.width}x{cam.height}"] = measure(16, s)
     return {"candidates": cand, "resolution": res, "resolution_candidates": 16,
             "short_side_px": bc.short_side_px, "time_s": time.time()}
+
+
+def run_views(scene: BenchScene, renderers: dict, bc: BenchConf) -> dict:
+    """Pictures for the report: the first query's photo and each mesh variant rendered at its
+    true and its initial pose, at the working resolution. Returns {"images": {name: (H, W, 3)
+    uint8}} (not JSON: the caller plots and drops them) and the initial error."""
+    q = scene.queries[0]
+    cam = q.camera.with_short_side(max(bc.short_side_px, 240))
+    images = {"query photo": resize_image(load_image(q.image, q.camera), cam.width, cam.height)}
+    for variant, r in renderers.items():
+        out = r.render(invert_pose(np.stack([q.gt_world_from_cam, scene.initial[0]])), cam).rgb
+        images[f"{variant} @ true pose"] = out[0]
+        images[f"{variant} @ initial pose"] = out[1]
+    t, rdeg = pose_errors(scene.initial[0], q.gt_world_from_cam)
+    return {"images": images, "initial_trans_m": float(t), "initial_rot_deg": float(rdeg)}

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["plot_convergence", "plot_basin_levels", "plot_basin_variants", "plot_cost", "plot_accuracy",
-           "plot_ablations"]
+           "plot_ablations", "plot_views"]
 
 _LEVEL_COLOURS = {"coarse": "tab:blue", "mid": "tab:orange", "fine": "tab:green"}
 _VARIANT_STYLES = {"textured": "-", "colour": "--", "raw": ":"}
@@ -155,5 +155,20 @@ def plot_cost(cost: dict, acc: dict, path: Path, title: str) -> Path:
         ax.set_xlabel(xl)
         ax.set_ylabel("seconds per step")
     fig.suptitle(f"{title}: cost", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_views(views: dict, path: Path, title: str) -> Path:
+    """A row of pictures: the query photo, then renders at the true and initial poses."""
+    plt = _plt()
+    ims = views["images"]
+    fig, axes = plt.subplots(1, len(ims), figsize=(2.6 * len(ims), 2.4))
+    for ax, (name, im) in zip(np.atleast_1d(axes), ims.items()):
+        ax.imshow(im)
+        ax.set_title(name, fontsize=8)
+        ax.axis("off")
+    fig.suptitle(f"{title}: query and renders (initial pose {views['initial_trans_m']:.2f} m / "
+                 f"{views['initial_rot_deg']:.1f} deg off)", fontsize=9)
     fig.tight_layout()
     return _save(fig, path)

@@ -52,6 +52,8 @@ def scene_section(name: str, r: dict[str, Any], img_prefix: str = "") -> str:
     for n in meta.get("notes", []):
         L.append(f"\n{n}")
     L.append("")
+    if "views" in r:
+        L += [f"![views]({img_prefix}views.png)", ""]
     if "accuracy" in r:
         acc = r["accuracy"]
         L += [f"### Accuracy (start error {fmt_m(acc['start_trans_m'])} m / {fmt_deg(acc['start_rot_deg'])} deg, "

@@ -20,7 +20,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run", "main", "ANALYSES"]
 
-ANALYSES = ("accuracy", "convergence", "basin", "ablations", "cost")
+ANALYSES = ("views", "accuracy", "convergence", "basin", "ablations", "cost")
 
 
 def _machine() -> dict:
@@ -92,6 +92,10 @@ def _bench_scene(scene, bc, analyses, out_dir: Path, device: str, resnet18_check
                            "n_queries": len(scene.queries), "up": scene.up, "scale": scene.scale,
                            "notes": scene.notes}}
     try:
+        if "views" in analyses:
+            v = A.run_views(scene, renderers, bc)
+            P.plot_views(v, out_dir / "views.png", scene.name)
+            res["views"] = {k: v[k] for k in ("initial_trans_m", "initial_rot_deg")}
         if "accuracy" in analyses:
             res["accuracy"] = A.run_accuracy(scene, refiner, bc, step)
             P.plot_accuracy(res["accuracy"], out_dir / "accuracy.png", scene.name)
