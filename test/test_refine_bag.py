@@ -1,0 +1,103 @@
+"""``mcloc refine-bag`` on a tiny synthetic bag: outputs, determinism, no overwrite, evaluate."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mcloc_ros.cli import main as cli_main
+
+N = 4
+TINY = [
+    "tracking.stages.0.steps=2", "tracking.stages.1.steps=3", "tracking.beams=1",
+    "tracking.stages.0.kept_per_beam=1", "tracking.stages.1.short_side_px=120",
+    "tracking.converge_window_steps=2",
+    "standalone.stages.0.steps=5", "standalone.stages.1.steps=3", "standalone.stages.2.steps=3",
+    "standalone.beams=1", "standalone.stages.2.short_side_px=120", "standalone.converge_window_steps=2",
+]
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    """Street mesh and a 4-frame bag (160x120, 5 Hz): exact odometry of the camera, one prior
+    0.3 m / 3 deg off on the first frame, ground truth."""
+    scenes = pytest.importorskip("mcloc_ros.scenes")
+    from mcloc_ros.bagio import BagFrame, PoseStamp, Sequence, write_sequence
+    from mcloc_ros.geometry import Camera, invert_pose, make_pose, rotvec_to_matrix
+    from mcloc_ros.render import Renderer
+
+    d = tmp_path_factory.mktemp("refine_bag")
+    scene = scenes.build_scene("street", seed=0)
+    mesh = d / "street.glb"
+    scene.export(mesh)
+    start = scenes.sample_camera_poses("street", 1, np.random.default_rng(1))[0]
+    fwd = start[:3, 2].copy()
+    fwd[2] = 0.0
+    fwd /= np.linalg.norm(fwd)
+    poses = np.stack([make_pose(start[:3, :3], start[:3, 3] + 0.2 * i * fwd) for i in range(N)])
+    cam = Camera(100.0, 100.0, 79.5, 59.5, 160, 120)
+    with Renderer(scene) as r:
+        rgb = r.render(invert_pose(poses), cam).rgb
+    stamps = [5_000_000_000 + 200_000_000 * i for i in range(N)]
+    prior = make_pose(rotvec_to_matrix(np.array([0.0, 0.0, math.radians(3.0)])) @ poses[0][:3, :3],
+                      poses[0][:3, 3] + [0.2, -0.22, 0.0])
+    seq = Sequence(
+        frames=[BagFrame(s, rgb[i], cam, poses[i]) for i, s in enumerate(stamps)],
+        odom=[PoseStamp(s, poses[i], frame_id="odom") for i, s in enumerate(stamps)],
+        priors=[PoseStamp(stamps[0], prior, np.diag([0.09, 0.09, 0.0025] + [math.radians(5.0) ** 2] * 3))],
+    )
+    return {"dir": d, "mesh": mesh, "bag": write_sequence(d / "bag", seq), "poses": poses, "stamps": stamps}
+
+
+def _run(bag, out, *extra):
+    args = ["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(bag["bag"]), "--out", str(out)]
+    for s in TINY:
+        args += ["--set", s]
+    return cli_main(args + list(extra))
+
+
+def test_refine_bag_outputs_and_determinism(bag, capsys):
+    from mcloc_ros.geometry import pose_errors
+    from mcloc_ros.metrics import read_tum
+
+    out1, out2 = bag["dir"] / "out1", bag["dir"] / "out2"
+    assert _run(bag, out1) == 0
+    doc = json.loads((out1 / "results.json").read_text())
+    frames = doc["frames"]
+    assert [f["stamp_ns"] for f in frames] == bag["stamps"]
+    assert frames[0]["preset"] == "standalone" and frames[0]["prior_source"] == "prior_pose"
+    assert all(f["preset"] == "tracking" for f in frames[1:] if f["status"] == "published")
+    pub = [f for f in frames if f["status"] == "published"]
+    assert len(pub) >= N - 1, [(f["status"], f["reason"]) for f in frames]
+    for f in pub:
+        cov = np.asarray(f["covariance"]).reshape(6, 6)
+        assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > 0
+        assert f["converged"] and f["seconds"] > 0 and math.isfinite(f["score"])
+    stamps, T = read_tum(out1 / "poses.tum")
+    assert np.allclose(stamps, [f["stamp_ns"] * 1e-9 for f in pub])
+    idx = [bag["stamps"].index(f["stamp_ns"]) for f in pub]
+    t, r = pose_errors(T, bag["poses"][idx])
+    assert float(np.median(t)) < 0.15 and float(np.median(r)) < 1.5, (t, r)
+    assert (out1 / "refine_bag.png").stat().st_size > 0
+    # Same bag, same seed: the same poses, bit for bit.
+    assert _run(bag, out2) == 0
+    assert (out1 / "poses.tum").read_text() == (out2 / "poses.tum").read_text()
+    # Outputs are never replaced without --overwrite.
+    capsys.readouterr()
+    assert _run(bag, out1) == 2
+    assert "--overwrite" in capsys.readouterr().out
+    # evaluate reads both outputs (covariances from results.json).
+    from mcloc_ros.tools import evaluate
+
+    m = evaluate.main(bag["bag"], out1 / "poses.tum", bag["dir"] / "eval", results=out1 / "results.json")
+    assert json.dumps(m)  # serialisable
+    assert (bag["dir"] / "eval" / "metrics.json").exists()
+
+
+def test_refine_bag_errors(bag, tmp_path, capsys):
+    assert cli_main(["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(tmp_path / "nope"),
+                     "--out", str(tmp_path / "o")]) == 2
+    assert "nope" in capsys.readouterr().out
+    assert cli_main(["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(bag["bag"]), "--out",
+                     str(tmp_path / "o"), "--set", "tracking.bogus=1"]) == 2
+    assert "bogus" in capsys.readouterr().out
