@@ -2,11 +2,13 @@
 
     python bench/bench_features.py [--device cpu|cuda] [--backbone efficientnet-lite0]
                                    [--checkpoint PATH] [--half] [--repeats 5] [--ablation]
+                                   [--threads N]
 
 Times ``FeatureExtractor.extract`` on uint8 batches (one warm-up call per configuration, then
 the median and the minimum of ``--repeats`` calls). ``--ablation`` also times the raw
 EfficientNet-Lite0 forward with and without BatchNorm folding, in NCHW and channels_last.
-Torch's own thread count is kept. Wall-clock times on a shared machine are noisy: compare the
+Torch's own thread count is kept unless ``--threads`` is given (on an oversubscribed CPU one
+thread can beat two: OpenMP barriers wait for descheduled workers). Wall-clock times on a shared machine are noisy: compare the
 minima, or the process CPU time printed by ``--ablation``.
 """
 from __future__ import annotations
@@ -104,8 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", default=None, help="weights path (needed for resnet18)")
     parser.add_argument("--half", action="store_true", default=None, help="fp16 (default: on CUDA only)")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--ablation", action="store_true", help="also time BN folding x memory layout")
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     fx = FeatureExtractor(args.backbone, device=args.device, checkpoint=args.checkpoint, half=args.half)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, backbone {args.backbone}, "
           f"device {fx.device}, dtype {fx.dtype}, repeats {args.repeats}")
