@@ -185,6 +185,7 @@ class Probe:
         self.poses: list = []
         self.particles: list = []
         self.diags: list = []
+        self.debug: list = []
         self.raw: list = []  # (topic, msgtype, recv ns, cdr bytes) for the mcap recording
         latched = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         n = self.node
@@ -192,6 +193,8 @@ class Probe:
         n.create_subscription(PoseArray, f"{self.fqn}/particles", self._cb(self.particles), QoSProfile(
             depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
         n.create_subscription(DiagnosticArray, "/diagnostics", self._cb(self.diags), 50)
+        n.create_subscription(Image, f"{self.fqn}/debug_image", self._cb(self.debug), QoSProfile(
+            depth=5, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.record = record_path is not None
         if self.record:
             for topic, cls, qos in ((f"{NODE}/pose", PoseWithCovarianceStamped, latched),
@@ -317,7 +320,8 @@ def _pose_of(msg):
 @pytest.fixture(scope="module")
 def running(world, ros_env):
     """The node on the street mesh with fast settings, and the probe recording it."""
-    node = NodeProcess(world["dir"], {"mesh_path": str(world["mesh"]), **FAST}, ros_env, "street")
+    node = NodeProcess(world["dir"], {"mesh_path": str(world["mesh"]), "publish_debug_image": True, **FAST}, ros_env,
+                       "street")
     probe = Probe(record_path=world["dir"] / "recorded")
     try:
         probe.wait_diag(lambda d: d.get("localizer") == "ready", 120.0, "the localizer to be ready", node)
@@ -373,6 +377,14 @@ def test_bag_replay_poses(world, running):
     with probe.lock:
         assert probe.particles, "no ~/particles"
         assert len(probe.particles[-1].poses) >= 1
+        dbg = probe.debug[-1] if probe.debug else None
+    # The debug image: the render at the estimate blended with the camera image.
+    assert dbg is not None and (dbg.width, dbg.height, dbg.encoding) == (160, 120, "rgb8")
+    from mcloc_ros.conversions import image_to_rgb, stamp_to_ns
+
+    blend = image_to_rgb(dbg).astype(float)
+    cam_img = world["rgb"][by_stamp[stamp_to_ns(dbg.header.stamp)]].astype(float)
+    assert np.abs(blend - cam_img).mean() < 20.0  # render at a good estimate ~ the image
     d = probe.last_diag()
     assert d["state"] == "tracking" and float(d["position std (m)"]) > 0, d
     print(f"\nnode poses: {len(got)}/{N_FRAMES}, median {np.median(t_err):.3f} m / {np.median(r_err):.2f} deg, "
