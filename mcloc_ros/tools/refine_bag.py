@@ -98,6 +98,8 @@ def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = "tracking", pr
                 ip += 1
             o = tracker.process_frame(fr.stamp_ns, fr.rgb, fr.camera)
             outcomes.append(o)
+            if not o.published and progress:
+                bar.write(f"frame {o.stamp_ns * 1e-9:.3f}: {o.status} ({o.preset or '-'}): {o.reason}")
             bar.set_postfix(state=o.state.value, status=o.status,
                             score=f"{o.result.score:.3f}" if o.result is not None else "-")
     finally:
