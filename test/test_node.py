@@ -579,6 +579,26 @@ def test_unreadable_mesh_and_parameters(world, ros_env, tmp_path):
         d = probe.wait_diag(lambda d: _count(d, "skipped: mesh unreadable") >= 1, 20.0, "the mesh skip", node)
         resp = probe.call(Trigger, f"{NODE}/relocalize", Trigger.Request(), 10.0)
         assert not resp.success and "mesh unreadable" in resp.message
+        # initialpose is checked against global_frame_id.
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+
+        pub_init = probe.node.create_publisher(PoseWithCovarianceStamped, f"{ns}/initialpose", 10)
+        time.sleep(0.5)
+        pub_init.publish(_prior_msg(world["poses"][0], np.eye(6) * 0.01, world["stamps"][0], frame="base_link"))
+        d = probe.wait_diag(lambda d: _count(d, "rejected: initialpose") >= 1, 20.0, "the initialpose rejection", node)
+        assert "'base_link'" in d["last reason"]
+        # Refiner keys can be changed at run time and are validated; the others are read-only.
+        from rcl_interfaces.msg import Parameter as ParamMsg, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        def set_param(name, **value):
+            req = SetParameters.Request(parameters=[ParamMsg(name=name, value=ParameterValue(**value))])
+            return probe.call(SetParameters, f"{NODE}/set_parameters", req, 10.0).results[0]
+
+        assert set_param("tracking.stages.0.steps", type=ParameterType.PARAMETER_INTEGER, integer_value=5).successful
+        bad = set_param("tracking.stages.0.level", type=ParameterType.PARAMETER_STRING, string_value="bogus")
+        assert not bad.successful and "bogus" in bad.reason
+        assert not set_param("global_frame_id", type=ParameterType.PARAMETER_STRING, string_value="odom").successful
         assert node.alive()
         with probe.lock:
             assert not probe.poses
