@@ -17,7 +17,8 @@
     base_from_cam: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # camera extrinsic base_from_cam: [x, y, z, qx, qy, qz, qw] or [x, y, z, roll, pitch, yaw] (m, rad)
     image_transport: "raw"  # raw: subscribe to image; compressed: to image/compressed
     prior_tolerance_s: 0.1  # a prior_pose within this many seconds of an image stamp is its prior
-    tracking_uses_priors: true  # while tracking, a prior_pose for a frame runs the standalone preset around it
+    tracking_uses_priors: false  # while tracking, every prior_pose runs the standalone preset around it (else only one that disagrees with the track)
+    prior_gate_chi2: 16.81  # while tracking, a prior_pose disagrees when the track lies beyond this squared Mahalanobis distance (6 dof)
     auto_relocalize: true  # when lost, relocalize by itself from the odometry-propagated last pose
     odom_tolerance_s: 0.25  # odometry may end this many seconds before an image stamp (held constant)
     seed: 0  # base seed; each frame's seed derives from it and the image stamp

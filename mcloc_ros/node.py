@@ -69,7 +69,8 @@ def _base_specs() -> list[ParamSpec]:
                   "camera extrinsic base_from_cam: [x, y, z, qx, qy, qz, qw] or [x, y, z, roll, pitch, yaw] (m, rad)"),
         ParamSpec("image_transport", "raw", "raw: subscribe to image; compressed: to image/compressed", choices=("raw", "compressed")),
         ParamSpec("prior_tolerance_s", t("prior_tolerance_s"), "a prior_pose within this many seconds of an image stamp is its prior", (0.0, 3600.0)),
-        ParamSpec("tracking_uses_priors", t("tracking_uses_priors"), "while tracking, a prior_pose for a frame runs the standalone preset around it"),
+        ParamSpec("tracking_uses_priors", t("tracking_uses_priors"), "while tracking, every prior_pose runs the standalone preset around it (else only one that disagrees with the track)"),
+        ParamSpec("prior_gate_chi2", t("prior_gate_chi2"), "while tracking, a prior_pose disagrees when the track lies beyond this squared Mahalanobis distance (6 dof)", (0.0, 1e9)),
         ParamSpec("auto_relocalize", t("auto_relocalize"), "when lost, relocalize by itself from the odometry-propagated last pose"),
         ParamSpec("odom_tolerance_s", t("odom_tolerance_s"), "odometry may end this many seconds before an image stamp (held constant)", (0.0, 60.0)),
         ParamSpec("seed", t("seed"), "base seed; each frame's seed derives from it and the image stamp", (0, 2 ** 31 - 1)),
@@ -208,6 +209,7 @@ def _make_node_class():
             self._base_from_cam = base_from_cam
             tconf = TrackerConf(
                 prior_tolerance_s=p["prior_tolerance_s"], tracking_uses_priors=p["tracking_uses_priors"],
+                prior_gate_chi2=p["prior_gate_chi2"],
                 auto_relocalize=p["auto_relocalize"], odom_tolerance_s=p["odom_tolerance_s"], seed=p["seed"],
                 up_axis=p["up_axis"], cov_floor_trans_m=p["cov_floor_trans_m"], cov_floor_rot_deg=p["cov_floor_rot_deg"],
                 gate_window=p["gate_window"], gate_min_history=p["gate_min_history"], gate_k=p["gate_k"],
@@ -558,6 +560,8 @@ def _make_node_class():
                 ("frames failed", st.failed),
                 ("frames dropped", self._dropped),
                 ("frames skipped", sum(st.skipped.values())),
+                ("priors agreeing with the track", st.priors_agreeing),
+                ("priors disagreeing with the track", st.priors_disagreeing),
                 ("refinement time (s)", st.last_seconds),
                 ("latency (s)", self._last_latency_s),  # image arrival -> pose published, wall clock
                 ("last score", st.last_score),

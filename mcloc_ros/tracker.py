@@ -13,8 +13,9 @@ Frames:
 Which prior a frame gets, in order:
     1. a pending relocalization request (``initialpose`` or ``~/relocalize``) -> standalone;
     2. a ``prior_pose`` within ``prior_tolerance_s`` of the image stamp -> standalone, with
-       the prior's covariance passed on to the refiner (``tracking_uses_priors`` decides
-       whether this also happens while tracking);
+       the prior's covariance passed on to the refiner; while tracking only when the tracked
+       pose lies outside the prior's ``prior_gate_chi2`` ellipsoid (or always with
+       ``tracking_uses_priors``);
     3. tracking: the last good pose moved by the odometry motion between the two image
        stamps -> tracking preset; lost with ``auto_relocalize``: the same propagated pose
        with a widened covariance -> standalone;
@@ -87,7 +88,13 @@ class TrackerConf:
     """Tracker parameters (each is also a ROS parameter of the node, same name)."""
 
     prior_tolerance_s: float = 0.1       # prior_pose accepted within this of the image stamp
-    tracking_uses_priors: bool = True    # a prior_pose while tracking runs the standalone preset
+    # While tracking, a prior_pose runs the standalone preset only when it disagrees with the
+    # track (tracked pose outside the prior's chi2 ellipsoid), or always with this set. Measured
+    # on the synthetic street (60 frames, priors 0.5 m / 5 deg std every 2 s): standalone runs
+    # from such priors landed 0.3-0.6 m off while tracking held 1-2 cm, so by default a prior
+    # that agrees with the track is not used.
+    tracking_uses_priors: bool = False
+    prior_gate_chi2: float = 16.81       # chi2 (6 dof) 99 %: a prior beyond this disagrees
     auto_relocalize: bool = True         # when lost, relocalize from the propagated last pose
     odom_tolerance_s: float = 0.25       # odometry may end this long before an image stamp
     seed: int = 0
@@ -297,6 +304,8 @@ class TrackerStats:
     skipped: collections.Counter = field(default_factory=collections.Counter)
     failed_reasons: collections.Counter = field(default_factory=collections.Counter)
     rejected_inputs: collections.Counter = field(default_factory=collections.Counter)
+    priors_agreeing: int = 0            # priors while tracking that agreed with the track (not used)
+    priors_disagreeing: int = 0         # ... that disagreed (standalone run around them)
     last_score: float = float("nan")
     last_seconds: float = float("nan")
     last_reason: str = ""
@@ -467,6 +476,20 @@ class Tracker:
             return T0.copy(), "last_pose"
         return T0 @ camera_motion(o0, o1, self.conf.base_from_cam_matrix()), "odometry"
 
+    def _prior_distance(self, prior: tuple[np.ndarray, np.ndarray | None], stamp_ns: int) -> float:
+        """Squared Mahalanobis distance of the propagated track from a prior (its covariance
+        plus the track's); 0 without a prior covariance (nothing to judge it by)."""
+        if prior[1] is None or self._last_good is None:
+            return 0.0 if prior[1] is None else math.inf
+        prop = self._propagated_last(stamp_ns)
+        if prop is None:
+            return math.inf
+        from .geometry import pose_residuals
+
+        r = pose_residuals(prop[0], prior[0])
+        C = prior[1] + self._last_good[2]
+        return float(r @ np.linalg.solve(C, r))
+
     # ------------------------------------------------------------------ frames
     def _skip(self, stamp_ns: int, reason: str, rids: tuple[int, ...] = ()) -> FrameOutcome:
         self.stats.skipped[_reason_key(reason)] += 1
@@ -511,7 +534,12 @@ class Tracker:
                 init, cov, preset, source = req.world_from_cam, req.cov, "standalone", req.source
             elif prior is not None and (req is not None or self._state != TrackerState.TRACKING or c.tracking_uses_priors):
                 init, cov, preset, source = prior[0], prior[1], "standalone", "prior_pose"
+            elif prior is not None and (d2 := self._prior_distance(prior, stamp_ns)) > c.prior_gate_chi2:
+                self.stats.priors_disagreeing += 1
+                init, cov, preset, source = prior[0], prior[1], "standalone", f"prior_pose (disagrees: d2 {d2:.1f})"
             else:
+                if prior is not None:
+                    self.stats.priors_agreeing += 1
                 prop = self._propagated_last(stamp_ns)
                 if prop is not None and req is not None:
                     init, cov, preset, source = prop[0], None, "standalone", f"relocalize ({prop[1]})"

@@ -191,23 +191,35 @@ def test_tracker_states_over_the_real_refiner(street):
         assert t2 < 0.25 and r2 < 2.5
         validate_covariance(o2.covariance)
         # Same seed and inputs -> the same result (determinism by stamp).
-        again = Tracker(Localizer(scene), TrackerConf(), confs)
+        # (the same localizer: two renderers in one thread share pyrender's EGL display)
+        again = Tracker(loc, TrackerConf(), confs)
         for i, s in enumerate(ns):
             again.add_odom(s, make_pose(np.eye(3), [0.02 * i, 0.0, 0.0]) @ poses[i])
         again.add_prior(ns[1] + 20_000_000, prior, np.diag([0.1] * 3 + [math.radians(5) ** 2] * 3))
         assert np.allclose(again.process_frame(ns[1], rgb[1], cam).world_from_cam, o1.world_from_cam)
-        again.localizer.close()
         # Stamps going backwards are skipped with the reason.
         o = tr.process_frame(ns[1], rgb[1], cam)
         assert o.status == "skipped" and "backwards" in o.reason
         assert tr.stats.skipped["stamp went backwards"] == 1
-        # A tracking result that cannot converge (max_score below any score) -> lost, then the
-        # next frame relocalizes by itself with the standalone preset.
+        # A prior that agrees with the track is not used while tracking. A tracking result that
+        # cannot converge (max_score below any score) -> lost, then the next frame relocalizes
+        # by itself with the standalone preset.
+        tr.add_prior(ns[3], poses[3], np.diag([0.25] * 3 + [math.radians(5) ** 2] * 3))
         tr.refiner_confs = build_refiner_confs(overrides={**FAST, "tracking.max_score": 1e-6})
         o3 = tr.process_frame(ns[3], rgb[3], cam)
+        assert o3.preset == "tracking" and tr.stats.priors_agreeing == 1
         assert o3.status == "failed" and o3.reason.startswith("not converged") and tr.state == TrackerState.LOST
         assert o3.world_from_cam is not None  # reported, not published
-        o4 = tr.process_frame(ns[3] + 100_000_000, rgb[3], cam)
+        o4 = tr.process_frame(ns[3] + 150_000_000, rgb[3], cam)  # beyond prior_tolerance_s of that prior
         assert o4.preset == "standalone" and o4.prior_source.startswith("auto relocalize")
+        assert o4.published, o4.reason
+        # A prior 3 m off the track, with a covariance that excludes the track, is acted upon.
+        far = poses[3].copy()
+        far[:3, 3] += [3.0, 0.0, 0.0]
+        tr.add_prior(ns[3] + 300_000_000, far, np.diag([0.04] * 3 + [math.radians(2) ** 2] * 3))
+        o5 = tr.process_frame(ns[3] + 300_000_000, rgb[3], cam)
+        assert o5.preset == "standalone" and o5.prior_source.startswith("prior_pose (disagrees")
+        assert tr.stats.priors_disagreeing == 1
+        print("seconds per refinement:", [round(o.seconds, 2) for o in (o1, o2, o3, o4, o5)])
     finally:
         loc.close()

@@ -122,6 +122,8 @@ def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = "tracking", pr
             "skipped": dict(st.skipped),
             "failed_reasons": dict(st.failed_reasons),
             "rejected_inputs": dict(st.rejected_inputs),
+            "priors_agreeing_with_track": st.priors_agreeing,
+            "priors_disagreeing_with_track": st.priors_disagreeing,
             "median_seconds": float(np.median([o.seconds for o in outcomes if o.result is not None]))
             if any(o.result is not None for o in outcomes) else math.nan,
         },
@@ -174,8 +176,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--prior-tolerance", type=float, default=TrackerConf.prior_tolerance_s,
                    help="a prior within this many seconds of an image is used for it")
-    p.add_argument("--no-priors-when-tracking", action="store_true",
-                   help="while tracking, ignore prior_pose messages (odometry only)")
+    p.add_argument("--priors-when-tracking", action="store_true",
+                   help="while tracking, run the standalone preset around every prior_pose (default: only "
+                        "around priors that disagree with the track)")
+    p.add_argument("--prior-gate-chi2", type=float, default=TrackerConf.prior_gate_chi2,
+                   help="a prior disagrees with the track beyond this squared Mahalanobis distance")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="ROLE.KEY=VALUE",
                    help="override a refiner setting, e.g. tracking.stages.0.steps=4 or standalone.beams=2")
     p.add_argument("--overwrite", action="store_true")
@@ -185,7 +190,8 @@ def run(args: argparse.Namespace) -> int:
     from ..bagio import BagError
     from .refine import parse_overrides
 
-    tconf = TrackerConf(prior_tolerance_s=args.prior_tolerance, tracking_uses_priors=not args.no_priors_when_tracking)
+    tconf = TrackerConf(prior_tolerance_s=args.prior_tolerance, tracking_uses_priors=args.priors_when_tracking,
+                        prior_gate_chi2=args.prior_gate_chi2)
     try:
         doc = main(args.mesh, args.bag, args.out, args.preset_tracking, args.preset_standalone, args.device,
                    args.seed, args.up_axis, args.max_frames, args.overwrite, args.backbone, args.checkpoint,
