@@ -114,3 +114,17 @@ def test_bad_inputs(setup, tmp_path):
         make_queries(frames_dir, bad, out, progress=False)
     with pytest.raises(ValueError, match="up axis"):
         make_queries(frames_dir, info, out, up_axis="w", progress=False)
+
+
+def test_cli(setup):
+    from mcloc_ros.cli import main as cli_main
+
+    frames_dir, info, held, out = setup
+    rc = cli_main(["make-queries", "--frames", str(frames_dir), "--mesh-info", str(info), "--out", str(out),
+                   "--trans-m", "0.1", "--rot-deg", "3", "--width", "64", "--height", "48", "--no-progress"])
+    assert rc == 0
+    qs = load_queries(out / "queries.json")
+    t, r = pose_errors(np.stack([q.world_from_cam for q in qs]), np.stack([q.gt_world_from_cam for q in qs]))
+    assert len(qs) == len(held) and np.allclose(t, 0.1) and np.allclose(r, 3.0, atol=1e-4)
+    saved = json.loads((out / "info.json").read_text())
+    assert saved["trans_m"] == 0.1 and saved["width"] == 64 and saved["up_axis"] == "y"

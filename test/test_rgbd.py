@@ -163,3 +163,28 @@ def test_split_and_up_axis():
 
 def _horizontal(up: str) -> np.ndarray:
     return {"z": np.array([1.0, 0, 0]), "-y": np.array([0, 0, 1.0]), "x": np.array([0, 1.0, 0])}[up]
+
+
+def test_cli_simplifies_and_keeps_colours(fused, tmp_path):
+    import trimesh
+
+    from mcloc_ros.cli import main as cli_main
+
+    frames_dir, k_path, _, _ = fused
+    out = tmp_path / "small.ply"
+    rc = cli_main(["mesh-from-rgbd", "--frames", str(frames_dir), "--intrinsics", str(k_path), "--out", str(out),
+                   "--voxel-m", "0.04", "--simplify-to", "3000", "--no-progress"])
+    assert rc == 0
+    info = json.loads(Path(str(out) + ".json").read_text())
+    m = trimesh.load(out, process=False)
+    assert len(m.faces) == info["n_triangles"] <= 3000 < info["n_triangles_before_simplify"]
+    colours = np.asarray(m.visual.vertex_colors)[:, :3]
+    assert colours.std() > 10  # real photo colours, not a flat default
+    # The simplified mesh still lies on the frames' depth: median distance within 2 voxels.
+    K = read_intrinsics(k_path)
+    from mcloc_ros.rgbd import frame_to_mesh_distance
+
+    d = frame_to_mesh_distance(m, list_frames(frames_dir)[0], K)
+    assert np.median(d) < 0.08
+    assert cli_main(["mesh-from-rgbd", "--frames", str(frames_dir), "--intrinsics", str(k_path),
+                     "--out", str(out), "--no-progress"]) == 1  # exists, no --overwrite
