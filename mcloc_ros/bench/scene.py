@@ -115,14 +115,14 @@ def _sun3d(work: Path, data: Path, width: int, height: int, seed: int, simplify_
     d = work / "sun3d"
     mesh = d / "mesh.ply"
     info_path = Path(str(mesh) + ".json")
-    settings = {"voxel_m": 0.02, "exclude_every": 5, "n_triangles": simplify_to}
     ok = False
     if info_path.is_file():
         info = json.loads(info_path.read_text())
-        ok = info.get("voxel_m") == 0.02 and info.get("exclude_every") == 5 and (
-            info.get("n_triangles", 0) <= simplify_to * 1.05 or info.get("n_triangles_before_simplify", 0) <= simplify_to)
+        want = min(simplify_to, info.get("n_triangles_before_simplify", simplify_to))
+        ok = (info.get("voxel_m") == 0.02 and info.get("exclude_every") == 5
+              and 0.95 * want <= info.get("n_triangles", 0) <= 1.05 * want)
     if not ok:
-        mesh_from_rgbd(frames, data / "camera-intrinsics.txt", mesh, voxel_m=settings["voxel_m"],
+        mesh_from_rgbd(frames, data / "camera-intrinsics.txt", mesh, voxel_m=0.02,
                        exclude_every=5, simplify_to=simplify_to, overwrite=True)
     raw = d / "mesh_raw.ply"
     if not raw.is_file() or raw.stat().st_mtime < mesh.stat().st_mtime:
