@@ -147,6 +147,7 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
          steps_scale: float | None = None, conv_steps: tuple[int, int, int] | None = None,
          grid_trans_m: list[float] | None = None, grid_rot_deg: list[float] | None = None,
          work_dir: str | Path | None = None, sun3d_dir: str | Path | None = None,
+         mesh: str | Path | None = None, up_axis: str | None = None, scale: float | None = None,
          command: str = "", overwrite: bool = False, progress: bool = True) -> dict:
     """Run the analyses on each scene; writes OUT/report.md, OUT/results.json and
     OUT/<scene>/*.png; returns the results dict."""
@@ -191,7 +192,7 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
     t_all = time.perf_counter()
     for s in scenes:
         scene = prepare_scene(s, work, n_queries=bc.n_queries, width=w, height=h, sun3d_dir=sun3d_dir,
-                              simplify_to=15000 if quick else 20000)
+                              simplify_to=15000 if quick else 20000, mesh=mesh, up=up_axis, scale=scale)
         sdir = out / scene.name
         sdir.mkdir(parents=True, exist_ok=True)
         r = _bench_scene(scene, bc, analyses, sdir, device, resnet18_checkpoint, progress)
@@ -240,6 +241,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid-rot", default=None, help="convergence grid rotations (deg)")
     parser.add_argument("--work", default=None, help="folder for generated scenes (default OUT/scenes)")
     parser.add_argument("--sun3d-dir", default=None, help="SUN3D study-room folder (default ../shared/data/...)")
+    parser.add_argument("--mesh", default=None, help="folder scenes: the mesh (default: from info.json)")
+    parser.add_argument("--up-axis", default=None, help="folder scenes: world vertical (default: info.json or z)")
+    parser.add_argument("--scale", type=float, default=None,
+                        help="scene scale of grid / basin translations (default: 1 outdoors, 0.1 indoors and folders 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing report")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -260,7 +265,8 @@ def run(args: argparse.Namespace) -> int:
                    resnet18_checkpoint=args.resnet18_checkpoint, width=args.width, height=args.height,
                    short_side_px=args.short_side, steps_scale=args.steps_scale, conv_steps=conv,
                    grid_trans_m=_floats(args.grid_trans), grid_rot_deg=_floats(args.grid_rot),
-                   work_dir=args.work, sun3d_dir=args.sun3d_dir,
+                   work_dir=args.work, sun3d_dir=args.sun3d_dir, mesh=args.mesh, up_axis=args.up_axis,
+                   scale=args.scale,
                    command="mcloc " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"]
                    else "mcloc bench " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
                    overwrite=args.overwrite, progress=not args.no_progress)
