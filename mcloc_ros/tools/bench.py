@@ -244,7 +244,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mesh", default=None, help="folder scenes: the mesh (default: from info.json)")
     parser.add_argument("--up-axis", default=None, help="folder scenes: world vertical (default: info.json or z)")
     parser.add_argument("--scale", type=float, default=None,
-                        help="scene scale of grid / basin translations (default: 1 outdoors, 0.1 indoors and folders 1)")
+                        help="scale of the grid / basin translations (default: street 1, room and sun3d 0.1, folders 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing report")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
