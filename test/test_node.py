@@ -6,9 +6,9 @@ with ``mcloc play``; a subscriber in this process records its output (also into 
 with rosbags). Then inputs are published directly from here: a 2 m jump with
 ``~/relocalize``, and bad inputs, each of which must leave the node alive and publishing.
 
-Refiner settings are tiny (a few steps, one beam, 120 px) so that a frame takes about a
-second on a shared 2-core CPU; the bag is played slowly (``rate``) so that frames are not
-dropped while a refinement runs.
+Refiner settings are tiny (a few steps, one beam, 120 px) so that a tracking frame takes 1-5 s
+on a shared 2-core CPU (the first, standalone, frame up to 15 s); the bag is played slowly
+(``RATE``) so that frames are not dropped while a refinement runs.
 """
 import math
 import os
@@ -28,7 +28,7 @@ DOMAIN_ID = 83
 NODE = "/mcloc_node"
 FPS = 5.0
 N_FRAMES = 10
-RATE = 0.03            # play speed: one frame every 1 / (FPS * RATE) = 6.7 s of wall time
+RATE = 0.02            # play speed: one frame every 1 / (FPS * RATE) = 10 s of wall time
 STEP_M = 0.2           # camera motion per frame (1 m/s at 5 Hz)
 DRIFT_M = 0.03         # odometry drift per frame (m, along the street) ...
 DRIFT_DEG = 0.3        # ... and in heading (deg)
@@ -104,6 +104,9 @@ def world(tmp_path_factory):
             o = o @ invert_pose(prev) @ Tk @ err
         prev = Tk
         odom.append(PoseStamp(t0 + int(a * 1e9 / FPS), o.copy(), frame_id="odom"))
+    # One more odometry message 0.1 s after the last image keeps the player (and its DDS writer)
+    # alive for a while after that image, so that the image is delivered before it exits.
+    odom.append(PoseStamp(odom[-1].stamp_ns + 100_000_000, o.copy(), frame_id="odom"))  # standing still
     # A noisy retrieval-like prior on the first frame: 0.3 m and 3 deg off, with its covariance.
     prior_T = make_pose(rotvec_to_matrix(np.array([0.0, 0.0, math.radians(3.0)])) @ poses[0][:3, :3],
                         poses[0][:3, 3] + [0.2, -0.22, 0.0])
