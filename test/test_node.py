@@ -557,7 +557,8 @@ def test_unreadable_mesh_and_parameters(world, ros_env, tmp_path):
 
     missing = tmp_path / "no_such_mesh.glb"
     ns = "/nomesh"  # beside the street node of the other tests, on its own topics
-    node = NodeProcess(tmp_path, {"mesh_path": str(missing)}, ros_env, "nomesh", namespace=ns)
+    node = NodeProcess(tmp_path, {"mesh_path": str(missing), "image_transport": "compressed"}, ros_env, "nomesh",
+                       namespace=ns)
     probe = Probe(namespace=ns)
     NODE = probe.fqn
     try:
@@ -570,7 +571,7 @@ def test_unreadable_mesh_and_parameters(world, ros_env, tmp_path):
         values = probe.call(GetParameters, f"{NODE}/get_parameters", GetParameters.Request(names=list(names)), 20.0).values
         got = dict(zip(names, (parameter_value_to_python(v) for v in values)))
         for k, v in want.items():
-            if k == "mesh_path":
+            if k in ("mesh_path", "image_transport"):
                 continue
             g = list(got[k]) if isinstance(got[k], (list, tuple)) or hasattr(got[k], "tolist") else got[k]
             assert g == v, (k, g, v)
@@ -578,8 +579,24 @@ def test_unreadable_mesh_and_parameters(world, ros_env, tmp_path):
         cam = world["cam"]
         probe.pub_info.publish(_info_msg(cam, world["stamps"][0]))
         time.sleep(0.3)
-        probe.pub_image.publish(_image_msg(world["rgb"][0], world["stamps"][0]))
+        # image_transport compressed: a PNG on image/compressed is decoded, checked against
+        # camera_info, then skipped for the mesh.
+        import io
+
+        from PIL import Image as PILImage
+        from sensor_msgs.msg import CompressedImage
+
+        from mcloc_ros.conversions import ns_to_stamp
+
+        pub_c = probe.node.create_publisher(CompressedImage, f"{ns}/image/compressed", 5)
+        buf = io.BytesIO()
+        PILImage.fromarray(world["rgb"][0]).save(buf, format="PNG")
+        cmsg = CompressedImage(format="rgb8; png compressed bgr8", data=buf.getvalue())
+        cmsg.header.stamp = ns_to_stamp(world["stamps"][0])
+        time.sleep(0.5)
+        pub_c.publish(cmsg)
         d = probe.wait_diag(lambda d: _count(d, "skipped: mesh unreadable") >= 1, 20.0, "the mesh skip", node)
+        assert _count(d, "frames received") == 1
         resp = probe.call(Trigger, f"{NODE}/relocalize", Trigger.Request(), 10.0)
         assert not resp.success and "mesh unreadable" in resp.message
         # initialpose is checked against global_frame_id.
