@@ -142,24 +142,27 @@ def _as_bool(key: str, value: Any) -> bool:
 
 PRESETS: dict[str, RefinerConf] = {
     # Prior from retrieval: metres and up to tens of degrees off. Deep features first for a wide
-    # basin, then mid, then fine at full working resolution. About 2,000 renders.
+    # basin, then mid, then fine at full working resolution. About 2,000 renders. The vertical
+    # noise is 1/10 of the horizontal in the wide first stage only: later stages must still be
+    # able to remove the height error left by it (at 1/10 the street queries kept 10-15 cm of
+    # vertical error; at about 1/2 they ended at 1-6 cm).
     "standalone": RefinerConf(
         stages=(
             StageConf(steps=20, level="coarse", short_side_px=120, trans_std_m=1.0, vert_std_m=0.1,
                       rot_max_deg=8.0, kept_per_beam=2, new_per_kept=8, restart_every=10),
-            StageConf(steps=15, level="mid", short_side_px=120, trans_std_m=0.3, vert_std_m=0.03,
+            StageConf(steps=15, level="mid", short_side_px=120, trans_std_m=0.3, vert_std_m=0.1,
                       rot_max_deg=3.0, kept_per_beam=2, new_per_kept=6),
-            StageConf(steps=15, level="fine", short_side_px=240, trans_std_m=0.1, vert_std_m=0.01,
-                      rot_max_deg=1.0, kept_per_beam=1, new_per_kept=12),
+            StageConf(steps=15, level="fine", short_side_px=240, trans_std_m=0.08, vert_std_m=0.04,
+                      rot_max_deg=0.8, kept_per_beam=1, new_per_kept=12),
         ),
         beams=3, pool_every=10,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres.
     "tracking": RefinerConf(
         stages=(
-            StageConf(steps=8, level="mid", short_side_px=120, trans_std_m=0.15, vert_std_m=0.015,
+            StageConf(steps=8, level="mid", short_side_px=120, trans_std_m=0.15, vert_std_m=0.05,
                       rot_max_deg=2.0, kept_per_beam=2, new_per_kept=8),
-            StageConf(steps=8, level="fine", short_side_px=240, trans_std_m=0.05, vert_std_m=0.005,
+            StageConf(steps=8, level="fine", short_side_px=240, trans_std_m=0.05, vert_std_m=0.02,
                       rot_max_deg=0.7, kept_per_beam=1, new_per_kept=12),
         ),
         beams=2, pool_every=4, converge_trans_m=0.1, converge_rot_deg=1.0,
@@ -167,7 +170,7 @@ PRESETS: dict[str, RefinerConf] = {
     # Post-processing of an accurate pose (e.g. from a structure-based localizer).
     "refine": RefinerConf(
         stages=(
-            StageConf(steps=5, level="fine", short_side_px=240, trans_std_m=0.05, vert_std_m=0.005,
+            StageConf(steps=5, level="fine", short_side_px=240, trans_std_m=0.05, vert_std_m=0.02,
                       rot_max_deg=0.5, kept_per_beam=2, new_per_kept=8),
         ),
         beams=1, pool_every=5, converge_trans_m=0.1, converge_rot_deg=1.0, converge_window_steps=3,
