@@ -336,7 +336,6 @@ def running(world, ros_env):
 
 
 def test_bag_replay_poses(world, running):
-    from mcloc_ros.bagio import iter_raw  # noqa: F401  (bag readable by the player's reader)
     from mcloc_ros.geometry import pose_errors
     from mcloc_ros.tools import play
 
