@@ -26,10 +26,12 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
 
 
 def main(mesh: Path, queries: Path, out: Path, preset: str = "standalone", device: str = "cpu",
-         up_axis: str = "z", backbone: str = "efficientnet-lite0", checkpoint: str | None = None,
+         up_axis: str | None = None, backbone: str = "efficientnet-lite0", checkpoint: str | None = None,
          overrides: dict[str, str] | None = None, seed: int = 0, overwrite: bool = False,
          progress: bool = True) -> list[dict]:
-    """Refine every query; writes ``out`` (results JSON) and returns its entries."""
+    """Refine every query; writes ``out`` (results JSON) and returns its entries.
+
+    ``up_axis`` None: each query's optional ``up_axis`` key, else "z"."""
     from tqdm import tqdm
 
     from ..refiner import Localizer
@@ -47,7 +49,8 @@ def main(mesh: Path, queries: Path, out: Path, preset: str = "standalone", devic
             image = load_image(q.image, q.camera)
             prior_cov = q.extra.get("prior_covariance")
             prior_cov = None if prior_cov is None else np.asarray(prior_cov, dtype=float).reshape(6, 6)
-            res = loc.refine(image, q.camera, q.world_from_cam, conf, seed=seed + i, prior_cov=prior_cov, up=up_axis)
+            up = up_axis or q.extra.get("up_axis", "z")
+            res = loc.refine(image, q.camera, q.world_from_cam, conf, seed=seed + i, prior_cov=prior_cov, up=up)
             entry = query_to_json(Query(q.image.resolve(), q.camera, q.world_from_cam, q.extra), base)
             entry.update(res.to_json())
             gt = q.gt_world_from_cam
@@ -70,8 +73,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="results JSON file to write")
     p.add_argument("--preset", default="standalone", choices=preset_names())
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    p.add_argument("--up-axis", default="z", choices=["x", "y", "z", "-x", "-y", "-z"],
-                   help="the scene's vertical axis (ROS maps: z; glTF: y)")
+    p.add_argument("--up-axis", default=None, choices=["x", "y", "z", "-x", "-y", "-z"],
+                   help="the scene's vertical axis (ROS maps: z; glTF: y); default: each query's "
+                        "'up_axis' key, else z")
     p.add_argument("--backbone", default="efficientnet-lite0")
     p.add_argument("--checkpoint", default=None, help="weights file for the backbone (resnet18 needs one)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
