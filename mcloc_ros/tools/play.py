@@ -211,6 +211,10 @@ def main(
         for p in pubs.values():
             if p.get_subscription_count() > 0:
                 p.wait_for_all_acked(Duration(seconds=2.0))
+        # Best-effort readers (sensor-data QoS) send no acknowledgements: linger so that the
+        # last samples leave this process before its writers are destroyed.
+        if not stop.is_set():
+            time.sleep(settle_s)
     except KeyboardInterrupt:
         stats.interrupted = True
     finally:
