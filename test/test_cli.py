@@ -65,3 +65,10 @@ def test_demo_runs_and_improves(tmp_path):
     assert s["median_trans_before_m"] == pytest.approx(0.1)
     assert s["median_trans_after_m"] < s["median_trans_before_m"]
     assert (tmp_path / "demo" / "results.json").is_file()
+    # an earlier demo's folder is replaced; any other folder is left alone
+    other = tmp_path / "precious"
+    other.mkdir()
+    (other / "keep.txt").write_text("x")
+    with pytest.raises(FileExistsError, match="precious"):
+        demo.main(other, kind="room", n_queries=1, preset="refine")
+    assert (other / "keep.txt").is_file()

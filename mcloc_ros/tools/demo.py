@@ -25,8 +25,9 @@ def main(out: Path = Path("runs/demo"), kind: str = "street", n_queries: int = 5
 
     out = Path(out)
     if out.exists():
-        if not overwrite:
-            raise FileExistsError(f"'{out}' exists; pass --overwrite to replace it")
+        previous_demo = (out / "scene" / "scene.json").is_file() or not any(out.iterdir())
+        if not overwrite or not previous_demo:
+            raise FileExistsError(f"'{out}' exists and is not an earlier demo's output; choose another --out")
         shutil.rmtree(out)
     print(f"making the synthetic {kind} scene with {n_queries} queries "
           f"({init_trans_m} m / {init_rot_deg} deg initial error) in {out}")
