@@ -15,7 +15,6 @@ PNGS = ("views", "accuracy", "convergence", "basin_levels", "basin_variants", "a
 
 @pytest.fixture(scope="module")
 def bench_run(tmp_path_factory):
-    pytest.importorskip("mcloc_ros.scenes")
     from mcloc_ros.tools.bench import main
 
     out = tmp_path_factory.mktemp("bench")

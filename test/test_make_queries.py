@@ -87,7 +87,7 @@ def test_seed_reproducible_and_overwrite_guard(setup):
 
 
 def test_bag_holds_the_held_out_frames(setup):
-    bagio = pytest.importorskip("mcloc_ros.bagio")
+    from mcloc_ros import bagio
     frames_dir, info, held, out = setup
     make_queries(frames_dir, info, out, width=160, height=120, bag=True, progress=False)
     seq = bagio.read_sequence(out / "bag")

@@ -72,7 +72,7 @@ def _walk(start: np.ndarray, n: int, step: float, offset: float = 0.0) -> np.nda
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """Street mesh, camera, poses and images of the bag and of a 2 m jump, the bag itself."""
-    scenes = pytest.importorskip("mcloc_ros.scenes")
+    from mcloc_ros import scenes
     from mcloc_ros.bagio import BagFrame, PoseStamp, Sequence, write_sequence
     from mcloc_ros.geometry import Camera, invert_pose, make_pose, rotvec_to_matrix
     from mcloc_ros.render import Renderer

@@ -21,7 +21,7 @@ TINY = [
 def bag(tmp_path_factory):
     """Street mesh and a 4-frame bag (160x120, 5 Hz): exact odometry of the camera, one prior
     0.3 m / 3 deg off on the first frame, ground truth."""
-    scenes = pytest.importorskip("mcloc_ros.scenes")
+    from mcloc_ros import scenes
     from mcloc_ros.bagio import BagFrame, PoseStamp, Sequence, write_sequence
     from mcloc_ros.geometry import Camera, invert_pose, make_pose, rotvec_to_matrix
     from mcloc_ros.render import Renderer

@@ -144,7 +144,7 @@ FAST = {
 @pytest.fixture(scope="module")
 def street():
     """A rendered street: mesh, camera, a short camera path and its images."""
-    scenes = pytest.importorskip("mcloc_ros.scenes")
+    from mcloc_ros import scenes
     from mcloc_ros.geometry import Camera
     from mcloc_ros.render import Renderer
 
