@@ -190,7 +190,7 @@ def _make_node_class():
     from .geometry import invert_pose, pose_to_pq
     from .presets import ConfError
     from .tracker import (InputError, Tracker, TrackerConf, TrackerState, base_to_cam, build_refiner_confs,
-                          cam_to_base)
+                          cam_to_base, validate_covariance, validate_pose)
 
     class MclocNode(Node):
         """Camera localization against a mesh; see the module docstring for the interface."""
@@ -515,11 +515,14 @@ def _make_node_class():
 
         def _publish(self, o: Any, msg: Any, rgb: np.ndarray, cam: Any) -> None:
             wfb, cov = cam_to_base(o.world_from_cam, o.covariance, self._base_from_cam)
-            if not (np.all(np.isfinite(wfb)) and np.all(np.isfinite(cov))) or np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() <= 0:
-                self.get_logger().error(f"frame {o.stamp_ns * 1e-9:.3f}: refusing to publish a non-finite pose or non-SPD covariance")
+            cov = 0.5 * (cov + cov.T)
+            try:  # the tracker validated the camera pose; check what is published, after the extrinsic
+                validate_pose(wfb, "published pose")
+                validate_covariance(cov, "published covariance")
+            except InputError as err:
+                self.get_logger().error(f"frame {o.stamp_ns * 1e-9:.3f}: refusing to publish: {err}")
                 self.tracker.note_rejected("output", "non-finite pose or non-SPD covariance")
                 return
-            cov = 0.5 * (cov + cov.T)
             self._pose_pub.publish(cv.pose_with_cov_to_msg(wfb, cov, o.stamp_ns, self._global_frame))
             self._last_publish_stamp_ns = o.stamp_ns
             if self._p["publish_particles"] and o.result is not None and getattr(o.result, "particles", None) is not None:
