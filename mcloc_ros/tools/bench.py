@@ -65,8 +65,8 @@ def _bench_scene(scene, bc, analyses, out_dir: Path, device: str, resnet18_check
                  progress: bool) -> dict:
     from tqdm import tqdm
 
-    from ..bench import analyses as A
-    from ..bench import plots as P
+    from ..analysis import analyses as A
+    from ..analysis import plots as P
     from ..features import FeatureExtractor
     from ..refiner import Refiner
     from ..render import Renderer
@@ -151,9 +151,9 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
          command: str = "", overwrite: bool = False, progress: bool = True) -> dict:
     """Run the analyses on each scene; writes OUT/report.md, OUT/results.json and
     OUT/<scene>/*.png; returns the results dict."""
-    from ..bench.analyses import FULL, QUICK
-    from ..bench.report import scene_section
-    from ..bench.scene import prepare_scene
+    from ..analysis.analyses import FULL, QUICK
+    from ..analysis.report import scene_section
+    from ..analysis.scene import prepare_scene
     from ..presets import get_preset
 
     out = Path(out)
@@ -250,7 +250,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..bench.scene import BenchSceneError
+    from ..analysis.scene import BenchSceneError
     from ..presets import ConfError
 
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")

@@ -6,7 +6,7 @@ into render, features, score and the rest. It also measures, in the same run, on
 plus one feature pass per candidate in isolation (same batch sizes, resolutions and levels
 as the preset's stages) and prints the ratio of the refiner's cost per candidate to it.
 
-    python bench/bench_refiner.py [--scenes street room] [--n 20] [--preset standalone] [--device cpu]
+    python benchmarks/bench_refiner.py [--scenes street room] [--n 20] [--preset standalone] [--device cpu]
 """
 from __future__ import annotations
 

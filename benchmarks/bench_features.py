@@ -1,6 +1,6 @@
 """Feature extraction cost: ms per image for each level, image size and batch size.
 
-    python bench/bench_features.py [--device cpu|cuda] [--backbone efficientnet-lite0]
+    python benchmarks/bench_features.py [--device cpu|cuda] [--backbone efficientnet-lite0]
                                    [--checkpoint PATH] [--half] [--repeats 5] [--ablation]
                                    [--threads N]
 
