@@ -45,11 +45,13 @@ class RenderOutput:
     """Renders of N views.
 
     rgb: (N, H, W, 3) uint8. depth: (N, H, W) float32, metres along the optical axis
-    (camera z), 0 where no surface was hit.
+    (camera z), 0 where no surface was hit. mask: (N, H, W) bool, True where the render shows
+    surface (coverage; False on the background, e.g. the holes of a fused mesh).
     """
 
     rgb: np.ndarray
     depth: np.ndarray
+    mask: np.ndarray
 
     def __len__(self) -> int:
         return int(self.rgb.shape[0])
@@ -263,7 +265,8 @@ class Renderer:
 
         cam_from_world: (N, 4, 4) or (4, 4), OpenCV camera axes (x right, y down, z forward),
         world units. camera: pinhole intrinsics and image size (OpenCV pixel convention).
-        Returns RenderOutput with rgb (N, H, W, 3) uint8 and depth (N, H, W) float32.
+        Returns RenderOutput with rgb (N, H, W, 3) uint8, depth (N, H, W) float32 and the
+        coverage mask (N, H, W) bool (depth > 0).
         """
         self._check_thread("render")
         T = np.asarray(cam_from_world, dtype=float)
@@ -296,7 +299,7 @@ class Renderer:
                 raise RendererError(f"rendering failed: {type(err).__name__}: {err}") from err
             rgb[i] = color
             depth[i] = d
-        return RenderOutput(rgb, depth)
+        return RenderOutput(rgb, depth, depth > 0)
 
     # -- lifetime ----------------------------------------------------------------------------
     def close(self) -> None:

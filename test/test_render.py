@@ -68,6 +68,8 @@ def test_cube_depth_equals_analytic_distance():
     # A pixel off-centre on the same face: depth is along the optical axis, not the ray.
     assert out.depth[0, 60, 100] == pytest.approx(3.5, abs=2e-3)
     assert out.depth[0, 0, 0] == 0.0  # nothing hit in the corner (the face spans +-29 px)
+    assert out.mask.shape == (1, 121, 161) and out.mask.dtype == bool
+    assert out.mask[0, 60, 80] and not out.mask[0, 0, 0]
 
 
 def test_projection_matches_opencv_with_asymmetric_principal_point():
