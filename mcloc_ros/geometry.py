@@ -36,6 +36,8 @@ __all__ = [
     "pose_errors",
     "pose_residuals",
     "look_at",
+    "validate_pose",
+    "validate_covariance",
 ]
 
 # Right-multiplying a world_from_cam (OpenCV axes) by this gives world_from_cam (OpenGL axes):
@@ -304,3 +306,37 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | str = "z") -> 
     y = np.cross(z, x)
     R = np.stack([x, y, z], axis=-1)  # columns are camera axes in world coordinates
     return make_pose(R, eye)
+
+
+def validate_pose(T: np.ndarray, what: str = "pose", tol: float = 1e-3,
+                  error: type[Exception] = ValueError) -> np.ndarray:
+    """Check a (4, 4) rigid transform: finite, rotation orthonormal to ``tol`` with det +1,
+    last row 0 0 0 1. Returns it as float; raises ``error`` naming ``what`` and the value."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise error(f"{what}: expected shape (4, 4), got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise error(f"{what}: not finite: {T.ravel().tolist()}")
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > tol or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise error(f"{what}: not a rigid transform (orthonormality error {err:.2e}): {T.ravel().tolist()}")
+    return T
+
+
+def validate_covariance(cov: np.ndarray, what: str = "covariance", rtol: float = 1e-6,
+                        error: type[Exception] = ValueError) -> np.ndarray:
+    """Check a (6, 6) covariance: finite, symmetric to ``rtol``, positive definite (all
+    eigenvalues > 0). Returns it as float; raises ``error`` naming ``what`` and the value."""
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (6, 6):
+        raise error(f"{what}: expected shape (6, 6), got {cov.shape}")
+    if not np.all(np.isfinite(cov)):
+        raise error(f"{what}: not finite: {cov.ravel().tolist()}")
+    if not np.allclose(cov, cov.T, rtol=rtol, atol=1e-12):
+        raise error(f"{what}: not symmetric (max asymmetry {float(np.abs(cov - cov.T).max()):.3g})")
+    ev = np.linalg.eigvalsh(cov)
+    if ev.min() <= 0.0:
+        raise error(f"{what}: not positive definite (smallest eigenvalue {ev.min():.3g}), "
+                    f"diagonal {np.diag(cov).tolist()}")
+    return cov

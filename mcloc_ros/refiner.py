@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import Camera, invert_pose, perturb_poses, pose_errors, pose_residuals, up_vector
+from .geometry import (Camera, invert_pose, perturb_poses, pose_errors, pose_residuals, up_vector,
+                       validate_covariance, validate_pose)
 from .presets import RefinerConf, get_preset
 
 __all__ = ["RefineError", "RefineResult", "Refiner", "Localizer", "feature_distance", "resize_image",
@@ -277,18 +278,9 @@ def _check_inputs(image, camera: Camera, T, prior_cov) -> np.ndarray:
     if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
         raise RefineError(f"image is {image.shape[1]}x{image.shape[0]} but the camera is "
                           f"{camera.width}x{camera.height}")
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise RefineError(f"initial world_from_cam must be a finite (4, 4) matrix, got {T!r}")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
-        raise RefineError(f"initial world_from_cam rotation is not a rotation matrix: {R.tolist()}")
+    T = validate_pose(T, "initial world_from_cam", tol=1e-4, error=RefineError)
     if prior_cov is not None:
-        C = np.asarray(prior_cov, dtype=float)
-        if C.shape != (6, 6) or not np.all(np.isfinite(C)):
-            raise RefineError(f"prior covariance must be a finite (6, 6) matrix, got shape {C.shape}")
-        if np.abs(C - C.T).max() > 1e-9 * max(1.0, np.abs(C).max()) or np.linalg.eigvalsh(C).min() <= 0:
-            raise RefineError(f"prior covariance is not symmetric positive definite: diag {np.diag(C).tolist()}")
+        validate_covariance(prior_cov, "prior covariance", rtol=1e-9, error=RefineError)
     return T
 
 

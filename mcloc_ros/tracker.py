@@ -34,6 +34,7 @@ from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
+from . import geometry
 from .geometry import Camera, invert_pose, make_pose, matrix_to_quat, quat_to_matrix
 
 __all__ = [
@@ -180,32 +181,13 @@ def camera_motion(odom_from_base_0: np.ndarray, odom_from_base_1: np.ndarray, ba
 
 
 def validate_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
-    """Check a (4, 4) rigid transform: finite, orthonormal rotation with det +1, last row 0 0 0 1."""
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4):
-        raise InputError(f"{what}: expected shape (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise InputError(f"{what}: not finite: {T.ravel().tolist()}")
-    R = T[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > 1e-3 or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise InputError(f"{what}: not a rigid transform (orthonormality error {err:.2e}): {T.ravel().tolist()}")
-    return T
+    """:func:`mcloc_ros.geometry.validate_pose` raising InputError."""
+    return geometry.validate_pose(T, what, error=InputError)
 
 
 def validate_covariance(cov: np.ndarray, what: str = "covariance") -> np.ndarray:
-    """Check a (6, 6) covariance: finite, symmetric, positive definite (all eigenvalues > 0)."""
-    cov = np.asarray(cov, dtype=float)
-    if cov.shape != (6, 6):
-        raise InputError(f"{what}: expected shape (6, 6), got {cov.shape}")
-    if not np.all(np.isfinite(cov)):
-        raise InputError(f"{what}: not finite: {cov.ravel().tolist()}")
-    if not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12):
-        raise InputError(f"{what}: not symmetric (max asymmetry {float(np.abs(cov - cov.T).max()):.3g})")
-    ev = np.linalg.eigvalsh(cov)
-    if ev.min() <= 0.0:
-        raise InputError(f"{what}: not positive definite (smallest eigenvalue {ev.min():.3g})")
-    return cov
+    """:func:`mcloc_ros.geometry.validate_covariance` raising InputError."""
+    return geometry.validate_covariance(cov, what, error=InputError)
 
 
 def floor_covariance(cov: np.ndarray, trans_std_m: float, rot_std_rad: float) -> np.ndarray:
