@@ -35,6 +35,7 @@ __all__ = [
     "offset_poses",
     "pose_errors",
     "pose_residuals",
+    "apply_residuals",
     "look_at",
     "validate_pose",
     "validate_covariance",
@@ -295,6 +296,19 @@ def pose_residuals(world_from_cam: np.ndarray, world_from_cam_ref: np.ndarray) -
     Tr = np.asarray(world_from_cam_ref, dtype=float)
     dR = T[..., :3, :3] @ np.swapaxes(Tr[..., :3, :3], -1, -2)
     return np.concatenate([T[..., :3, 3] - Tr[..., :3, 3], matrix_to_rotvec(dR)], axis=-1)
+
+
+def apply_residuals(world_from_cam_ref: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pose_residuals`: (4, 4) or (..., 4, 4) reference and (..., 6)
+    residuals (centre offset in world coordinates, rotvec about the world axes) -> (..., 4, 4)
+    poses with R_wc = exp(rotvec) R_wc_ref and centre = centre_ref + offset."""
+    Tr = np.asarray(world_from_cam_ref, dtype=float)
+    r = np.asarray(residuals, dtype=float)
+    shape = np.broadcast_shapes(Tr.shape[:-2], r.shape[:-1])
+    out = np.broadcast_to(Tr, shape + (4, 4)).copy()
+    out[..., :3, :3] = rotvec_to_matrix(r[..., 3:]) @ out[..., :3, :3]
+    out[..., :3, 3] += r[..., :3]
+    return out
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | str = "z") -> np.ndarray:

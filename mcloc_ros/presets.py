@@ -27,51 +27,65 @@ class ConfError(ValueError):
 
 @dataclass(frozen=True)
 class StageConf:
-    """One coarse-to-fine stage: feature level, working resolution and noise schedule."""
+    """One coarse-to-fine stage: feature level, working resolution, step budget and stop rule.
 
-    steps: int = 20
-    level: str = "coarse"          # feature level: coarse (stride 16), mid (8), fine (4)
-    short_side_px: int = 120       # working image short side, pixels
-    trans_std_m: float = 1.0       # horizontal std of the centre noise at the stage start
-    vert_std_m: float = 0.1        # std along the up axis
-    rot_max_deg: float = 8.0       # maximum rotation angle of the noise at the stage start
-    kept_per_beam: int = 2         # elites kept unchanged per beam
-    new_per_kept: int = 8          # perturbed candidates drawn around each elite per step
-    restart_every: int = 0         # restart the linear noise decay every N steps (0: once per stage)
+    Each beam adapts its own noise (``search.ESBeam``); a stage only sets where it starts:
+    at a stage start the beam's step size is multiplied by ``widen_factor`` (a restart: the
+    new level's landscape is re-explored around the pose the last one found). The stage ends
+    after ``steps`` steps, or earlier (but not before ``min_steps``) once every beam's noise
+    moves the image by less than ``stop_spread_px`` pixels at this stage's resolution.
+    """
+
+    steps: int = 20                  # most steps of this stage
+    level: str = "coarse"            # feature level: coarse (stride 16), mid (8), fine (4)
+    short_side_px: int = 120         # working image short side, pixels
+    candidates_per_beam: int = 12    # candidates drawn per beam and step
+    widen_factor: float = 1.0        # step size x this at the stage start (1: carry on as the last stage ended)
+    min_steps: int = 3               # steps before the early stop may end the stage
+    stop_spread_px: float = 0.0      # early stop when every beam's noise moves the image less than this (0: off)
 
     def validate(self, where: str) -> None:
         if self.level not in LEVELS:
             raise ConfError(f"{where}.level: {self.level!r} is not one of {', '.join(LEVELS)}")
-        for name in ("steps", "short_side_px", "kept_per_beam", "new_per_kept"):
+        for name in ("steps", "short_side_px", "min_steps"):
             if int(getattr(self, name)) < 1:
                 raise ConfError(f"{where}.{name}: must be >= 1, got {getattr(self, name)!r}")
-        if self.restart_every < 0:
-            raise ConfError(f"{where}.restart_every: must be >= 0, got {self.restart_every!r}")
-        for name in ("trans_std_m", "vert_std_m", "rot_max_deg"):
+        if int(self.candidates_per_beam) < 4:
+            raise ConfError(f"{where}.candidates_per_beam: must be >= 4, got {self.candidates_per_beam!r}")
+        for name in ("widen_factor", "stop_spread_px"):
             v = float(getattr(self, name))
             if not (v >= 0.0 and v < 1e6):
                 raise ConfError(f"{where}.{name}: must be a finite value >= 0, got {v!r}")
+        if not self.widen_factor > 0:
+            raise ConfError(f"{where}.widen_factor: must be > 0, got {self.widen_factor!r}")
 
 
 @dataclass(frozen=True)
 class RefinerConf:
-    """Particle filter with beams over a sequence of stages."""
+    """Beams of adaptive search over a sequence of stages, and how the result is judged.
+
+    Search space: without a prior covariance the start is taken to be off by
+    ``default_trans_std_m`` per horizontal axis, ``default_vert_std_m`` along the up axis and
+    ``default_rot_std_deg`` per rotation axis (standard deviations); a prior covariance
+    replaces them (each std at least ``min_prior_trans_std_m`` / ``min_prior_rot_std_deg``).
+    Each beam's noise may grow to ``sigma_max`` times those.
+    """
 
     stages: tuple[StageConf, ...] = field(default_factory=lambda: (StageConf(),))
-    beams: int = 3                  # independent particle sets (multi-hypothesis)
-    pool_every: int = 10            # steps between pooling the beams (and at stage ends)
-    decay_floor: float = 0.3        # noise decays linearly to this fraction of the stage's start
-    prior_scaled_noise: bool = True  # rescale all stage noise from the prior covariance if given
-    prior_scale_min: float = 0.1    # clamp of that rescaling factor
-    prior_scale_max: float = 3.0
-    cov_window_steps: int = 3       # the last N steps' candidates form the covariance sample
-    cov_temperature: float = 0.5    # score-weight temperature, in units of the sample's score spread
-    cov_floor_trans_m: float = 0.01  # std floor added to the covariance against particle collapse
+    beams: int = 3                    # independent beams (multi-hypothesis)
+    default_trans_std_m: float = 0.5  # start uncertainty without a prior covariance (per horizontal axis)
+    default_vert_std_m: float = 0.1   # ... along the up axis
+    default_rot_std_deg: float = 15.0  # ... per rotation axis
+    min_prior_trans_std_m: float = 0.01  # floor of a prior covariance's position std
+    min_prior_rot_std_deg: float = 0.5   # floor of a prior covariance's rotation std
+    sigma_max: float = 3.0            # largest noise, in units of the start uncertainty
+    step_damping: float = 0.5         # damping of the noise's success-rule adaptation (smaller: faster)
+    cov_window_steps: int = 15        # the last N steps' candidates of the last stage fit the score landscape
+    cov_temperature: float = 1.0      # covariance = temperature * fit noise * inverse curvature (calibrated)
+    cov_floor_trans_m: float = 0.01   # std floor added to the covariance (the map's own accuracy)
     cov_floor_rot_deg: float = 0.2
-    converge_trans_m: float = 0.25  # converged: best pose stable and spread below these
-    converge_rot_deg: float = 2.5
-    converge_window_steps: int = 5
-    max_score: float = 4.0          # converged also needs score <= this (4 = any score passes)
+    converge_spread_px: float = 2.0   # converged needs the winning beam's noise below this at the last stage (px)
+    max_score: float = 4.0            # converged also needs score <= this (4 = any score passes)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(
@@ -82,17 +96,14 @@ class RefinerConf:
             s.validate(f"stages.{i}")
         if self.beams < 1:
             raise ConfError(f"beams: must be >= 1, got {self.beams!r}")
-        if not 0.0 <= self.decay_floor <= 1.0:
-            raise ConfError(f"decay_floor: must lie in [0, 1], got {self.decay_floor!r}")
-        if not 0.0 < self.prior_scale_min <= self.prior_scale_max:
-            raise ConfError(f"prior_scale_min/max: need 0 < min <= max, got {self.prior_scale_min}, {self.prior_scale_max}")
-        for name in ("cov_floor_trans_m", "cov_floor_rot_deg", "cov_temperature", "converge_trans_m",
-                     "converge_rot_deg"):
-            if not getattr(self, name) > 0:
-                raise ConfError(f"{name}: must be > 0, got {getattr(self, name)!r}")
-        for name in ("pool_every", "cov_window_steps", "converge_window_steps"):
-            if getattr(self, name) < 1:
-                raise ConfError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
+        for name in ("default_trans_std_m", "default_vert_std_m", "default_rot_std_deg", "min_prior_trans_std_m",
+                     "min_prior_rot_std_deg", "sigma_max", "step_damping", "cov_floor_trans_m", "cov_floor_rot_deg",
+                     "cov_temperature", "converge_spread_px"):
+            v = getattr(self, name)
+            if not (v > 0 and v < 1e6):
+                raise ConfError(f"{name}: must be a finite value > 0, got {v!r}")
+        if self.cov_window_steps < 1:
+            raise ConfError(f"cov_window_steps: must be >= 1, got {self.cov_window_steps!r}")
 
     @property
     def total_steps(self) -> int:
@@ -141,39 +152,38 @@ def _as_bool(key: str, value: Any) -> bool:
 
 
 PRESETS: dict[str, RefinerConf] = {
-    # Prior from retrieval: metres and up to tens of degrees off. Deep features first for a wide
-    # basin, then mid, then fine at full working resolution. About 2,000 renders. The vertical
-    # noise is 1/10 of the horizontal in the wide first stage only: later stages must still be
-    # able to remove the height error left by it (at 1/10 the street queries kept 10-15 cm of
-    # vertical error; at about 1/2 they ended at 1-6 cm).
+    # Prior from image retrieval: decimetres to a metre, up to tens of degrees off. Deep
+    # features first for a wide basin, then mid, then fine at twice the working resolution.
     "standalone": RefinerConf(
         stages=(
-            StageConf(steps=20, level="coarse", short_side_px=120, trans_std_m=1.0, vert_std_m=0.1,
-                      rot_max_deg=8.0, kept_per_beam=2, new_per_kept=8, restart_every=10),
-            StageConf(steps=15, level="mid", short_side_px=120, trans_std_m=0.3, vert_std_m=0.1,
-                      rot_max_deg=3.0, kept_per_beam=2, new_per_kept=6),
-            StageConf(steps=15, level="fine", short_side_px=240, trans_std_m=0.08, vert_std_m=0.04,
-                      rot_max_deg=0.8, kept_per_beam=1, new_per_kept=12),
+            StageConf(steps=20, level="coarse", short_side_px=120, candidates_per_beam=12, widen_factor=1.0,
+                      min_steps=5, stop_spread_px=1.5),
+            StageConf(steps=15, level="mid", short_side_px=120, candidates_per_beam=12, widen_factor=2.0,
+                      min_steps=3, stop_spread_px=0.75),
+            StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
+                      min_steps=3, stop_spread_px=0.75),
         ),
-        beams=3, pool_every=10,
+        beams=3,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres.
     "tracking": RefinerConf(
         stages=(
-            StageConf(steps=8, level="mid", short_side_px=120, trans_std_m=0.15, vert_std_m=0.05,
-                      rot_max_deg=2.0, kept_per_beam=2, new_per_kept=8),
-            StageConf(steps=8, level="fine", short_side_px=240, trans_std_m=0.05, vert_std_m=0.02,
-                      rot_max_deg=0.7, kept_per_beam=1, new_per_kept=12),
+            StageConf(steps=8, level="mid", short_side_px=120, candidates_per_beam=12, min_steps=3,
+                      stop_spread_px=0.75),
+            StageConf(steps=8, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
+                      min_steps=3, stop_spread_px=0.75),
         ),
-        beams=2, pool_every=4, converge_trans_m=0.1, converge_rot_deg=1.0,
+        beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     ),
     # Post-processing of an accurate pose (e.g. from a structure-based localizer).
     "refine": RefinerConf(
         stages=(
-            StageConf(steps=5, level="fine", short_side_px=240, trans_std_m=0.05, vert_std_m=0.02,
-                      rot_max_deg=0.5, kept_per_beam=2, new_per_kept=8),
+            StageConf(steps=6, level="mid", short_side_px=120, candidates_per_beam=12, min_steps=3,
+                      stop_spread_px=0.75),
+            StageConf(steps=6, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
+                      min_steps=3, stop_spread_px=0.75),
         ),
-        beams=1, pool_every=5, converge_trans_m=0.1, converge_rot_deg=1.0, converge_window_steps=3,
+        beams=1, default_trans_std_m=0.05, default_vert_std_m=0.02, default_rot_std_deg=2.5,
     ),
 }
 

@@ -1,9 +1,13 @@
-"""Render-and-compare pose refinement: a particle filter with beams (MCLoc, ALGORITHM.md).
+"""Render-and-compare pose refinement with beams of adaptive search (MCLoc, ALGORITHM.md).
 
-Each step perturbs the elite poses of every beam, renders all candidates of all beams in one
-batch, extracts their features in one batch and scores them in one tensor operation against
-the query's features (computed once per level and resolution). Scores are paper eq. 2: the
-mean over pixels of the squared distance of L2-normalised descriptors (lower is better).
+Each step draws candidates around every beam (``search.ESBeam``: noise that adapts its size
+and shape to the scores), renders all candidates of all beams in one batch, extracts their
+features in one batch and scores them in one tensor operation against the query's features
+(computed once per level and resolution). Scores are paper eq. 2: the mean over pixels of the
+squared distance of L2-normalised descriptors (lower is better). Stages go from deep to
+shallow features; the beams stay independent, so that their agreement at the end is
+evidence. The result's covariance and ``converged`` come from the score landscape around the
+winner (``uncertainty``) and from the other beams.
 """
 from __future__ import annotations
 
@@ -14,14 +18,18 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import (Camera, invert_pose, perturb_poses, pose_errors, pose_residuals, up_vector,
-                       validate_covariance, validate_pose)
+from .geometry import (Camera, invert_pose, pose_residuals, up_vector, validate_covariance,
+                       validate_pose)
 from .presets import RefinerConf, get_preset
+from .search import ESBeam
+from .uncertainty import fit_quadratic, landscape_covariance
 
 __all__ = ["RefineError", "RefineResult", "Refiner", "Localizer", "feature_distance", "resize_image",
-           "covariance_from_particles"]
+           "search_space"]
 
 TIMING_KEYS = ("render", "features", "score", "other", "total")
+# 99 % quantile of the chi-square distribution with 6 degrees of freedom.
+_CHI2_6DOF_99 = 16.811893829770927
 
 
 class RefineError(ValueError):
@@ -35,7 +43,11 @@ class RefineResult:
     covariance: (6, 6) row-major over (x, y, z, rot_x, rot_y, rot_z) about the world axes,
     m^2 and rad^2, symmetric positive definite. score: eq. 2 at the last stage's level
     (lower is better); initial_score: the initial pose's score at that same level.
-    timings: seconds per stage of the pipeline (render, features, score, other, total).
+    converged: the search settled, the landscape around the winner curves up in every
+    direction, and no other beam found a comparable minimum elsewhere; ``reason`` says which
+    test failed. quality: in [0, 1], the share of beams whose result agrees with the winner's.
+    steps: steps run (early stops included). timings: seconds per part of the pipeline.
+    diagnostics: per-stage steps and spreads, the landscape fit, the beams' results.
     """
 
     world_from_cam: np.ndarray
@@ -49,6 +61,8 @@ class RefineResult:
     particles: np.ndarray
     reason: str = ""
     history: list[float] = field(default_factory=list)
+    quality: float = 0.0
+    diagnostics: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         from .queries import pose_to_json
@@ -60,10 +74,12 @@ class RefineResult:
             "initial_score": float(self.initial_score),
             "converged": bool(self.converged),
             "reason": self.reason,
+            "quality": float(self.quality),
             "steps": int(self.steps),
             "candidates": int(self.n_candidates),
             "seconds": float(self.timings["total"]),
             "timings": {k: float(v) for k, v in self.timings.items()},
+            "diagnostics": self.diagnostics,
         }
 
 
@@ -87,26 +103,30 @@ def feature_distance(query, candidates):
     return 2.0 - 2.0 * dots / hw
 
 
-def covariance_from_particles(
-    poses: np.ndarray, scores: np.ndarray, best: np.ndarray, temperature: float,
-    floor_trans_m: float, floor_rot_rad: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Score-weighted spread of particles (N, 4, 4) around ``best`` (4, 4) -> (6, 6)
-    covariance with a diagonal floor (SPD), and the same without the floor.
-
-    Weights are exp(-(s - s_min) / (temperature * spread)), spread being the median score
-    excess of the sample, so the covariance does not depend on the score's absolute scale.
-    """
-    r = pose_residuals(poses, best[None])  # (N, 6)
-    excess = np.asarray(scores, dtype=float) - float(np.min(scores))
-    spread = float(np.median(excess))
-    w = np.exp(-excess / max(temperature * spread, 1e-12))
-    w /= w.sum()
-    raw = (r * w[:, None]).T @ r
-    raw = 0.5 * (raw + raw.T)
-    floor = np.diag([floor_trans_m**2] * 3 + [floor_rot_rad**2] * 3)
-    cov = raw + floor
-    return 0.5 * (cov + cov.T), raw
+def search_space(conf: RefinerConf, prior_cov: np.ndarray | None, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Units and initial shape of the search: ``scale`` (6,) per-component std of the start
+    uncertainty (m, rad) and ``corr`` (6, 6) its correlation matrix. Without a prior
+    covariance: the preset's defaults, vertical std along ``up``; with one: its stds (floored
+    at the conf's minima) and correlations."""
+    u = np.asarray(up, dtype=float) / np.linalg.norm(up)
+    if prior_cov is None:
+        P_up = np.outer(u, u)
+        cov_t = conf.default_trans_std_m ** 2 * (np.eye(3) - P_up) + conf.default_vert_std_m ** 2 * P_up
+        C = np.zeros((6, 6))
+        C[:3, :3] = cov_t
+        C[3:, 3:] = np.deg2rad(conf.default_rot_std_deg) ** 2 * np.eye(3)
+    else:
+        C = 0.5 * (np.asarray(prior_cov, dtype=float) + np.asarray(prior_cov, dtype=float).T)
+    floor = np.array([conf.min_prior_trans_std_m] * 3 + [np.deg2rad(conf.min_prior_rot_std_deg)] * 3)
+    std = np.sqrt(np.maximum(np.diag(C), 0.0))
+    scale = np.maximum(std, floor)
+    corr = C / np.outer(np.maximum(std, 1e-300), np.maximum(std, 1e-300))
+    corr = np.where(np.outer(std > 0, std > 0), corr, 0.0)
+    np.fill_diagonal(corr, 1.0)
+    # Keep it positive definite (a prior with perfectly correlated components).
+    w, V = np.linalg.eigh(0.5 * (corr + corr.T))
+    corr = (V * np.maximum(w, 1e-3)) @ V.T
+    return scale, corr
 
 
 class Refiner:
@@ -146,6 +166,18 @@ class Refiner:
         self._n += len(world_from_cam)
         return scores
 
+    def _scene_depth(self, world_from_cam: np.ndarray, cam: Camera) -> float:
+        """Median depth (m) of the mesh seen from ``world_from_cam``: turns pose noise into
+        pixels for the stop rule. Half the mesh's extent where nothing is seen."""
+        t0 = time.perf_counter()
+        out = self.renderer.render(invert_pose(world_from_cam[None]), cam, depth=True)
+        self._t["render"] += time.perf_counter() - t0
+        hit = out.depth[0][out.mask[0]]
+        if hit.size:
+            return float(np.median(hit))
+        bounds = np.asarray(getattr(self.renderer, "bounds", [[-1.0] * 3, [1.0] * 3]), dtype=float)
+        return max(0.5 * float(np.linalg.norm(bounds[1] - bounds[0])), 0.1)
+
     # -- main loop ----------------------------------------------------------------------
     def refine(
         self,
@@ -159,116 +191,127 @@ class Refiner:
     ) -> RefineResult:
         """Refine ``world_from_cam_init`` (4, 4) for ``image`` (H, W, 3) uint8 RGB.
 
-        ``prior_cov`` (6, 6), when given and ``conf.prior_scaled_noise``, rescales the
-        stages' noise to the prior's uncertainty. Raises RefineError on bad input.
+        ``prior_cov`` (6, 6): the start's uncertainty (same convention as the result's
+        covariance); without it the preset's default uncertainty. ``up``: the scene's
+        vertical axis (name or (3,) vector). Raises RefineError on bad input.
         """
         conf = get_preset(conf) if isinstance(conf, str) else conf
         T0 = _check_inputs(image, camera, world_from_cam_init, prior_cov)
         up_v = up_vector(up) if isinstance(up, str) else np.asarray(up, dtype=float)
-        k_t, k_r = _noise_scales(conf, prior_cov, up_v)
+        scale, corr = search_space(conf, prior_cov, up_v)
         rng = np.random.default_rng(seed)
         self._t = dict.fromkeys(TIMING_KEYS, 0.0)
         self._n = 0
         t_start = time.perf_counter()
         cache: dict = {}
-        B = conf.beams
-        elites = scores = None
-        best_history: list[np.ndarray] = []
-        score_history: list[float] = []
-        cov_poses: list[np.ndarray] = []
-        cov_scores: list[np.ndarray] = []
-        initial_score = float("nan")
+        st0 = conf.stages[0]
+        beams = [ESBeam(T0, scale, corr, 1.0, st0.candidates_per_beam, np.random.default_rng(rng.integers(2 ** 63)),
+                        conf.sigma_max, conf.step_damping) for _ in range(conf.beams)]
+        depth_m = self._scene_depth(T0, camera.with_short_side(st0.short_side_px))
         last = len(conf.stages) - 1
+        history: list[float] = []
+        stages: list[dict[str, Any]] = []
+        window: list[tuple[np.ndarray, np.ndarray]] = []  # per step: (B, lam, 4, 4) poses, (B, lam) scores
+        initial_score = float("nan")
+        steps_run = 0
 
         for si, st in enumerate(conf.stages):
             cam = camera.with_short_side(st.short_side_px)
             query = self._query_features(image, cam, st.level, cache)
-            M, K = st.kept_per_beam, st.new_per_kept
-            # (Re-)score the elites at this stage's level and resolution; the last stage also
-            # scores the initial pose so that the final and initial scores compare.
-            if elites is None:
-                s0 = self._score(T0[None], cam, st.level, query)
-                elites = np.broadcast_to(T0, (B, M, 4, 4)).copy()
-                scores = np.full((B, M), s0[0])
-                if si == last:
-                    initial_score = float(s0[0])
-            else:
-                flat = elites.reshape(-1, 4, 4)
-                extra = [T0[None]] if si == last else []
-                s = self._score(np.concatenate([flat] + extra), cam, st.level, query)
-                if si == last:
-                    initial_score = float(s[-1])
-                    s = s[:-1]
-                elites, scores = _keep_best(elites, s.reshape(elites.shape[:2]), M)
-            cycle = st.restart_every or st.steps
+            # Re-score every beam's best pose at this level and resolution (and the initial pose
+            # in the last stage, so that the final and initial scores compare).
+            poses = [T0] if si == 0 else [b.best_pose for b in beams]
+            if si == last and si > 0:
+                poses.append(T0)
+            s = self._score(np.stack(poses), cam, st.level, query)
+            if si == last:
+                initial_score = float(s[-1])
+            for i, b in enumerate(beams):
+                b.move_to(b.best_pose if si else T0, float(s[i] if si else s[0]))
+                b.reset_paths()
+                b.set_population(st.candidates_per_beam)
+                if si:
+                    b.widen(st.widen_factor)
             for step in range(st.steps):
-                f = max(conf.decay_floor, 1.0 - (step % cycle) / cycle)
-                parents = np.repeat(elites, K, axis=1).reshape(-1, 4, 4)
-                children = perturb_poses(parents, rng, st.trans_std_m * f * k_t, st.vert_std_m * f * k_t,
-                                         st.rot_max_deg * f * k_r, up_v)
-                cs = self._score(children, cam, st.level, query)
-                all_p = np.concatenate([elites, children.reshape(B, M * K, 4, 4)], axis=1)
-                all_s = np.concatenate([scores, cs.reshape(B, M * K)], axis=1)
-                elites, scores = _keep_best(all_p, all_s, M)
-                if B > 1 and ((step + 1) % conf.pool_every == 0 or step == st.steps - 1):
-                    _pool(elites, scores)
-                b = np.unravel_index(np.argmin(scores), scores.shape)
-                best_history.append(elites[b].copy())
-                score_history.append(float(scores[b]))
-                if si == last and step >= st.steps - conf.cov_window_steps:
-                    cov_poses.append(children)
-                    cov_scores.append(cs)
+                cands = np.stack([b.ask() for b in beams])  # (B, lam, 4, 4)
+                cs = self._score(cands.reshape(-1, 4, 4), cam, st.level, query).reshape(len(beams), -1)
+                for b, c, sc in zip(beams, cands, cs):
+                    b.tell(c, sc)
+                steps_run += 1
+                history.append(min(b.best_score for b in beams))
+                if si == last:
+                    window.append((cands, cs))
+                spreads = [b.spread_px(cam.fx, depth_m) for b in beams]
+                if st.stop_spread_px > 0 and step + 1 >= st.min_steps and max(spreads) < st.stop_spread_px:
+                    break
+            stages.append({"level": st.level, "short_side_px": st.short_side_px, "steps": step + 1,
+                           "spread_px": [round(v, 3) for v in spreads],
+                           "best_scores": [round(b.best_score, 5) for b in beams]})
 
-        b = np.unravel_index(np.argmin(scores), scores.shape)
-        best = elites[b].copy()
-        cov, raw = covariance_from_particles(
-            np.concatenate(cov_poses), np.concatenate(cov_scores), best, conf.cov_temperature,
-            conf.cov_floor_trans_m, np.deg2rad(conf.cov_floor_rot_deg))
-        converged, reason = _convergence(conf, best_history, raw, float(scores[b]), best, cov)
+        cam = camera.with_short_side(conf.stages[-1].short_side_px)
+        judged = _judge(conf, beams, window[-conf.cov_window_steps:], scale, cam, depth_m)
         self._t["total"] = time.perf_counter() - t_start
         self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
+        judged["diagnostics"].update({"stages": stages, "scene_depth_m": depth_m})
         return RefineResult(
-            world_from_cam=best, covariance=cov, score=float(scores[b]), initial_score=initial_score,
-            converged=converged, steps=conf.total_steps, n_candidates=self._n, timings=dict(self._t),
-            particles=elites.reshape(-1, 4, 4).copy(), reason=reason, history=score_history,
+            world_from_cam=judged["pose"], covariance=judged["cov"], score=judged["score"],
+            initial_score=initial_score, converged=judged["converged"], steps=steps_run, n_candidates=self._n,
+            timings=dict(self._t), particles=np.stack([b.best_pose for b in beams]), reason=judged["reason"],
+            history=history, quality=judged["quality"], diagnostics=judged["diagnostics"],
         )
 
 
-def _keep_best(poses: np.ndarray, scores: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per beam, the M lowest-scoring of (B, N, 4, 4) poses; ties resolved by order."""
-    idx = np.argsort(scores, axis=1, kind="stable")[:, :M]
-    if idx.shape[1] < M:  # fewer candidates than elites wanted: repeat the best
-        idx = np.concatenate([idx, np.repeat(idx[:, :1], M - idx.shape[1], axis=1)], axis=1)
-    return (np.take_along_axis(poses, idx[:, :, None, None], axis=1),
-            np.take_along_axis(scores, idx, axis=1))
-
-
-def _pool(elites: np.ndarray, scores: np.ndarray) -> None:
-    """Pool the beams: the worst beam dies and is re-seeded from the best one (in place)."""
-    best_per_beam = scores.min(axis=1)
-    order = np.argsort(best_per_beam, kind="stable")
-    best, worst = order[0], order[-1]
-    if best_per_beam[worst] > best_per_beam[best]:
-        elites[worst] = elites[best]
-        scores[worst] = scores[best]
-
-
-def _convergence(conf: RefinerConf, best_history, raw_cov, score, best, cov) -> tuple[bool, str]:
-    if not (np.all(np.isfinite(best)) and np.all(np.isfinite(cov))):
-        return False, "non-finite pose or covariance"
-    if np.min(np.linalg.eigvalsh(cov)) <= 0:
-        return False, "covariance not positive definite"
-    w = min(conf.converge_window_steps, len(best_history) - 1)
-    dt, dr = pose_errors(best_history[-1 - w], best_history[-1]) if w > 0 else (0.0, 0.0)
-    if dt > conf.converge_trans_m or dr > conf.converge_rot_deg:
-        return False, f"still moving: {dt:.3f} m / {dr:.2f} deg over the last {w} steps"
-    pos_std = float(np.sqrt(max(np.linalg.eigvalsh(raw_cov[:3, :3]).max(), 0.0)))
-    rot_std = float(np.rad2deg(np.sqrt(max(np.linalg.eigvalsh(raw_cov[3:, 3:]).max(), 0.0))))
-    if pos_std > conf.converge_trans_m or rot_std > conf.converge_rot_deg:
-        return False, f"particles spread: {pos_std:.3f} m / {rot_std:.2f} deg"
+def _judge(conf: RefinerConf, beams: list[ESBeam], window, scale: np.ndarray, cam: Camera,
+           depth_m: float) -> dict[str, Any]:
+    """Winner, covariance, converged, reason and quality from the beams and the last stage's
+    candidates (``window``: per step (B, lam, 4, 4) poses and (B, lam) scores)."""
+    w = int(np.argmin([b.best_score for b in beams]))
+    win = beams[w]
+    best = win.best_pose.copy()
+    floor = np.diag([conf.cov_floor_trans_m ** 2] * 3 + [np.deg2rad(conf.cov_floor_rot_deg) ** 2] * 3)
+    start_cov = np.outer(scale, scale)  # the start uncertainty's variances (diagonal cap)
+    diag: dict[str, Any] = {"winner": w}
+    poses = np.concatenate([p[w] for p, _ in window]) if window else np.zeros((0, 4, 4))
+    scores = np.concatenate([s[w] for _, s in window]) if window else np.zeros(0)
+    fit = fit_quadratic(pose_residuals(poses, best[None]), scores, np.sqrt(np.diag(win.sampling_cov())) + 1e-12)
+    reasons = []
+    if fit is None:
+        cov = floor + np.diag(np.diag(start_cov))
+        reasons.append("too few samples to fit the score landscape")
+    else:
+        cov = landscape_covariance(fit, conf.cov_temperature, np.diag(np.diag(start_cov))) + floor
+        diag["fit"] = {"sigma_res": fit.sigma_res, "pd": fit.pd, "n": fit.n,
+                       "curvature_eig": [float(v) for v in np.linalg.eigvalsh(fit.H)],
+                       "r_min": [float(v) for v in fit.r_min]}
+        if not fit.pd:
+            reasons.append("the score landscape does not curve up in every direction")
+    spread = win.spread_px(cam.fx, depth_m)
+    diag["spread_px"] = spread
+    if spread > conf.converge_spread_px:
+        reasons.append(f"still searching: noise {spread:.2f} px > {conf.converge_spread_px} px")
+    # The other beams: agreement is evidence; a comparable minimum elsewhere is ambiguity.
+    cov_inv = np.linalg.inv(cov)
+    agree, others = 1, []
+    noise = fit.sigma_res if fit is not None else 0.0
+    for i, b in enumerate(beams):
+        if i == w:
+            continue
+        r = pose_residuals(b.best_pose, best)
+        d2 = float(r @ cov_inv @ r)
+        ds = b.best_score - win.best_score
+        others.append({"d2": d2, "dscore": ds})
+        if d2 <= _CHI2_6DOF_99:
+            agree += 1
+        elif ds <= 2.0 * noise:
+            reasons.append(f"beam {i} found a comparable minimum {np.linalg.norm(r[:3]):.3f} m / "
+                           f"{np.rad2deg(np.linalg.norm(r[3:])):.2f} deg away (score +{ds:.4f})")
+    diag["beams"] = others
+    score = win.best_score
     if score > conf.max_score:
-        return False, f"score {score:.4f} above max_score {conf.max_score}"
-    return True, ""
+        reasons.append(f"score {score:.4f} above max_score {conf.max_score}")
+    cov = validate_covariance(0.5 * (cov + cov.T), "result covariance", error=RefineError)
+    return {"pose": best, "cov": cov, "score": float(score), "converged": not reasons,
+            "reason": "; ".join(reasons), "quality": agree / len(beams), "diagnostics": diag}
 
 
 def _check_inputs(image, camera: Camera, T, prior_cov) -> np.ndarray:
@@ -282,24 +325,6 @@ def _check_inputs(image, camera: Camera, T, prior_cov) -> np.ndarray:
     if prior_cov is not None:
         validate_covariance(prior_cov, "prior covariance", rtol=1e-9, error=RefineError)
     return T
-
-
-def _noise_scales(conf: RefinerConf, prior_cov, up: np.ndarray) -> tuple[float, float]:
-    """Factors on the stages' translation and rotation noise from the prior's uncertainty:
-    horizontal position std vs the first stage's trans_std_m, rms rotation angle vs its
-    rot_max_deg; (1, 1) without a prior covariance."""
-    if prior_cov is None or not conf.prior_scaled_noise:
-        return 1.0, 1.0
-    C = np.asarray(prior_cov, dtype=float)
-    u = up / np.linalg.norm(up)
-    P = np.eye(3) - np.outer(u, u)
-    sig_h = float(np.sqrt(np.trace(P @ C[:3, :3] @ P) / 2.0))
-    rot_rms_deg = float(np.rad2deg(np.sqrt(np.trace(C[3:, 3:]))))
-    st = conf.stages[0]
-    lo, hi = conf.prior_scale_min, conf.prior_scale_max
-    k_t = float(np.clip(sig_h / st.trans_std_m, lo, hi)) if st.trans_std_m > 0 else 1.0
-    k_r = float(np.clip(rot_rms_deg / st.rot_max_deg, lo, hi)) if st.rot_max_deg > 0 else 1.0
-    return k_t, k_r
 
 
 class Localizer:

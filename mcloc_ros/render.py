@@ -260,13 +260,14 @@ class Renderer:
         self._size = (width, height)
 
     # -- rendering ---------------------------------------------------------------------------
-    def render(self, cam_from_world: np.ndarray, camera: Camera) -> RenderOutput:
+    def render(self, cam_from_world: np.ndarray, camera: Camera, depth: bool = True) -> RenderOutput:
         """Render N views.
 
         cam_from_world: (N, 4, 4) or (4, 4), OpenCV camera axes (x right, y down, z forward),
         world units. camera: pinhole intrinsics and image size (OpenCV pixel convention).
         Returns RenderOutput with rgb (N, H, W, 3) uint8, depth (N, H, W) float32 and the
-        coverage mask (N, H, W) bool (depth > 0).
+        coverage mask (N, H, W) bool (depth > 0). ``depth``: whether the caller needs the
+        depth (pyrender reads it back in any case, to make the mask).
         """
         self._check_thread("render")
         T = np.asarray(cam_from_world, dtype=float)
@@ -286,7 +287,7 @@ class Renderer:
         world_from_cam_gl = opengl_from_opencv_pose(invert_pose(T))
         n = T.shape[0]
         rgb = np.empty((n, h, w, 3), dtype=np.uint8)
-        depth = np.empty((n, h, w), dtype=np.float32)
+        depth_out = np.empty((n, h, w), dtype=np.float32)
         for i in range(n):
             pose = world_from_cam_gl[i]
             self._scene.set_pose(self._cam_node, pose)
@@ -298,8 +299,8 @@ class Renderer:
             except Exception as err:
                 raise RendererError(f"rendering failed: {type(err).__name__}: {err}") from err
             rgb[i] = color
-            depth[i] = d
-        return RenderOutput(rgb, depth, depth > 0)
+            depth_out[i] = d
+        return RenderOutput(rgb, depth_out, depth_out > 0)
 
     # -- lifetime ----------------------------------------------------------------------------
     def close(self) -> None:

@@ -1,0 +1,139 @@
+"""Truth on real photos (issue 7): accuracy, honesty of `converged` and covariance calibration.
+
+Runs one refiner configuration over query sets (queries.json files written by
+``mcloc make-queries`` or ``mcloc make-scene``) and prints, per set: median errors, recall at
+(5 cm, 5 deg) and (10 cm, 5 deg), how many results are flagged converged, how many of the
+failures (error > 10 cm or > 5 deg) are flagged not converged, how many converged results
+ended farther from the truth than they started, the share of converged results whose error
+lies inside the 95 % ellipsoid of their covariance (6 dof), and time per query. With
+``--diagnose`` it also scores the true pose and the found pose at every feature level (the
+evidence for "score wrong" vs "search wrong").
+
+    python benchmarks/bench_truth.py --set sun3d:MESH.ply:q/queries_nocov.json [--set ...]
+        [--preset standalone] [--set-key stages.0.steps=10] [--n 10] [--json out.json] [--diagnose]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mcloc_ros.geometry import pose_errors
+from mcloc_ros.metrics import CHI2_6DOF_95, mahalanobis_sq
+from mcloc_ros.presets import get_preset
+from mcloc_ros.queries import load_image, load_queries
+from mcloc_ros.refiner import Localizer
+
+FAIL_M, FAIL_DEG = 0.10, 5.0
+
+
+def summarize(rows: list[dict]) -> dict:
+    t0 = np.array([r["t0"] for r in rows])
+    t1, r1 = np.array([r["t1"] for r in rows]), np.array([r["r1"] for r in rows])
+    conv = np.array([r["converged"] for r in rows])
+    d2 = np.array([r["d2"] for r in rows])
+    fail = (t1 > FAIL_M) | (r1 > FAIL_DEG)
+    return {
+        "n": len(rows),
+        "median_t_m": float(np.median(t1)), "median_r_deg": float(np.median(r1)),
+        "recall_5cm_5deg": float(np.mean((t1 <= 0.05) & (r1 <= 5.0))),
+        "recall_10cm_5deg": float(np.mean((t1 <= 0.10) & (r1 <= 5.0))),
+        "converged": int(conv.sum()),
+        "failures": int(fail.sum()), "failures_flagged": int((fail & ~conv).sum()),
+        "converged_farther": int((conv & (t1 > t0)).sum()),
+        "calib_converged": float(np.mean(d2[conv] <= CHI2_6DOF_95)) if conv.any() else float("nan"),
+        "calib_all": float(np.mean(d2 <= CHI2_6DOF_95)),
+        "median_s": float(np.median([r["seconds"] for r in rows])),
+    }
+
+
+def diagnose(loc: Localizer, image, camera, found, gt, conf) -> dict:
+    """Score of the true and the found pose at each stage's level and resolution."""
+    from mcloc_ros.geometry import invert_pose
+    from mcloc_ros.refiner import feature_distance, resize_image
+
+    ref = loc.refiner
+    out = {}
+    for st in conf.stages:
+        cam = camera.with_short_side(st.short_side_px)
+        q = ref.extractor.extract(resize_image(image, cam.width, cam.height)[None], st.level)[0]
+        ren = ref.renderer.render(invert_pose(np.stack([gt, found])), cam)
+        f = ref.extractor.extract(ren.rgb, st.level)
+        s = feature_distance(q, f).cpu().numpy()
+        out[f"{st.level}@{st.short_side_px}"] = {"gt": float(s[0]), "found": float(s[1])}
+    return out
+
+
+def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag: bool, desc: str) -> list[dict]:
+    queries = load_queries(qpath)[: n or None]
+    rows = []
+    for i, q in enumerate(tqdm(queries, desc=desc, unit="query", leave=False)):
+        image = load_image(q.image, q.camera)
+        pc = q.extra.get("prior_covariance")
+        pc = None if pc is None else np.asarray(pc, dtype=float).reshape(6, 6)
+        up = q.extra.get("up_axis", "z")
+        t_start = time.perf_counter()
+        res = loc.refine(image, q.camera, q.world_from_cam, conf, seed=seed + i, prior_cov=pc, up=up)
+        secs = time.perf_counter() - t_start
+        gt = q.gt_world_from_cam
+        t0, r0 = pose_errors(q.world_from_cam, gt)
+        t1, r1 = pose_errors(res.world_from_cam, gt)
+        d2 = float(mahalanobis_sq(res.world_from_cam[None], gt[None], res.covariance[None])[0])
+        row = {"name": q.extra.get("name", str(i)), "t0": float(t0), "r0": float(r0), "t1": float(t1),
+               "r1": float(r1), "converged": bool(res.converged), "reason": res.reason, "d2": d2,
+               "std_t_m": float(np.sqrt(np.trace(res.covariance[:3, :3]))),
+               "std_r_deg": float(np.rad2deg(np.sqrt(np.trace(res.covariance[3:, 3:])))),
+               "score": res.score, "initial_score": res.initial_score, "seconds": secs,
+               "extra": {k: v for k, v in res.to_json().items() if k in ("quality", "diagnostics")}}
+        if do_diag:
+            row["diag"] = diagnose(loc, image, q.camera, res.world_from_cam, gt, conf)
+        rows.append(row)
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--set", dest="sets", action="append", required=True,
+                   help="NAME:MESH:QUERIES_JSON (repeatable)")
+    p.add_argument("--preset", default="standalone")
+    p.add_argument("--set-key", action="append", default=[], help="refiner override KEY=VALUE (repeatable)")
+    p.add_argument("--n", type=int, default=None, help="first N queries of each set")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--diagnose", action="store_true", help="score the true and found poses per level")
+    p.add_argument("--rows", action="store_true", help="print every query's row")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args()
+    conf = get_preset(args.preset)
+    if args.set_key:
+        conf = conf.replace_flat(dict(kv.split("=", 1) for kv in args.set_key))
+    locs: dict[str, Localizer] = {}
+    report = {"preset": args.preset, "overrides": args.set_key, "sets": {}}
+    for spec in args.sets:
+        name, mesh, qpath = spec.split(":")
+        loc = locs.setdefault(mesh, Localizer(mesh))
+        rows = run_set(loc, Path(qpath), conf, args.n, args.seed, args.diagnose, name)
+        s = summarize(rows)
+        report["sets"][name] = {"summary": s, "rows": rows}
+        print(f"{name:28s} med {100 * s['median_t_m']:5.1f} cm {s['median_r_deg']:5.2f} deg | R5 {s['recall_5cm_5deg']:4.0%}"
+              f" R10 {s['recall_10cm_5deg']:4.0%} | conv {s['converged']:2d}/{s['n']} fail {s['failures']} "
+              f"(flagged {s['failures_flagged']}) farther {s['converged_farther']} | calib conv "
+              f"{s['calib_converged']:.2f} all {s['calib_all']:.2f} | {s['median_s']:.1f} s", flush=True)
+        if args.rows:
+            for r in rows:
+                d = " ".join(f"{k} {v['gt']:.3f}/{v['found']:.3f}" for k, v in r.get("diag", {}).items())
+                print(f"   {r['name']:14s} {100 * r['t0']:5.1f}->{100 * r['t1']:5.1f} cm {r['r0']:5.1f}->{r['r1']:5.2f} deg"
+                      f" conv {int(r['converged'])} std {100 * r['std_t_m']:4.1f} cm {r['std_r_deg']:4.2f} deg"
+                      f" d2 {r['d2']:7.1f} {r['reason'][:40]} {d}", flush=True)
+    for loc in locs.values():
+        loc.close()
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
