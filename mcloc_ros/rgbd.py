@@ -1,15 +1,26 @@
-"""Posed RGB-D frames in the SUN3D / 3DMatch layout and their TSDF fusion into a mesh.
+"""Posed RGB-D frames in the SUN3D / 3DMatch and the TUM RGB-D layouts, and their TSDF fusion.
 
-Layout: a folder of ``frame-XXXXXX.color.png`` (RGB), ``frame-XXXXXX.depth.png`` (uint16,
-millimetres, 0 = no reading) and ``frame-XXXXXX.pose.txt`` (4x4 world_from_cam, metres,
-OpenCV camera axes), plus a 3x3 intrinsics text file shared by colour and depth.
+Layouts (:func:`detect_layout` tells them apart from the folder's files):
+
+* ``sun3d``: a folder of ``frame-XXXXXX.color.png`` (RGB), ``frame-XXXXXX.depth.png``
+  (uint16, millimetres, 0 = no reading) and ``frame-XXXXXX.pose.txt`` (4x4 world_from_cam,
+  metres, OpenCV camera axes); 30 Hz, frame numbers consecutive, stamps = number / rate;
+  ``camera-intrinsics.txt`` (3x3 K, colour = depth) in the folder or beside it.
+* ``tum``: ``rgb.txt`` and ``depth.txt`` (``stamp path`` per line, ``#`` comments),
+  ``groundtruth.txt`` (``stamp tx ty tz qx qy qz qw``, world_from_cam of the colour camera,
+  OpenCV axes), depth PNGs at 5000 units per metre registered to colour, and
+  ``camera-intrinsics.txt`` in the folder. Colour and depth are associated by nearest stamp
+  (one to one, within ``max_dt_s``); ground truth is interpolated to the colour stamps
+  (linear position, slerp rotation); frames without depth, outside the ground truth's span or
+  across a gap of it are dropped and counted (:attr:`RGBDSequence.stats`).
+
 Fusion uses Open3D (optional extra, imported lazily) with a ``UniformTSDFVolume``; its
 ``ScalableTSDFVolume`` returned empty meshes on the development machine.
 """
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -18,8 +29,20 @@ import numpy as np
 __all__ = [
     "RGBDError",
     "Open3DMissingError",
+    "LAYOUTS",
+    "SUN3D_RATE_HZ",
+    "SUN3D_DEPTH_UNITS_PER_M",
+    "TUM_DEPTH_UNITS_PER_M",
     "RGBDFrame",
+    "RGBDSequence",
+    "detect_layout",
+    "load_sequence",
     "list_frames",
+    "default_intrinsics",
+    "read_stamped_list",
+    "associate_stamps",
+    "read_tum_groundtruth",
+    "interpolate_poses",
     "read_intrinsics",
     "read_pose",
     "read_depth_m",
@@ -34,9 +57,16 @@ __all__ = [
     "mesh_alignment",
 ]
 
-_FRAME_RE = re.compile(r"^(frame-\d+)\.color\.png$")
+_FRAME_RE = re.compile(r"^(frame-(\d+))\.color\.png$")
 # Largest voxel grid side accepted (a uniform volume holds side^3 voxels of ~20 bytes).
 MAX_GRID_SIDE = 640
+LAYOUTS = ("sun3d", "tum")
+# SUN3D was captured with an ASUS Xtion at its nominal 30 Hz; frame numbers are consecutive.
+SUN3D_RATE_HZ = 30.0
+SUN3D_DEPTH_UNITS_PER_M = 1000.0
+TUM_DEPTH_UNITS_PER_M = 5000.0
+_TUM_FILES = ("rgb.txt", "depth.txt", "groundtruth.txt")
+INTRINSICS_NAME = "camera-intrinsics.txt"
 
 
 class RGBDError(ValueError):
@@ -49,43 +79,94 @@ class Open3DMissingError(ImportError):
 
 @dataclass(frozen=True)
 class RGBDFrame:
-    """One posed RGB-D frame on disk; ``name`` is e.g. ``frame-003160``."""
+    """One posed RGB-D frame on disk.
+
+    ``name``: SUN3D ``frame-003160``, TUM the colour image's stamp as written (``1341841873.273798``).
+    ``index``: SUN3D frame number, TUM line of the colour image among rgb.txt's entries.
+    ``stamp_s``: seconds (SUN3D number / rate, TUM the colour stamp). The pose is read from
+    ``pose_path`` (SUN3D) or held as ``pose_pq`` = (tx, ty, tz, qx, qy, qz, qw) (TUM, interpolated).
+    """
 
     name: str
     color_path: Path
     depth_path: Path
-    pose_path: Path
-
-    @property
-    def index(self) -> int:
-        """Frame number in the original sequence (the digits of the name)."""
-        return int(self.name.split("-")[-1])
+    index: int
+    stamp_s: float
+    depth_units_per_m: float = SUN3D_DEPTH_UNITS_PER_M
+    pose_path: Path | None = None
+    pose_pq: tuple[float, ...] | None = None
+    depth_stamp_s: float | None = None
 
     def world_from_cam(self) -> np.ndarray:
         """(4, 4) world_from_cam, OpenCV axes, metres."""
+        if self.pose_pq is not None:
+            from .geometry import pose_from_pq
+
+            a = np.asarray(self.pose_pq, dtype=float)
+            return pose_from_pq(a[:3], a[3:])
+        if self.pose_path is None:
+            raise RGBDError(f"frame {self.name}: no pose")
         return read_pose(self.pose_path)
 
     def depth_m(self) -> np.ndarray:
         """(H, W) float32 depth in metres along the optical axis, 0 = invalid."""
-        return read_depth_m(self.depth_path)
+        return read_depth_m(self.depth_path, self.depth_units_per_m)
 
     def color(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB."""
         return read_color(self.color_path)
 
 
-def list_frames(frames_dir: str | Path) -> list[RGBDFrame]:
-    """All frames of a SUN3D-layout folder, sorted by name; every frame needs all three files."""
+@dataclass
+class RGBDSequence:
+    """The usable frames of a folder, sorted by stamp. ``stats``: counts of what was read and
+    dropped (TUM: ``n_rgb``, ``n_depth``, ``no_depth``, ``outside_ground_truth``,
+    ``ground_truth_gap``, ``n_frames``; SUN3D: ``n_frames``)."""
+
+    layout: str
+    root: Path
+    frames: list[RGBDFrame]
+    intrinsics: Path | None
+    stats: dict = field(default_factory=dict)
+
+
+def detect_layout(frames_dir: str | Path) -> str:
+    """'tum' when the folder holds rgb.txt, depth.txt and groundtruth.txt, 'sun3d' when it
+    holds frame-XXXXXX.color.png files; RGBDError naming the folder otherwise."""
     d = Path(frames_dir)
     if not d.is_dir():
         raise RGBDError(f"frames folder '{d}' does not exist or is not a folder")
+    have_tum = [n for n in _TUM_FILES if (d / n).is_file()]
+    if len(have_tum) == len(_TUM_FILES):
+        return "tum"
+    if any(_FRAME_RE.match(p.name) for p in d.iterdir()):
+        return "sun3d"
+    if have_tum:
+        missing = [n for n in _TUM_FILES if n not in have_tum]
+        raise RGBDError(f"'{d}' looks like a TUM RGB-D folder ({', '.join(have_tum)}) but lacks {', '.join(missing)}")
+    raise RGBDError(f"'{d}' is neither a SUN3D folder (no 'frame-XXXXXX.color.png' files) nor a TUM RGB-D "
+                    f"folder (no {' / '.join(_TUM_FILES)})")
+
+
+def default_intrinsics(frames_dir: str | Path) -> Path | None:
+    """``camera-intrinsics.txt`` in the folder (TUM, or SUN3D copied together), else beside
+    it (the SUN3D data of this project: one K for both fragments); None if neither exists."""
+    d = Path(frames_dir)
+    for p in (d / INTRINSICS_NAME, d.parent / INTRINSICS_NAME):
+        if p.is_file():
+            return p
+    return None
+
+
+def _sun3d_frames(d: Path, rate_hz: float) -> list[RGBDFrame]:
     frames = []
     for p in sorted(d.iterdir()):
         m = _FRAME_RE.match(p.name)
         if not m:
             continue
-        name = m.group(1)
-        f = RGBDFrame(name, p, d / f"{name}.depth.png", d / f"{name}.pose.txt")
+        name, num = m.group(1), int(m.group(2))
+        f = RGBDFrame(name, p, d / f"{name}.depth.png", num, num / rate_hz, SUN3D_DEPTH_UNITS_PER_M,
+                      pose_path=d / f"{name}.pose.txt")
         for q in (f.depth_path, f.pose_path):
             if not q.is_file():
                 raise RGBDError(f"frame {name}: missing file '{q}'")
@@ -93,6 +174,199 @@ def list_frames(frames_dir: str | Path) -> list[RGBDFrame]:
     if not frames:
         raise RGBDError(f"no 'frame-XXXXXX.color.png' files in '{d}'")
     return frames
+
+
+def read_stamped_list(path: str | Path) -> tuple[np.ndarray, list[str], list[str]]:
+    """TUM ``rgb.txt`` / ``depth.txt``: ((N,) stamps in s, stamps as written, relative paths);
+    ``#`` lines and blank lines skipped; RGBDError naming file and line otherwise."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise RGBDError(f"cannot read '{path}': {err}") from err
+    stamps, raw, files = [], [], []
+    for i, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise RGBDError(f"{path}:{i}: expected 'timestamp path', got {line!r}")
+        try:
+            s = float(parts[0])
+        except ValueError as err:
+            raise RGBDError(f"{path}:{i}: timestamp {parts[0]!r} is not a number") from err
+        if not np.isfinite(s):
+            raise RGBDError(f"{path}:{i}: timestamp {parts[0]!r} is not finite")
+        stamps.append(s)
+        raw.append(parts[0])
+        files.append(parts[1])
+    if not stamps:
+        raise RGBDError(f"'{path}' lists no images")
+    return np.asarray(stamps, dtype=float), raw, files
+
+
+def associate_stamps(a: np.ndarray, b: np.ndarray, max_dt_s: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one pairs (i, j) of stamps a[i], b[j] (s) with |a[i] - b[j]| <= max_dt_s: the
+    closest pairs first (each stamp used once), returned sorted by i."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.size == 0 or b.size == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    order = np.argsort(b, kind="stable")
+    bs = b[order]
+    cand = []
+    for i, t in enumerate(a):
+        k = int(np.searchsorted(bs, t))
+        lo, hi = max(k - 3, 0), min(k + 3, bs.size)  # a few neighbours: enough for one-to-one
+        for kk in range(lo, hi):
+            dt = abs(bs[kk] - t)
+            if dt <= max_dt_s:
+                cand.append((dt, i, int(order[kk])))
+    cand.sort()
+    used_a, used_b, pairs = set(), set(), []
+    for _, i, j in cand:
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((i, j))
+    pairs.sort()
+    if not pairs:
+        return np.zeros(0, int), np.zeros(0, int)
+    ij = np.asarray(pairs, dtype=int)
+    return ij[:, 0], ij[:, 1]
+
+
+def read_tum_groundtruth(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """TUM ``groundtruth.txt`` -> ((N,) stamps s, (N, 3) positions m, (N, 4) unit quaternions
+    xyzw), sorted by stamp; RGBDError naming file and line for a malformed row."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise RGBDError(f"cannot read '{path}': {err}") from err
+    rows = []
+    for i, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise RGBDError(f"{path}:{i}: expected 8 values 'timestamp tx ty tz qx qy qz qw', got {len(parts)}")
+        try:
+            v = [float(x) for x in parts]
+        except ValueError as err:
+            raise RGBDError(f"{path}:{i}: not a number in {line!r}") from err
+        q = np.asarray(v[4:])
+        n = float(np.linalg.norm(q))
+        if not np.all(np.isfinite(v)) or abs(n - 1.0) > 1e-2:
+            raise RGBDError(f"{path}:{i}: not a finite pose with a unit quaternion (norm {n:.4f}): {line!r}")
+        rows.append(v)
+    if not rows:
+        raise RGBDError(f"'{path}' holds no poses")
+    a = np.asarray(rows, dtype=float)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    return a[:, 0], a[:, 1:4], a[:, 4:] / np.linalg.norm(a[:, 4:], axis=1, keepdims=True)
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(N, 4) unit quaternions xyzw, (N,) fractions in [0, 1] -> (N, 4), shortest arc."""
+    dot = np.sum(q0 * q1, axis=1)
+    q1 = np.where(dot[:, None] < 0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    s = np.sin(theta)
+    near = s < 1e-9
+    w0 = np.where(near, 1.0 - u, np.sin((1.0 - u) * theta) / np.where(near, 1.0, s))
+    w1 = np.where(near, u, np.sin(u * theta) / np.where(near, 1.0, s))
+    q = w0[:, None] * q0 + w1[:, None] * q1
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def interpolate_poses(gt_stamps: np.ndarray, positions: np.ndarray, quats_xyzw: np.ndarray,
+                      stamps: np.ndarray, max_gap_s: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses at ``stamps`` (M,) from samples (N,) sorted by stamp: linear in position, slerp
+    in rotation between the two samples around each stamp. Returns ((M, 3), (M, 4) xyzw,
+    (M,) status: 0 ok, 1 outside the samples' span, 2 the samples around it are more than
+    ``max_gap_s`` apart); rows with status != 0 are NaN."""
+    t = np.asarray(gt_stamps, dtype=float)
+    s = np.asarray(stamps, dtype=float)
+    m = s.size
+    status = np.zeros(m, dtype=int)
+    P = np.full((m, 3), np.nan)
+    Q = np.full((m, 4), np.nan)
+    k = np.searchsorted(t, s, side="right")  # t[k-1] <= s < t[k]
+    exact_last = s == t[-1]
+    k = np.where(exact_last, t.size - 1, k)
+    outside = (s < t[0]) | (s > t[-1])
+    status[outside] = 1
+    ok = ~outside
+    i0 = np.clip(k - 1, 0, t.size - 1)
+    i1 = np.clip(k, 0, t.size - 1)
+    gap = ok & (t[i1] - t[i0] > max_gap_s)
+    status[gap] = 2
+    ok &= ~gap
+    if np.any(ok):
+        a, b = i0[ok], i1[ok]
+        span = t[b] - t[a]
+        u = np.where(span > 0, (s[ok] - t[a]) / np.where(span > 0, span, 1.0), 0.0)
+        P[ok] = (1 - u)[:, None] * positions[a] + u[:, None] * positions[b]
+        Q[ok] = _slerp(quats_xyzw[a], quats_xyzw[b], u)
+    return P, Q, status
+
+
+def _tum_sequence(d: Path, max_dt_s: float, max_gt_gap_s: float) -> tuple[list[RGBDFrame], dict]:
+    rgb_t, rgb_raw, rgb_f = read_stamped_list(d / "rgb.txt")
+    dep_t, _, dep_f = read_stamped_list(d / "depth.txt")
+    gt_t, gt_p, gt_q = read_tum_groundtruth(d / "groundtruth.txt")
+    ia, jb = associate_stamps(rgb_t, dep_t, max_dt_s)
+    P, Q, status = interpolate_poses(gt_t, gt_p, gt_q, rgb_t[ia], max_gt_gap_s)
+    frames = []
+    for n, (i, j) in enumerate(zip(ia, jb)):
+        if status[n] != 0:
+            continue
+        cp, dp = d / rgb_f[i], d / dep_f[j]
+        for q in (cp, dp):
+            if not q.is_file():
+                raise RGBDError(f"frame {rgb_raw[i]}: missing file '{q}'")
+        frames.append(RGBDFrame(rgb_raw[i], cp, dp, int(i), float(rgb_t[i]), TUM_DEPTH_UNITS_PER_M,
+                                pose_pq=tuple(float(v) for v in (*P[n], *Q[n])), depth_stamp_s=float(dep_t[j])))
+    stats = {"n_rgb": int(rgb_t.size), "n_depth": int(dep_t.size), "no_depth": int(rgb_t.size - ia.size),
+             "outside_ground_truth": int(np.sum(status == 1)), "ground_truth_gap": int(np.sum(status == 2)),
+             "n_frames": len(frames), "max_dt_s": float(max_dt_s), "max_gt_gap_s": float(max_gt_gap_s)}
+    if not frames:
+        raise RGBDError(f"TUM folder '{d}': no colour image has a depth within {max_dt_s} s and a ground-truth "
+                        f"pose ({stats})")
+    frames.sort(key=lambda f: f.stamp_s)
+    return frames, stats
+
+
+def load_sequence(frames_dir: str | Path, rate_hz: float | None = None, max_dt_s: float = 0.02,
+                  max_gt_gap_s: float = 0.05) -> RGBDSequence:
+    """The usable posed frames of a SUN3D or TUM folder (layout detected from its files).
+    ``rate_hz``: SUN3D stamps (default 30 Hz); TUM frames have their own stamps (giving it
+    is an error). ``max_dt_s``: colour-depth association tolerance, ``max_gt_gap_s``: largest
+    gap between the two ground-truth samples a TUM pose is interpolated from."""
+    d = Path(frames_dir)
+    layout = detect_layout(d)
+    if layout == "sun3d":
+        rate = SUN3D_RATE_HZ if rate_hz is None else float(rate_hz)
+        if not rate > 0:
+            raise RGBDError(f"rate_hz must be positive, got {rate_hz}")
+        frames = _sun3d_frames(d, rate)
+        stats = {"n_frames": len(frames), "rate_hz": rate}
+    else:
+        if rate_hz is not None:
+            raise RGBDError(f"'{d}' is a TUM RGB-D folder: its frames carry their own stamps, do not give a rate "
+                            f"(got rate_hz={rate_hz})")
+        if not max_dt_s >= 0 or not max_gt_gap_s > 0:
+            raise RGBDError(f"invalid tolerances max_dt_s={max_dt_s}, max_gt_gap_s={max_gt_gap_s}")
+        frames, stats = _tum_sequence(d, max_dt_s, max_gt_gap_s)
+    return RGBDSequence(layout, d, frames, default_intrinsics(d), stats)
+
+
+def list_frames(frames_dir: str | Path, rate_hz: float | None = None) -> list[RGBDFrame]:
+    """All usable frames of a SUN3D or TUM folder, sorted by stamp (see :func:`load_sequence`)."""
+    return load_sequence(frames_dir, rate_hz=rate_hz).frames
 
 
 def _read_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
@@ -129,8 +403,9 @@ def read_pose(path: str | Path) -> np.ndarray:
     return T
 
 
-def read_depth_m(path: str | Path) -> np.ndarray:
-    """(H, W) float32 metres from a uint16 millimetre PNG (0 stays 0 = invalid)."""
+def read_depth_m(path: str | Path, units_per_m: float = SUN3D_DEPTH_UNITS_PER_M) -> np.ndarray:
+    """(H, W) float32 metres from a uint16 PNG of ``units_per_m`` units per metre (SUN3D
+    1000 = millimetres, TUM 5000); 0 stays 0 = invalid."""
     from PIL import Image
 
     path = Path(path)
@@ -141,7 +416,7 @@ def read_depth_m(path: str | Path) -> np.ndarray:
         raise RGBDError(f"cannot read depth image '{path}': {err}") from err
     if a.ndim != 2 or a.dtype not in (np.uint16, np.int32, np.uint32):
         raise RGBDError(f"depth image '{path}': expected a single-channel 16-bit PNG, got {a.dtype} {a.shape}")
-    return a.astype(np.float32) / 1000.0
+    return (a.astype(np.float64) / float(units_per_m)).astype(np.float32)
 
 
 def read_color(path: str | Path) -> np.ndarray:

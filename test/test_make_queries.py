@@ -128,3 +128,34 @@ def test_cli(setup):
     assert len(qs) == len(held) and np.allclose(t, 0.1) and np.allclose(r, 3.0, atol=1e-4)
     saved = json.loads((out / "info.json").read_text())
     assert saved["trans_m"] == 0.1 and saved["width"] == 64 and saved["up_axis"] == "y"
+
+
+def test_neighbour_priors_and_no_prior_covariance(tmp_path):
+    """Retrieval-like starts on SUN3D: each query starts at the pose of a fused frame about
+    S = 0.5 s (15 frames at 30 Hz) away; without prior covariance the key is absent and the
+    bag's priors carry none."""
+    from mcloc_ros import bagio
+
+    d = _data()
+    frames_dir = d / "fragment-2-rgbd-frames"
+    names = [f.name for f in list_frames(frames_dir)]
+    held, fused = names[4::5], [n for i, n in enumerate(names) if (i + 1) % 5]
+    info = tmp_path / "mesh.ply.json"
+    info.write_text(json.dumps({"mesh": "mesh.ply", "layout": "sun3d", "held_out_frames": held, "fused_frames": fused,
+                                "frames_dir": str(frames_dir), "intrinsics": str(d / "camera-intrinsics.txt")}))
+    out = tmp_path / "q"
+    res = make_queries(None, info, out, prior_from_neighbour_s=0.5, with_prior_covariance=False, width=64,
+                       height=48, bag=True, progress=False)
+    frames = {f.name: f for f in list_frames(frames_dir)}
+    qs = load_queries(out / "queries.json")
+    for q, prior, dt in zip(qs, res["neighbour"]["frames"], res["neighbour"]["dt_s"]):
+        assert prior in fused and "prior_covariance" not in q.extra
+        assert np.allclose(q.world_from_cam, frames[prior].world_from_cam())
+        assert dt == pytest.approx((frames[prior].index - frames[q.extra["name"]].index) / SUN3D_RATE_HZ)
+        assert abs(abs(dt) - 0.5) <= 1.5 / SUN3D_RATE_HZ or abs(dt) < 0.5  # clipped at the sequence's ends
+    assert sum(abs(abs(dt) - 0.5) <= 1.5 / SUN3D_RATE_HZ for dt in res["neighbour"]["dt_s"]) >= len(held) // 2
+    t, _ = pose_errors(np.stack([q.world_from_cam for q in qs]), np.stack([q.gt_world_from_cam for q in qs]))
+    assert res["start_trans_m"]["median"] == pytest.approx(float(np.median(t))) and np.all(t > 0.01)
+    seq = bagio.read_sequence(out / "bag")
+    assert len(seq.priors) == len(held) and all(p.covariance is None for p in seq.priors)
+    assert res["prior_covariance"] is False and res["layout"] == "sun3d"
