@@ -58,8 +58,6 @@ __all__ = [
 ]
 
 _FRAME_RE = re.compile(r"^(frame-(\d+))\.color\.png$")
-# Largest voxel grid side accepted (a uniform volume holds side^3 voxels of ~20 bytes).
-MAX_GRID_SIDE = 640
 LAYOUTS = ("sun3d", "tum")
 # SUN3D was captured with an ASUS Xtion at its nominal 30 Hz; frame numbers are consecutive.
 SUN3D_RATE_HZ = 30.0
@@ -473,11 +471,25 @@ def backproject(depth_m: np.ndarray, K: np.ndarray, world_from_cam: np.ndarray |
     return P
 
 
+def _frame_points(frames: Iterable, K: np.ndarray, max_depth_m: float) -> list[np.ndarray]:
+    """Per frame, its depth points (every 8th pixel, world) with the camera centre appended."""
+    out = []
+    for f in frames:
+        T = f.world_from_cam()
+        P = backproject(f.depth_m(), K, T, stride=8, max_depth_m=max_depth_m)
+        out.append(np.concatenate([P, T[None, :3, 3]]))
+    return out
+
+
 def fusion_bounds(frames: Iterable[RGBDFrame], K: np.ndarray, max_depth_m: float,
                   margin_m: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned box (min (3,), max (3,), metres, world) holding the frames' depth points
     (0.2 / 99.8 percentiles, so that stray readings do not inflate it) plus ``margin_m``."""
     pts = [backproject(f.depth_m(), K, f.world_from_cam(), stride=8, max_depth_m=max_depth_m) for f in frames]
+    return _robust_box(pts, max_depth_m, margin_m)
+
+
+def _robust_box(pts: list[np.ndarray], max_depth_m: float, margin_m: float) -> tuple[np.ndarray, np.ndarray]:
     P = np.concatenate([p for p in pts if len(p)] or [np.zeros((0, 3))])
     if len(P) == 0:
         raise RGBDError(f"no valid depth within {max_depth_m} m in any frame")
@@ -496,11 +508,44 @@ def _import_open3d():
     return o3d
 
 
+# A UniformTSDFVolume holds side^3 voxels of 48 bytes (measured, Open3D 0.20 with RGB8 colour):
+# 256^3 is 0.8 GB. Scenes wider than one such cube are fused tile by tile (same voxel lattice).
+TILE_SIDE = 256
+# Largest box accepted (voxels in all): about 8 tiles of 256^3 per 100 M.
+MAX_VOXELS = 2_000_000_000
+
+
+def _integrate(o3d, volume, frames, K, h, w, max_depth_m, bar=None) -> None:
+    intr = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    for f in frames:
+        color, depth = f.color(), f.depth_m()
+        if color.shape[:2] != (h, w) or depth.shape != (h, w):
+            raise RGBDError(f"frame {f.name}: colour {color.shape[:2]} / depth {depth.shape} differ from {(h, w)}")
+        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(color)), o3d.geometry.Image(np.ascontiguousarray(depth)),
+            depth_scale=1.0, depth_trunc=float(max_depth_m), convert_rgb_to_intensity=False)
+        volume.integrate(rgbd, intr, np.linalg.inv(f.world_from_cam()))
+        if bar is not None:
+            bar.update(1)
+
+
+def _extract(volume) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    m = volume.extract_triangle_mesh()
+    V, F = np.asarray(m.vertices), np.asarray(m.triangles)
+    C = np.clip(np.asarray(m.vertex_colors) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return V, F, C
+
+
 def fuse_tsdf(frames: Sequence[RGBDFrame], K: np.ndarray, voxel_m: float = 0.02,
-              max_depth_m: float = 6.0, trunc_voxels: float = 4.0, progress: bool = True):
+              max_depth_m: float = 6.0, trunc_voxels: float = 4.0, progress: bool = True,
+              tile_side: int = TILE_SIDE):
     """TSDF-fuse posed RGB-D frames into a vertex-coloured ``trimesh.Trimesh`` (world frame,
     metres). K: (3, 3) for colour and depth (registered); depth beyond ``max_depth_m`` is
-    ignored; truncation distance ``trunc_voxels * voxel_m``."""
+    ignored; truncation distance ``trunc_voxels * voxel_m``. Frames: anything with ``name``,
+    ``color()``, ``depth_m()`` and ``world_from_cam()`` (RGBDFrame). A box wider than
+    ``tile_side`` voxels is fused in cubes of that side on one voxel lattice, each from the
+    frames whose view (camera and depth points) reaches it, triangles kept by the tile that
+    holds their centroid; otherwise one cube centred on the box."""
     import trimesh
     from tqdm import tqdm
 
@@ -510,35 +555,71 @@ def fuse_tsdf(frames: Sequence[RGBDFrame], K: np.ndarray, voxel_m: float = 0.02,
         raise RGBDError(f"max depth must be positive, got {max_depth_m}")
     if not frames:
         raise RGBDError("no frames to fuse")
+    if int(tile_side) < 16:
+        raise RGBDError(f"tile side must be at least 16 voxels, got {tile_side}")
     o3d = _import_open3d()
-    lo, hi = fusion_bounds(frames, K, max_depth_m, margin_m=2 * trunc_voxels * voxel_m)
-    side = int(np.ceil((hi - lo).max() / voxel_m))
-    if side > MAX_GRID_SIDE:
+    pts = _frame_points(frames, K, max_depth_m)
+    lo, hi = _robust_box([p[:-1] for p in pts], max_depth_m, 2 * trunc_voxels * voxel_m)
+    n_vox = np.ceil((hi - lo) / voxel_m).astype(int)
+    if int(np.prod(n_vox.astype(np.int64))) > MAX_VOXELS:
         raise RGBDError(
-            f"the scene spans {(hi - lo).max():.2f} m: {side}^3 voxels at {voxel_m} m exceed the "
-            f"{MAX_GRID_SIDE}^3 limit; use a larger voxel or a smaller max depth")
-    length = side * voxel_m
-    origin = (lo + hi) / 2 - length / 2  # cube centred on the box
-    volume = o3d.pipelines.integration.UniformTSDFVolume(
-        length=length, resolution=side, sdf_trunc=trunc_voxels * voxel_m,
-        color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8, origin=origin.reshape(3, 1))
-    first = frames[0].color()
-    h, w = first.shape[:2]
-    intr = o3d.camera.PinholeCameraIntrinsic(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-    for f in tqdm(frames, desc="TSDF fusion", unit="frame", disable=not progress):
-        color, depth = f.color(), f.depth_m()
-        if color.shape[:2] != (h, w) or depth.shape != (h, w):
-            raise RGBDError(f"frame {f.name}: colour {color.shape[:2]} / depth {depth.shape} differ from {(h, w)}")
-        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(np.ascontiguousarray(color)), o3d.geometry.Image(np.ascontiguousarray(depth)),
-            depth_scale=1.0, depth_trunc=float(max_depth_m), convert_rgb_to_intensity=False)
-        volume.integrate(rgbd, intr, np.linalg.inv(f.world_from_cam()))
-    m = volume.extract_triangle_mesh()
-    V = np.asarray(m.vertices)
-    F = np.asarray(m.triangles)
+            f"the scene spans {np.round(hi - lo, 2).tolist()} m: {n_vox.tolist()} voxels at {voxel_m} m exceed "
+            f"{MAX_VOXELS:.1e} voxels; use a larger voxel or a smaller max depth")
+    h, w = frames[0].color().shape[:2]
+    trunc = trunc_voxels * voxel_m
+    colour_type = o3d.pipelines.integration.TSDFVolumeColorType.RGB8
+    side = int(n_vox.max())
+    if side <= tile_side:
+        length = side * voxel_m
+        origin = (lo + hi) / 2 - length / 2  # cube centred on the box
+        volume = o3d.pipelines.integration.UniformTSDFVolume(
+            length=length, resolution=side, sdf_trunc=trunc, color_type=colour_type, origin=origin.reshape(3, 1))
+        with tqdm(total=len(frames), desc="TSDF fusion", unit="frame", disable=not progress) as bar:
+            _integrate(o3d, volume, frames, K, h, w, max_depth_m, bar)
+        V, F, C = _extract(volume)
+    else:
+        # The same cube and voxel lattice as the single-volume case, cut into tiles; tiles that
+        # no frame reaches are skipped.
+        pad = 2  # voxels around each tile's core, so that marching cubes sees the core's cells whole
+        core = int(tile_side) - 2 * pad
+        cube_lo = (lo + hi) / 2 - side * voxel_m / 2
+        cube_hi = cube_lo + side * voxel_m
+        counts = int(np.ceil(side / core))
+        # A frame reaches the voxels between its camera and its depth points (+ truncation);
+        # its points are sampled every 8th pixel, hence the few voxels more.
+        reach = trunc + 4 * voxel_m
+        boxes = [(p.min(axis=0) - reach, p.max(axis=0) + reach) for p in pts]
+        tiles = []
+        for idx in np.ndindex(counts, counts, counts):
+            c_lo = cube_lo + np.asarray(idx) * core * voxel_m
+            c_hi = np.minimum(c_lo + core * voxel_m, cube_hi)
+            sel = [i for i, (b0, b1) in enumerate(boxes) if np.all(b0 <= c_hi) and np.all(b1 >= c_lo)]
+            if sel:
+                tiles.append((c_lo, c_hi, sel))
+        Vs, Fs, Cs, n_v = [], [], [], 0
+        with tqdm(total=sum(len(t[2]) for t in tiles), desc=f"TSDF fusion ({len(tiles)} tiles)", unit="frame",
+                  disable=not progress) as bar:
+            for c_lo, c_hi, sel in tiles:
+                volume = o3d.pipelines.integration.UniformTSDFVolume(
+                    length=tile_side * voxel_m, resolution=int(tile_side), sdf_trunc=trunc, color_type=colour_type,
+                    origin=(c_lo - pad * voxel_m).reshape(3, 1))
+                _integrate(o3d, volume, [frames[i] for i in sel], K, h, w, max_depth_m, bar)
+                V, F, C = _extract(volume)
+                del volume
+                if len(F) == 0:
+                    continue
+                cen = V[F].mean(axis=1)
+                keep = F[np.all((cen >= c_lo) & (cen < c_hi), axis=1)]
+                used, inv = np.unique(keep.ravel(), return_inverse=True)
+                Vs.append(V[used])
+                Cs.append(C[used])
+                Fs.append(inv.reshape(-1, 3) + n_v)
+                n_v += len(used)
+        V = np.concatenate(Vs) if Vs else np.zeros((0, 3))
+        F = np.concatenate(Fs) if Fs else np.zeros((0, 3), int)
+        C = np.concatenate(Cs) if Cs else np.zeros((0, 3), np.uint8)
     if len(F) == 0:
         raise RGBDError("TSDF fusion produced an empty mesh (check poses, depth units and max depth)")
-    C = np.clip(np.asarray(m.vertex_colors) * 255.0 + 0.5, 0, 255).astype(np.uint8)
     return trimesh.Trimesh(V, F, vertex_colors=np.concatenate([C, np.full((len(C), 1), 255, np.uint8)], 1),
                            process=False)
 

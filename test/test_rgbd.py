@@ -188,3 +188,22 @@ def test_cli_simplifies_and_keeps_colours(fused, tmp_path):
     assert np.median(d) < 0.08
     assert cli_main(["mesh-from-rgbd", "--frames", str(frames_dir), "--intrinsics", str(k_path),
                      "--out", str(out), "--no-progress"]) == 1  # exists, no --overwrite
+
+
+def test_tiled_fusion_matches_one_volume(fused):
+    """A volume cut into tiles on the same voxel lattice gives the same surface as one cube
+    (Open3D's float arithmetic differs a little with the tile's origin)."""
+    pytest.importorskip("open3d")
+    from scipy.spatial import cKDTree
+
+    from mcloc_ros.rgbd import fuse_tsdf
+
+    frames_dir, k_path, _, _ = fused
+    K = read_intrinsics(k_path)
+    frames = list_frames(frames_dir)[:6]
+    one = fuse_tsdf(frames, K, voxel_m=0.05, progress=False, tile_side=512)
+    tiled = fuse_tsdf(frames, K, voxel_m=0.05, progress=False, tile_side=40)
+    assert abs(len(tiled.faces) - len(one.faces)) < 0.01 * len(one.faces)
+    for a, b in ((one, tiled), (tiled, one)):
+        d, _ = cKDTree(np.asarray(a.vertices)).query(np.asarray(b.vertices))
+        assert np.mean(d < 0.005) > 0.99 and np.percentile(d, 99.9) < 0.05
