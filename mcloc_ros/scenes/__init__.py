@@ -22,12 +22,15 @@ Where things are:
 ``cameras``         default intrinsics, query poses, free space
 ``appearance``      render-to-photo domain shift
 ``make``            ``build_scene`` and ``make_scene`` (``mcloc make-scene``)
+``fused``           street-fused / room-fused: the scenes TSDF-fused back from their own
+                    rendered depth through a sensor model (holes, noise, a depth cut-off)
 ==================  ===================================================================
 """
 from __future__ import annotations
 
 from .appearance import domain_shift
 from .cameras import default_camera, is_free, sample_camera_poses
+from .fused import FUSED_KINDS, SENSORS, SensorConf, fusion_trajectory, make_fused_scene, sensor_depth
 from .layout import FACADE_MIN_Y_M, QUERY_APPEARANCES, ROAD_HALF_WIDTH_M, ROOM_SIZE_M, SCENE_KINDS, STREET_LENGTH_M
 from .make import build_scene, make_scene
 from .variants import colour_only, raw_geometry
@@ -47,4 +50,10 @@ __all__ = [
     "domain_shift",
     "is_free",
     "make_scene",
+    "FUSED_KINDS",
+    "SensorConf",
+    "SENSORS",
+    "sensor_depth",
+    "fusion_trajectory",
+    "make_fused_scene",
 ]
