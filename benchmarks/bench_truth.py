@@ -68,7 +68,8 @@ def diagnose(loc: Localizer, image, camera, found, gt, conf) -> dict:
     return out
 
 
-def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag: bool, desc: str) -> list[dict]:
+def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag: bool, desc: str,
+            trace_dir: Path | None = None) -> list[dict]:
     queries = load_queries(qpath)[: n or None]
     rows = []
     for i, q in enumerate(tqdm(queries, desc=desc, unit="query", leave=False)):
@@ -91,6 +92,14 @@ def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag
                "extra": {k: v for k, v in res.to_json().items() if k in ("quality", "diagnostics")}}
         if do_diag:
             row["diag"] = diagnose(loc, image, q.camera, res.world_from_cam, gt, conf)
+        if trace_dir is not None:
+            tr = loc.refiner.last_trace
+            w = tr["window"]
+            np.savez_compressed(trace_dir / f"{desc}_{i:03d}.npz", gt=gt, init=q.world_from_cam, found=res.world_from_cam,
+                                poses=np.stack([x[0] for x in w]), scores=np.stack([x[1] for x in w]),
+                                centres=np.stack([x[2] for x in w]), covs=np.stack([x[3] for x in w]),
+                                best=np.stack(tr["best"]), best_scores=np.array(tr["best_scores"]),
+                                scale=tr["scale"], depth_m=tr["depth_m"], focal_px=tr["focal_px"])
         rows.append(row)
     return rows
 
@@ -106,6 +115,7 @@ def main() -> None:
     p.add_argument("--diagnose", action="store_true", help="score the true and found poses per level")
     p.add_argument("--rows", action="store_true", help="print every query's row")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--traces", type=Path, default=None, help="save each query's last-stage samples (npz) here")
     args = p.parse_args()
     conf = get_preset(args.preset)
     if args.set_key:
@@ -115,7 +125,9 @@ def main() -> None:
     for spec in args.sets:
         name, mesh, qpath = spec.split(":")
         loc = locs.setdefault(mesh, Localizer(mesh))
-        rows = run_set(loc, Path(qpath), conf, args.n, args.seed, args.diagnose, name)
+        if args.traces:
+            args.traces.mkdir(parents=True, exist_ok=True)
+        rows = run_set(loc, Path(qpath), conf, args.n, args.seed, args.diagnose, name, args.traces)
         s = summarize(rows)
         report["sets"][name] = {"summary": s, "rows": rows}
         print(f"{name:28s} med {100 * s['median_t_m']:5.1f} cm {s['median_r_deg']:5.2f} deg | R5 {s['recall_5cm_5deg']:4.0%}"

@@ -141,6 +141,7 @@ class Refiner:
         self.extractor = extractor
         self._t = dict.fromkeys(TIMING_KEYS, 0.0)
         self._n = 0
+        self.last_trace: dict[str, Any] = {}  # the last refinement's final-stage samples, for analysis
 
     # -- scoring ------------------------------------------------------------------------
     def _query_features(self, image: np.ndarray, cam: Camera, level: str, cache: dict):
@@ -233,6 +234,8 @@ class Refiner:
                 if si:
                     b.widen(st.widen_factor)
             for step in range(st.steps):
+                centres = np.stack([b.best_pose for b in beams])
+                covs = np.stack([b.sampling_cov() for b in beams])
                 cands = np.stack([b.ask() for b in beams])  # (B, lam, 4, 4)
                 cs = self._score(cands.reshape(-1, 4, 4), cam, st.level, query).reshape(len(beams), -1)
                 for b, c, sc in zip(beams, cands, cs):
@@ -240,15 +243,19 @@ class Refiner:
                 steps_run += 1
                 history.append(min(b.best_score for b in beams))
                 if si == last:
-                    window.append((cands, cs))
+                    window.append((cands, cs, centres, covs))
                 spreads = [b.spread_px(cam.fx, depth_m) for b in beams]
                 if st.stop_spread_px > 0 and step + 1 >= st.min_steps and max(spreads) < st.stop_spread_px:
                     break
             stages.append({"level": st.level, "short_side_px": st.short_side_px, "steps": step + 1,
                            "spread_px": [round(v, 3) for v in spreads],
                            "best_scores": [round(b.best_score, 5) for b in beams]})
+            if si < last:
+                stages[-1]["restarted"] = _restart_lost_beams(beams, cs)
 
         cam = camera.with_short_side(conf.stages[-1].short_side_px)
+        self.last_trace = {"window": window, "scale": scale, "best": [b.best_pose for b in beams],
+                           "best_scores": [b.best_score for b in beams], "depth_m": depth_m, "focal_px": cam.fx}
         judged = _judge(conf, beams, window[-conf.cov_window_steps:], scale, cam, depth_m)
         self._t["total"] = time.perf_counter() - t_start
         self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
@@ -261,6 +268,22 @@ class Refiner:
         )
 
 
+def _restart_lost_beams(beams: list[ESBeam], last_scores: np.ndarray) -> list[int]:
+    """At a stage end, a beam whose best is worse than half of the winning beam's last
+    candidates (random steps around the winner) has nothing left to offer: it restarts from
+    the winner's pose with the winner's noise (the next stage widens it), so that it tests
+    that minimum from a new draw instead of searching on where it is lost. Returns the
+    restarted beams' indices."""
+    w = int(np.argmin([b.best_score for b in beams]))
+    bar = float(np.median(last_scores[w]))
+    lost = [i for i, b in enumerate(beams) if i != w and b.best_score > bar]
+    for i in lost:
+        b, win = beams[i], beams[w]
+        b.move_to(win.best_pose, win.best_score)
+        b.C, b.sigma = win.C.copy(), win.sigma
+    return lost
+
+
 def _judge(conf: RefinerConf, beams: list[ESBeam], window, scale: np.ndarray, cam: Camera,
            depth_m: float) -> dict[str, Any]:
     """Winner, covariance, converged, reason and quality from the beams and the last stage's
@@ -271,8 +294,8 @@ def _judge(conf: RefinerConf, beams: list[ESBeam], window, scale: np.ndarray, ca
     floor = np.diag([conf.cov_floor_trans_m ** 2] * 3 + [np.deg2rad(conf.cov_floor_rot_deg) ** 2] * 3)
     start_cov = np.outer(scale, scale)  # the start uncertainty's variances (diagonal cap)
     diag: dict[str, Any] = {"winner": w}
-    poses = np.concatenate([p[w] for p, _ in window]) if window else np.zeros((0, 4, 4))
-    scores = np.concatenate([s[w] for _, s in window]) if window else np.zeros(0)
+    poses = np.concatenate([p[w] for p, *_ in window]) if window else np.zeros((0, 4, 4))
+    scores = np.concatenate([s[w] for _, s, *_ in window]) if window else np.zeros(0)
     fit = fit_quadratic(pose_residuals(poses, best[None]), scores, np.sqrt(np.diag(win.sampling_cov())) + 1e-12)
     reasons = []
     if fit is None:

@@ -88,3 +88,33 @@ def landscape_covariance(fit: QuadraticFit, temperature: float, max_cov: np.ndar
     var = np.minimum(var, cap)
     cov = (V * var) @ V.T
     return 0.5 * (cov + cov.T)
+
+
+def posterior_moments(residuals: np.ndarray, scores: np.ndarray, centres: np.ndarray, covs: np.ndarray,
+                      temperature: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Mean (6,), covariance (6, 6) and effective sample size of p(r) ~ exp(-score(r) / T)
+    from the search's own samples, by self-normalised importance sampling.
+
+    residuals: (N, 6) samples about the winner (m, rad); scores: (N,); each sample was drawn
+    from one of K Gaussians, ``centres`` (K, 6) and ``covs`` (K, 6, 6) (the beam's proposal at
+    each step, in the same residual coordinates); sample i came from step i * K // N.
+    The proposal density of every sample is the mixture of the K steps' Gaussians.
+    """
+    r = np.asarray(residuals, dtype=float)
+    s = np.asarray(scores, dtype=float)
+    K = len(centres)
+    logq = np.empty((K, len(r)))
+    for k in range(K):
+        L = np.linalg.cholesky(covs[k] + 1e-18 * np.eye(6))
+        z = np.linalg.solve(L, (r - centres[k]).T)
+        logq[k] = -0.5 * np.sum(z * z, axis=0) - np.sum(np.log(np.diag(L)))
+    m = logq.max(axis=0)
+    log_mix = m + np.log(np.mean(np.exp(logq - m), axis=0))
+    logw = -(s - s.min()) / float(temperature) - log_mix
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    mean = w @ r
+    d = r - mean
+    cov = (d * w[:, None]).T @ d
+    ess = float(1.0 / np.sum(w ** 2))
+    return mean, 0.5 * (cov + cov.T), ess

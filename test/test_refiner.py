@@ -5,7 +5,7 @@ import pytest
 from mcloc_ros.geometry import offset_poses, pose_errors
 from mcloc_ros.presets import ConfError, RefinerConf, StageConf, get_preset
 from mcloc_ros.queries import load_image, load_queries
-from mcloc_ros.refiner import Localizer, RefineError, _noise_scales, feature_distance
+from mcloc_ros.refiner import Localizer, RefineError, feature_distance, search_space
 
 
 @pytest.fixture(scope="module")
@@ -55,10 +55,12 @@ def test_result_is_typed_deterministic_and_spd(street, localizer):
     b = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
     np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
     assert a.score == b.score and a.n_candidates == b.n_candidates
-    assert a.steps == 10
-    # per step: beams x kept x new, plus the re-scoring at stage starts
-    expected = 1 + 4 * 3 * 2 * 8 + 3 * 2 + 3 * 3 * 2 * 6 + (3 * 2 + 1) + 3 * 3 * 1 * 12
-    assert a.n_candidates == expected
+    stages = a.diagnostics["stages"]
+    assert [s["steps"] for s in stages] == [4, 3, 3] and a.steps == 10
+    # per step: beams x candidates; plus the re-scoring at stage starts (the initial pose first,
+    # then every beam's best, and the initial pose again at the last stage's level)
+    B, lam = conf.beams, conf.stages[0].candidates_per_beam
+    assert a.n_candidates == 1 + 10 * B * lam + B + (B + 1)
     C = a.covariance
     assert C.shape == (6, 6) and np.all(np.isfinite(C))
     np.testing.assert_allclose(C, C.T)
@@ -70,6 +72,8 @@ def test_result_is_typed_deterministic_and_spd(street, localizer):
     # elitism: within the last stage (one level), the best score never gets worse
     last = a.history[-3:]
     assert all(x >= y for x, y in zip(last, last[1:]))
+    assert a.score == min(a.diagnostics["stages"][-1]["best_scores"])
+    assert 0.0 < a.quality <= 1.0
     c = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=4)
     assert not np.array_equal(c.world_from_cam, a.world_from_cam)
 
@@ -115,12 +119,17 @@ def test_bad_inputs_raise_clear_errors(street, localizer):
         get_preset("nope")
 
 
-def test_prior_covariance_scales_the_noise():
-    conf = RefinerConf(stages=(StageConf(trans_std_m=1.0, rot_max_deg=10.0),))
-    cov = np.diag([0.25**2, 0.25**2, 0.01, np.deg2rad(2.0) ** 2, np.deg2rad(2.0) ** 2, np.deg2rad(2.0) ** 2])
-    k_t, k_r = _noise_scales(conf, cov, np.array([0.0, 0.0, 1.0]))
-    assert k_t == pytest.approx(0.25)
-    assert k_r == pytest.approx(2.0 * np.sqrt(3) / 10.0)
-    assert _noise_scales(conf, None, np.array([0.0, 0.0, 1.0])) == (1.0, 1.0)
-    huge = np.diag([100.0] * 3 + [1.0] * 3)
-    assert _noise_scales(conf, huge, np.array([0.0, 0.0, 1.0]))[0] == conf.prior_scale_max
+def test_search_space_from_the_prior_covariance_or_the_preset_defaults():
+    conf = RefinerConf(stages=(StageConf(),), default_trans_std_m=0.5, default_vert_std_m=0.1,
+                       default_rot_std_deg=15.0, min_prior_trans_std_m=0.01, min_prior_rot_std_deg=0.5)
+    up = np.array([0.0, 1.0, 0.0])
+    scale, corr = search_space(conf, None, up)
+    np.testing.assert_allclose(scale, [0.5, 0.1, 0.5] + [np.deg2rad(15.0)] * 3)
+    np.testing.assert_allclose(corr, np.eye(6), atol=1e-12)
+    cov = np.diag([0.25**2, 0.25**2, 0.0, np.deg2rad(2.0) ** 2, np.deg2rad(2.0) ** 2, np.deg2rad(0.1) ** 2])
+    cov[0, 1] = cov[1, 0] = 0.5 * 0.25**2
+    scale, corr = search_space(conf, cov, up)
+    # stds from the prior, floored (z had none, rot_z is below the 0.5 deg floor)
+    np.testing.assert_allclose(scale, [0.25, 0.25, 0.01, np.deg2rad(2.0), np.deg2rad(2.0), np.deg2rad(0.5)])
+    assert corr[0, 1] == pytest.approx(0.5, abs=1e-3)
+    assert np.linalg.eigvalsh(corr).min() > 0
