@@ -69,10 +69,12 @@ def diagnose(loc: Localizer, image, camera, found, gt, conf) -> dict:
 
 
 def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag: bool, desc: str,
-            trace_dir: Path | None = None) -> list[dict]:
-    queries = load_queries(qpath)[: n or None]
+            trace_dir: Path | None = None, only: list[int] | None = None) -> list[dict]:
+    queries = list(enumerate(load_queries(qpath)))[: n or None]
+    if only:
+        queries = [(i, q) for i, q in queries if i in only]
     rows = []
-    for i, q in enumerate(tqdm(queries, desc=desc, unit="query", leave=False)):
+    for i, q in tqdm(queries, desc=desc, unit="query", leave=False):
         image = load_image(q.image, q.camera)
         pc = q.extra.get("prior_covariance")
         pc = None if pc is None else np.asarray(pc, dtype=float).reshape(6, 6)
@@ -111,6 +113,7 @@ def main() -> None:
     p.add_argument("--preset", default="standalone")
     p.add_argument("--set-key", action="append", default=[], help="refiner override KEY=VALUE (repeatable)")
     p.add_argument("--n", type=int, default=None, help="first N queries of each set")
+    p.add_argument("--only", default=None, help="comma-separated query indices to run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--diagnose", action="store_true", help="score the true and found poses per level")
     p.add_argument("--rows", action="store_true", help="print every query's row")
@@ -127,7 +130,8 @@ def main() -> None:
         loc = locs.setdefault(mesh, Localizer(mesh))
         if args.traces:
             args.traces.mkdir(parents=True, exist_ok=True)
-        rows = run_set(loc, Path(qpath), conf, args.n, args.seed, args.diagnose, name, args.traces)
+        only = [int(v) for v in args.only.split(",")] if args.only else None
+        rows = run_set(loc, Path(qpath), conf, args.n, args.seed, args.diagnose, name, args.traces, only)
         s = summarize(rows)
         report["sets"][name] = {"summary": s, "rows": rows}
         print(f"{name:28s} med {100 * s['median_t_m']:5.1f} cm {s['median_r_deg']:5.2f} deg | R5 {s['recall_5cm_5deg']:4.0%}"

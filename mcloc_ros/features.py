@@ -258,6 +258,16 @@ class EfficientNetLite0(nn.Module):
             x = block(x)
         return x
 
+    def forward_levels(self, x: torch.Tensor, levels: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """Several levels from one pass that stops at the deepest of them: level -> raw features."""
+        ends = {self._level_end[lv]: lv for lv in levels}
+        feats, x = {}, self._stem(x)
+        for i, block in enumerate(self._blocks[: max(ends)]):
+            x = block(x)
+            if i + 1 in ends:
+                feats[ends[i + 1]] = x
+        return feats
+
     def forward_all(self, x: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Full network: (level -> raw features, ``(N, num_classes)`` ImageNet logits)."""
         feats, x = {}, self._stem(x)
@@ -340,6 +350,16 @@ class ResNet18(nn.Module):
         for layer in self._layers()[: self._level_end[level]]:
             x = layer(x)
         return x
+
+    def forward_levels(self, x: torch.Tensor, levels: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """Several levels from one pass that stops at the deepest of them: level -> raw features."""
+        ends = {self._level_end[lv]: lv for lv in levels}
+        feats, x = {}, self._stem(x)
+        for i, layer in enumerate(self._layers()[: max(ends)]):
+            x = layer(x)
+            if i + 1 in ends:
+                feats[ends[i + 1]] = x
+        return feats
 
     def forward_all(self, x: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Full network: (level -> raw features, ``(N, num_classes)`` logits)."""
@@ -532,22 +552,36 @@ class FeatureExtractor:
         result is an inference-mode tensor: use it freely, but clone it before any in-place
         update made outside ``torch.inference_mode()``.
         """
-        self._check_level(level)
+        return self.extract_levels(images, (level,))[level]
+
+    def extract_levels(self, images: np.ndarray | torch.Tensor, levels: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """Like :meth:`extract` for several levels at once, from one pass of the network that
+        stops at the deepest of them (the shallower levels come for free): level -> features."""
+        levels = tuple(dict.fromkeys(levels))
+        if not levels:
+            raise FeatureError("no feature level requested")
+        for level in levels:
+            self._check_level(level)
         images = self._as_tensor(images)
-        s = self.stride(level)
+        s = max(self.stride(level) for level in levels)
         if images.shape[1] < s or images.shape[2] < s:
             raise FeatureError(f"images of {images.shape[2]}x{images.shape[1]} px are smaller than "
-                               f"the {level!r} stride {s}")
-        out = None
+                               f"the stride {s} of levels {levels}")
+        multi = getattr(self._net, "forward_levels", None)
+        out: dict[str, torch.Tensor] = {}
         with torch.inference_mode():
             for start in range(0, images.shape[0], self.max_batch):
                 chunk = images[start:start + self.max_batch]
-                f = self._net.forward_level(self._normalised_input(chunk), level)
-                if out is None:
-                    out = torch.empty((images.shape[0],) + tuple(f.shape[1:]), dtype=self._dtype,
-                                      device=self._device)
-                # The norm in fp32 (an fp16 sum of squares may overflow); one pass writes the
-                # normalised, NCHW-contiguous result into its slice of `out`.
-                norm = torch.linalg.vector_norm(f, dim=1, keepdim=True, dtype=torch.float32)
-                torch.div(f, norm.clamp_min_(1e-12), out=out[start:start + f.shape[0]])
+                x = self._normalised_input(chunk)
+                feats = multi(x, levels) if multi is not None else {lv: self._net.forward_level(x, lv)
+                                                                     for lv in levels}
+                for level in levels:
+                    f = feats[level]
+                    if level not in out:
+                        out[level] = torch.empty((images.shape[0],) + tuple(f.shape[1:]), dtype=self._dtype,
+                                                 device=self._device)
+                    # The norm in fp32 (an fp16 sum of squares may overflow); one pass writes the
+                    # normalised, NCHW-contiguous result into its slice of the output.
+                    norm = torch.linalg.vector_norm(f, dim=1, keepdim=True, dtype=torch.float32)
+                    torch.div(f, norm.clamp_min_(1e-12), out=out[level][start:start + f.shape[0]])
         return out

@@ -36,6 +36,7 @@ __all__ = [
     "pose_errors",
     "pose_residuals",
     "apply_residuals",
+    "apply_pivot_residuals",
     "look_at",
     "validate_pose",
     "validate_covariance",
@@ -309,6 +310,28 @@ def apply_residuals(world_from_cam_ref: np.ndarray, residuals: np.ndarray) -> np
     out[..., :3, :3] = rotvec_to_matrix(r[..., 3:]) @ out[..., :3, :3]
     out[..., :3, 3] += r[..., :3]
     return out
+
+
+def apply_pivot_residuals(world_from_cam_ref: np.ndarray, residuals: np.ndarray, pivot_depth_m: float) -> np.ndarray:
+    """Like :func:`apply_residuals`, but a centre offset also turns the camera so that it
+    keeps looking at the point ``pivot_depth_m`` ahead on its optical axis (the pivot); the
+    rotation part of the residual is applied after that. (4, 4) reference, (..., 6) residuals
+    -> (..., 4, 4). A sideways step then keeps the scene in view instead of sliding it out,
+    which is how a camera's pose is coupled in its images."""
+    Tr = np.asarray(world_from_cam_ref, dtype=float)
+    r = np.asarray(residuals, dtype=float)
+    c = Tr[..., :3, 3]
+    pivot = c + float(pivot_depth_m) * Tr[..., :3, 2]
+    v0 = pivot - c
+    v1 = v0 - r[..., :3]
+    n0 = v0 / np.linalg.norm(v0, axis=-1, keepdims=True)
+    n1 = v1 / np.maximum(np.linalg.norm(v1, axis=-1, keepdims=True), 1e-12)
+    axis = np.cross(n0, n1)
+    sin = np.linalg.norm(axis, axis=-1, keepdims=True)
+    cos = np.sum(n0 * n1, axis=-1, keepdims=True)
+    turn = axis / np.maximum(sin, 1e-300) * np.arctan2(sin, cos)
+    turned = apply_residuals(Tr, np.concatenate([r[..., :3], turn], axis=-1))
+    return apply_residuals(turned, np.concatenate([np.zeros_like(r[..., :3]), r[..., 3:]], axis=-1))
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | str = "z") -> np.ndarray:

@@ -30,29 +30,44 @@ class StageConf:
     """One coarse-to-fine stage: feature level, working resolution, step budget and stop rule.
 
     Each beam adapts its own noise (``search.ESBeam``); a stage only sets where it starts:
-    at a stage start the beam's step size is multiplied by ``widen_factor`` (a restart: the
-    new level's landscape is re-explored around the pose the last one found). The stage ends
+    at a stage start the beam's step size is multiplied by ``widen_factor`` and raised until
+    its noise moves the image by ``start_spread_px`` (a restart: the new level re-explores
+    about one feature cell of the last level around the pose that level found). The stage ends
     after ``steps`` steps, or earlier (but not before ``min_steps``) once every beam's noise
     moves the image by less than ``stop_spread_px`` pixels at this stage's resolution.
     """
 
     steps: int = 20                  # most steps of this stage
     level: str = "coarse"            # feature level: coarse (stride 16), mid (8), fine (4)
+    extra_levels: str = ""           # shallower levels added to the score, comma-separated (free: the same pass)
     short_side_px: int = 120         # working image short side, pixels
     candidates_per_beam: int = 12    # candidates drawn per beam and step
     widen_factor: float = 1.0        # step size x this at the stage start (1: carry on as the last stage ended)
+    start_spread_px: float = 0.0     # ... and at least this image motion at the stage start (px, this stage's resolution)
     min_steps: int = 3               # steps before the early stop may end the stage
     stop_spread_px: float = 0.0      # early stop when every beam's noise moves the image less than this (0: off)
+
+    @property
+    def levels(self) -> tuple[str, ...]:
+        """The levels the stage scores on: ``level`` first, then ``extra_levels``."""
+        extra = tuple(v.strip() for v in self.extra_levels.split(",") if v.strip())
+        return tuple(dict.fromkeys((self.level,) + extra))
 
     def validate(self, where: str) -> None:
         if self.level not in LEVELS:
             raise ConfError(f"{where}.level: {self.level!r} is not one of {', '.join(LEVELS)}")
+        for v in self.levels:
+            if v not in LEVELS:
+                raise ConfError(f"{where}.extra_levels: {v!r} is not one of {', '.join(LEVELS)}")
+            if LEVELS.index(v) < LEVELS.index(self.level):
+                raise ConfError(f"{where}.extra_levels: {v!r} is deeper than the stage's level {self.level!r} "
+                                "(only shallower levels come from the same pass)")
         for name in ("steps", "short_side_px", "min_steps"):
             if int(getattr(self, name)) < 1:
                 raise ConfError(f"{where}.{name}: must be >= 1, got {getattr(self, name)!r}")
         if int(self.candidates_per_beam) < 4:
             raise ConfError(f"{where}.candidates_per_beam: must be >= 4, got {self.candidates_per_beam!r}")
-        for name in ("widen_factor", "stop_spread_px"):
+        for name in ("widen_factor", "start_spread_px", "stop_spread_px"):
             v = float(getattr(self, name))
             if not (v >= 0.0 and v < 1e6):
                 raise ConfError(f"{where}.{name}: must be a finite value >= 0, got {v!r}")
@@ -80,6 +95,7 @@ class RefinerConf:
     min_prior_rot_std_deg: float = 0.5   # floor of a prior covariance's rotation std
     sigma_max: float = 3.0            # largest noise, in units of the start uncertainty
     step_damping: float = 0.5         # damping of the noise's success-rule adaptation (smaller: faster)
+    pivot_search: bool = True         # centre steps turn the camera to keep the scene's centre in view
     cov_window_steps: int = 15        # the last N steps' candidates of the last stage fit the score landscape
     cov_temperature: float = 1.0      # covariance = temperature * fit noise * inverse curvature (calibrated)
     cov_floor_trans_m: float = 0.01   # std floor added to the covariance (the map's own accuracy)
@@ -159,9 +175,9 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=20, level="coarse", short_side_px=120, candidates_per_beam=12, widen_factor=1.0,
                       min_steps=5, stop_spread_px=1.5),
             StageConf(steps=15, level="mid", short_side_px=120, candidates_per_beam=12, widen_factor=2.0,
-                      min_steps=3, stop_spread_px=0.75),
+                      start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
-                      min_steps=3, stop_spread_px=0.75),
+                      start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
         ),
         beams=3,
     ),

@@ -144,22 +144,24 @@ class Refiner:
         self.last_trace: dict[str, Any] = {}  # the last refinement's final-stage samples, for analysis
 
     # -- scoring ------------------------------------------------------------------------
-    def _query_features(self, image: np.ndarray, cam: Camera, level: str, cache: dict):
-        key = (level, cam.width, cam.height)
+    def _query_features(self, image: np.ndarray, cam: Camera, levels: tuple[str, ...], cache: dict) -> dict:
+        """The query's features at ``levels`` and the camera's resolution (cached per query)."""
+        key = (levels, cam.width, cam.height)
         if key not in cache:
             t0 = time.perf_counter()
             small = resize_image(image, cam.width, cam.height)
-            cache[key] = self.extractor.extract(small[None], level)[0]
+            cache[key] = {lv: f[0] for lv, f in self.extractor.extract_levels(small[None], levels).items()}
             self._t["features"] += time.perf_counter() - t0
         return cache[key]
 
-    def _score(self, world_from_cam: np.ndarray, cam: Camera, level: str, query) -> np.ndarray:
+    def _score(self, world_from_cam: np.ndarray, cam: Camera, query: dict) -> np.ndarray:
+        """(N, 4, 4) poses -> (N,) score: eq. 2 summed over the levels of ``query``."""
         t0 = time.perf_counter()
         out = self.renderer.render(invert_pose(world_from_cam), cam)
         t1 = time.perf_counter()
-        feats = self.extractor.extract(out.rgb, level)
+        feats = self.extractor.extract_levels(out.rgb, tuple(query))
         t2 = time.perf_counter()
-        scores = feature_distance(query, feats).cpu().numpy().astype(np.float64)
+        scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
         t3 = time.perf_counter()
         self._t["render"] += t1 - t0
         self._t["features"] += t2 - t1
@@ -206,9 +208,10 @@ class Refiner:
         t_start = time.perf_counter()
         cache: dict = {}
         st0 = conf.stages[0]
-        beams = [ESBeam(T0, scale, corr, 1.0, st0.candidates_per_beam, np.random.default_rng(rng.integers(2 ** 63)),
-                        conf.sigma_max, conf.step_damping) for _ in range(conf.beams)]
         depth_m = self._scene_depth(T0, camera.with_short_side(st0.short_side_px))
+        beams = [ESBeam(T0, scale, corr, 1.0, st0.candidates_per_beam, np.random.default_rng(rng.integers(2 ** 63)),
+                        conf.sigma_max, conf.step_damping, depth_m if conf.pivot_search else None)
+                 for _ in range(conf.beams)]
         last = len(conf.stages) - 1
         history: list[float] = []
         stages: list[dict[str, Any]] = []
@@ -218,13 +221,13 @@ class Refiner:
 
         for si, st in enumerate(conf.stages):
             cam = camera.with_short_side(st.short_side_px)
-            query = self._query_features(image, cam, st.level, cache)
+            query = self._query_features(image, cam, st.levels, cache)
             # Re-score every beam's best pose at this level and resolution (and the initial pose
             # in the last stage, so that the final and initial scores compare).
             poses = [T0] if si == 0 else [b.best_pose for b in beams]
             if si == last and si > 0:
                 poses.append(T0)
-            s = self._score(np.stack(poses), cam, st.level, query)
+            s = self._score(np.stack(poses), cam, query)
             if si == last:
                 initial_score = float(s[-1])
             for i, b in enumerate(beams):
@@ -233,11 +236,14 @@ class Refiner:
                 b.set_population(st.candidates_per_beam)
                 if si:
                     b.widen(st.widen_factor)
+                    px = b.spread_px(cam.fx, depth_m)
+                    if 0 < px < st.start_spread_px:
+                        b.widen(st.start_spread_px / px)
             for step in range(st.steps):
                 centres = np.stack([b.best_pose for b in beams])
                 covs = np.stack([b.sampling_cov() for b in beams])
                 cands = np.stack([b.ask() for b in beams])  # (B, lam, 4, 4)
-                cs = self._score(cands.reshape(-1, 4, 4), cam, st.level, query).reshape(len(beams), -1)
+                cs = self._score(cands.reshape(-1, 4, 4), cam, query).reshape(len(beams), -1)
                 for b, c, sc in zip(beams, cands, cs):
                     b.tell(c, sc)
                 steps_run += 1

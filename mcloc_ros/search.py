@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import apply_residuals
+from .geometry import apply_pivot_residuals, apply_residuals
 
 __all__ = ["ESBeam"]
 
 _N = 6
+# Multiples of the last improving step tried as pattern moves.
+_PATTERN = np.array([1.0, 2.0, 4.0])
 
 
 class ESBeam:
@@ -33,15 +35,20 @@ class ESBeam:
     rad, rad, rad). corr: (6, 6) initial covariance in those units. sigma: step size (1: the
     start uncertainty). lam: candidates per step. sigma_max: cap of the step size.
     damping: divides the log step-size change (smaller: faster adaptation).
+    pivot_depth_m: when set, a centre step turns the camera to keep looking at the point this
+    far ahead (:func:`geometry.apply_pivot_residuals`), so that the search's axes follow how
+    the image changes; None: plain residuals.
     """
 
     def __init__(self, pose: np.ndarray, scale: np.ndarray, corr: np.ndarray, sigma: float, lam: int,
-                 rng: np.random.Generator, sigma_max: float = 3.0, damping: float = 1.0) -> None:
+                 rng: np.random.Generator, sigma_max: float = 3.0, damping: float = 1.0,
+                 pivot_depth_m: float | None = None) -> None:
         self.best_pose = np.asarray(pose, dtype=float).copy()
         self.best_score = np.inf
         self.scale = np.asarray(scale, dtype=float).copy()
         self.C = 0.5 * (np.asarray(corr, dtype=float) + np.asarray(corr, dtype=float).T)
         self.sigma, self.sigma_max, self.damping, self.rng = float(sigma), float(sigma_max), float(damping), rng
+        self.pivot_depth_m = pivot_depth_m
         self.c_c = 2.0 / (_N + 2)
         self.c_cov = 2.0 / (_N ** 2 + 6)
         self.p_thresh = 0.44
@@ -59,17 +66,28 @@ class ESBeam:
         self.d = self.damping * (1.0 + _N / (2.0 * self.lam))
 
     def reset_paths(self) -> None:
-        """Forget the success history and the evolution path (a new stage: a new landscape)."""
+        """Forget the success history, the evolution path and the last improving step (a new
+        stage: a new landscape)."""
         self.p_succ = self.p_target
         self.p_c = np.zeros(_N)
+        self._last: np.ndarray | None = None  # last improving step, search coordinates x sigma
 
     def ask(self) -> np.ndarray:
-        """(lam, 4, 4) candidate poses around the best pose."""
+        """(lam, 4, 4) candidate poses around the best pose: random steps ~ N(0, sigma^2 C) and,
+        after an improvement, pattern moves that repeat the last improving step 1, 2 and 4
+        times (Hooke and Jeeves): they follow a long valley at once where random steps of the
+        valley's width would need many steps."""
         d2, B = np.linalg.eigh(self.C)
         D = np.sqrt(np.maximum(d2, 1e-20))
         z = self.rng.standard_normal((self.lam, _N))
         self._y = (z * D) @ B.T  # rows ~ N(0, C)
-        return apply_residuals(self.best_pose, self.sigma * self._y * self.scale)
+        if self._last is not None and self.lam >= 8:
+            k = len(_PATTERN)
+            self._y[-k:] = _PATTERN[:, None] * self._last[None] / self.sigma
+        r = self.sigma * self._y * self.scale
+        if self.pivot_depth_m:
+            return apply_pivot_residuals(self.best_pose, r, self.pivot_depth_m)
+        return apply_residuals(self.best_pose, r)
 
     def tell(self, poses: np.ndarray, scores: np.ndarray) -> int:
         """Update from the scores (lower is better) of the last ``ask``; returns how many
@@ -85,6 +103,7 @@ class ESBeam:
             self.best_pose = np.asarray(poses[k], dtype=float).copy()
             self.best_score = float(scores[k])
             y = self._y[k]
+            self._last = self.sigma * y
             cc, ccov = self.c_c, self.c_cov
             if self.p_succ < self.p_thresh:
                 self.p_c = (1 - cc) * self.p_c + np.sqrt(cc * (2 - cc)) * y
@@ -98,6 +117,8 @@ class ESBeam:
                 c_mu = min(0.5, ccov * len(ys))
                 self.C = (1 - c_mu) * self.C + c_mu * (ys.T @ ys) / len(ys)
             self.C = 0.5 * (self.C + self.C.T)
+        else:
+            self._last = None
         step = (self.p_succ - self.p_target) / (self.d * (1 - self.p_target))
         self.sigma = min(self.sigma * float(np.exp(step)), self.sigma_max)
         self._y = None

@@ -118,3 +118,48 @@ def posterior_moments(residuals: np.ndarray, scores: np.ndarray, centres: np.nda
     cov = (d * w[:, None]).T @ d
     ess = float(1.0 / np.sum(w ** 2))
     return mean, 0.5 * (cov + cov.T), ess
+
+
+def image_motion_information(world_from_cam: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray,
+                             stride: int = 4) -> tuple[np.ndarray, int]:
+    """(6, 6) mean over the rendered surface pixels of J^T J, J (2, 6) the motion of a pixel
+    (px) per pose residual (centre offset in world coordinates, rotation vector about the world
+    axes, as :func:`geometry.pose_residuals`), from the render's depth (H, W) m and mask (H, W)
+    at ``world_from_cam`` (4, 4) with intrinsics K (3, 3); every ``stride``-th pixel. A pose
+    offset r moves the image by sqrt(r^T M r) px (root mean square over the surface).
+    Returns M and the number of pixels used (0: nothing seen, M is zero)."""
+    z = np.asarray(depth, dtype=float)[::stride, ::stride]
+    m = np.asarray(mask, dtype=bool)[::stride, ::stride] & (z > 0)
+    n = int(m.sum())
+    if n == 0:
+        return np.zeros((6, 6)), 0
+    v, u = np.nonzero(m)
+    u, v, z = u * stride, v * stride, z[m]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    x, y = (u - cx) / fx * z, (v - cy) / fy * z  # camera-frame point
+    R = np.asarray(world_from_cam, dtype=float)[:3, :3]
+    a = np.stack([x, y, z], 1) @ R.T  # X - centre, world frame
+    # d p_cam = -R^T dc + R^T [a]x w ;  d(u, v) = P d p_cam
+    Rt = R.T
+    ax = np.zeros((n, 3, 3))
+    ax[:, 0, 1], ax[:, 0, 2], ax[:, 1, 0] = -a[:, 2], a[:, 1], a[:, 2]
+    ax[:, 1, 2], ax[:, 2, 0], ax[:, 2, 1] = -a[:, 0], -a[:, 1], a[:, 0]
+    dp = np.concatenate([np.broadcast_to(-Rt, (n, 3, 3)), Rt @ ax], axis=2)  # (n, 3, 6)
+    P = np.zeros((n, 2, 3))
+    P[:, 0, 0], P[:, 0, 2] = fx / z, -fx * x / z ** 2
+    P[:, 1, 1], P[:, 1, 2] = fy / z, -fy * y / z ** 2
+    J = P @ dp  # (n, 2, 6)
+    M = np.einsum("nki,nkj->ij", J, J) / n
+    return 0.5 * (M + M.T), n
+
+
+def image_noise_covariance(M: np.ndarray, sigma_px: float, max_cov: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of the pose offsets that move the image by ``sigma_px`` (rms) along
+    each principal direction: sigma_px^2 M^-1, each principal variance capped by ``max_cov``
+    (where the view does not constrain the pose, e.g. nothing is seen)."""
+    ev, V = np.linalg.eigh(0.5 * (M + M.T))
+    cap = np.einsum("ij,jk,ki->i", V.T, max_cov, V)
+    var = np.where(ev > 1e-12, sigma_px ** 2 / np.maximum(ev, 1e-12), np.inf)
+    var = np.minimum(var, cap)
+    cov = (V * var) @ V.T
+    return 0.5 * (cov + cov.T)
