@@ -1,4 +1,5 @@
-"""Renderer tests on real meshes rendered by pyrender over EGL."""
+"""Renderer tests on real meshes, rendered by both backends (batched: moderngl over EGL;
+pyrender, the reference) through the one Renderer interface."""
 from __future__ import annotations
 
 import threading
@@ -10,9 +11,14 @@ from PIL import Image
 from scipy.ndimage import binary_dilation
 
 from mcloc_ros.geometry import Camera, invert_pose, look_at
-from mcloc_ros.render import MeshLoadError, Renderer, RendererError, RenderOutput, load_mesh
+from mcloc_ros.render import BACKENDS, MeshLoadError, Renderer, RendererError, RenderOutput, load_mesh
 
 CAM = Camera(200.0, 200.0, 80.0, 60.0, 161, 121)  # centre pixel (80, 60) on the optical axis
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request) -> str:
+    return request.param
 
 
 def _quad(center: np.ndarray, half: float, normal_axis: int = 1) -> trimesh.Trimesh:
@@ -55,12 +61,13 @@ def _check_checker(rgb: np.ndarray, colours: np.ndarray) -> None:
         np.testing.assert_allclose(got[k].astype(int), want[k].astype(int), atol=3, err_msg=k)
 
 
-def test_cube_depth_equals_analytic_distance():
+def test_cube_depth_equals_analytic_distance(backend):
     cube = trimesh.creation.box((1.0, 1.0, 1.0))
     cube.apply_translation([2.0, 1.0, 0.5])
     eye = np.array([2.0, -3.0, 0.5])  # looking along +y at the face y = 0.5: 3.5 m away
-    with Renderer(cube) as r:
-        out = r.render(invert_pose(look_at(eye, np.array([2.0, 1.0, 0.5]))), CAM)
+    with Renderer(cube, backend=backend) as r:
+        out = r.render(invert_pose(look_at(eye, np.array([2.0, 1.0, 0.5]))), CAM, depth=True)
+        plain = r.render(invert_pose(look_at(eye, np.array([2.0, 1.0, 0.5]))), CAM)
     assert isinstance(out, RenderOutput)
     assert out.rgb.shape == (1, 121, 161, 3) and out.rgb.dtype == np.uint8
     assert out.depth.shape == (1, 121, 161) and out.depth.dtype == np.float32
@@ -70,9 +77,15 @@ def test_cube_depth_equals_analytic_distance():
     assert out.depth[0, 0, 0] == 0.0  # nothing hit in the corner (the face spans +-29 px)
     assert out.mask.shape == (1, 121, 161) and out.mask.dtype == bool
     assert out.mask[0, 60, 80] and not out.mask[0, 0, 0]
+    # Without depth=True: the same colour and mask, and no depth (asking for it says how).
+    np.testing.assert_array_equal(plain.rgb, out.rgb)
+    np.testing.assert_array_equal(plain.mask, out.mask)
+    np.testing.assert_array_equal(out.mask, out.depth > 0)
+    with pytest.raises(RendererError, match="depth=True"):
+        plain.depth
 
 
-def test_projection_matches_opencv_with_asymmetric_principal_point():
+def test_projection_matches_opencv_with_asymmetric_principal_point(backend):
     cam = Camera(310.0, 290.0, 123.4, 148.6, 320, 240)
     world_from_cam = look_at(np.array([0.5, -1.0, 1.4]), np.array([1.0, 6.0, 1.2]))
     cam_from_world = invert_pose(world_from_cam)
@@ -85,7 +98,10 @@ def test_projection_matches_opencv_with_asymmetric_principal_point():
         corners_world = (corners_cam - t) @ R  # R^T (p - t)
         quad = trimesh.Trimesh(corners_world, [[0, 1, 2], [0, 2, 3]], process=False)
         quad.visual.face_colors = [255, 255, 255, 255]
-        with Renderer(quad) as r:
+        # Anti-aliased edges weight the pixels by coverage, which makes the centroid sub-pixel
+        # accurate (the batched backend renders without MSAA by default).
+        aa = {"samples": 4} if backend == "batched" else {}
+        with Renderer(quad, backend=backend, **aa) as r:
             img = r.render(cam_from_world, cam).rgb[0, ..., 0].astype(float)
         ys, xs = np.nonzero(img)
         w = img[ys, xs]
@@ -95,13 +111,13 @@ def test_projection_matches_opencv_with_asymmetric_principal_point():
         assert (w * ys).sum() / w.sum() == pytest.approx(v, abs=0.25)
 
 
-def test_opencv_axes_y_down_x_right():
+def test_opencv_axes_y_down_x_right(backend):
     cam_from_world = np.eye(4)  # camera = world: x right, y down, z forward
     for centre, where in [((0.0, 0.8, 4.0), "lower"), ((0.0, -0.8, 4.0), "upper"),
                           ((0.8, 0.0, 4.0), "right"), ((-0.8, 0.0, 4.0), "left")]:
         quad = _quad(np.array(centre), 0.2, normal_axis=2)
         quad.visual.face_colors = [255, 255, 255, 255]
-        with Renderer(quad) as r:
+        with Renderer(quad, backend=backend) as r:
             img = r.render(cam_from_world, CAM).rgb[0, ..., 0]
         ys, xs = np.nonzero(img)
         assert len(xs) > 0
@@ -115,66 +131,66 @@ def test_opencv_axes_y_down_x_right():
             assert xs.max() < 80
 
 
-def test_batch_returns_one_distinct_frame_per_pose():
+def test_batch_returns_one_distinct_frame_per_pose(backend):
     mesh, _ = _textured_quad()
     base = look_at(np.array([0.0, -2.5, 1.0]), np.array([0.0, 0.0, 1.0]))
     poses = np.repeat(base[None], 4, axis=0)
     poses[:, 0, 3] += np.array([-0.3, -0.1, 0.1, 0.3])
-    with Renderer(mesh) as r:
+    with Renderer(mesh, backend=backend) as r:
         out = r.render(invert_pose(poses), CAM)
         singles = [r.render(invert_pose(p), CAM) for p in poses]
-    assert out.rgb.shape == (4, 121, 161, 3) and out.depth.shape == (4, 121, 161) and len(out) == 4
+    assert out.rgb.shape == (4, 121, 161, 3) and out.mask.shape == (4, 121, 161) and len(out) == 4
     for i in range(4):
         np.testing.assert_array_equal(out.rgb[i], singles[i].rgb[0])
         for j in range(i):
             assert np.abs(out.rgb[i].astype(int) - out.rgb[j]).mean() > 1.0
 
 
-def test_glb_with_texture_survives_round_trip(tmp_path):
+def test_glb_with_texture_survives_round_trip(tmp_path, backend):
     mesh, colours = _textured_quad()
     path = tmp_path / "quad.glb"
     mesh.export(path)
     scene = load_mesh(path)
     assert isinstance(scene, trimesh.Scene)
-    with Renderer(path) as r:
+    with Renderer(path, backend=backend) as r:
         assert r.shading == "flat"
         rgb = r.render(_front_view(), CAM).rgb[0]
     _check_checker(rgb, colours)
 
 
-def test_obj_with_mtl_texture(tmp_path):
+def test_obj_with_mtl_texture(tmp_path, backend):
     mesh, colours = _textured_quad()
     path = tmp_path / "quad.obj"
     mesh.export(path)
     assert list(tmp_path.glob("*.mtl")) and list(tmp_path.glob("*.png"))
-    with Renderer(path) as r:
+    with Renderer(path, backend=backend) as r:
         assert r.shading == "flat"
         rgb = r.render(_front_view(), CAM).rgb[0]
     _check_checker(rgb, colours)
 
 
-def test_ply_vertex_colours_render_as_they_are(tmp_path):
+def test_ply_vertex_colours_render_as_they_are(tmp_path, backend):
     cube = trimesh.creation.box((1.0, 1.0, 1.0))
     cube.apply_translation([0.0, 1.0, 1.0])
     cube.visual.vertex_colors = [200, 30, 40, 255]
     path = tmp_path / "cube.ply"
     cube.export(path)
-    with Renderer(path) as r:
+    with Renderer(path, backend=backend) as r:
         assert r.shading == "flat"
         rgb = r.render(_front_view(), CAM).rgb[0]
     np.testing.assert_allclose(rgb[60, 80].astype(int), [200, 30, 40], atol=1)
 
 
-def test_raw_geometry_renders_lit_grey_with_shape(tmp_path):
+def test_raw_geometry_renders_lit_grey_with_shape(tmp_path, backend):
     cube = trimesh.creation.box((1.0, 1.0, 1.0))
     cube.apply_translation([0.0, 1.0, 1.0])
     path = tmp_path / "raw.ply"
     cube.export(path)
     # Seen from a corner direction: three faces at different angles to the headlight.
     eye = np.array([2.0, -1.5, 2.6])
-    with Renderer(path) as r:
+    with Renderer(path, backend=backend) as r:
         assert r.shading == "lit"
-        out = r.render(invert_pose(look_at(eye, np.array([0.0, 1.0, 1.0]))), CAM)
+        out = r.render(invert_pose(look_at(eye, np.array([0.0, 1.0, 1.0]))), CAM, depth=True)
     rgb, depth = out.rgb[0].astype(int), out.depth[0]
     hit = depth > 0
     assert hit.sum() > 1000
@@ -186,13 +202,13 @@ def test_raw_geometry_renders_lit_grey_with_shape(tmp_path):
     assert np.all(rgb[~binary_dilation(hit, iterations=2)] == 0)  # background (edges are anti-aliased)
 
 
-def test_shading_can_be_forced_and_is_validated():
+def test_shading_can_be_forced_and_is_validated(backend):
     cube = trimesh.creation.box()
     cube.visual.vertex_colors = [10, 200, 10, 255]
-    with Renderer(cube, shading="lit") as r:
+    with Renderer(cube, shading="lit", backend=backend) as r:
         assert r.shading == "lit"
     with pytest.raises(ValueError, match="shading 'shiny'"):
-        Renderer(cube, shading="shiny")
+        Renderer(cube, shading="shiny", backend=backend)
 
 
 def test_mesh_load_errors_name_the_path(tmp_path):
@@ -211,22 +227,27 @@ def test_mesh_load_errors_name_the_path(tmp_path):
         load_mesh(empty)
 
 
-def test_one_context_reused_across_resolutions():
+def _context(r: Renderer):
+    """The backend's GL context object (pyrender: its OffscreenRenderer; batched: moderngl's)."""
+    return r._gl if r.backend == "pyrender" else r._ctx
+
+
+def test_one_context_reused_across_resolutions(backend):
     mesh, colours = _textured_quad()
     big = Camera(400.0, 400.0, 160.0, 120.0, 321, 241)
-    with Renderer(mesh) as r:
+    with Renderer(mesh, backend=backend) as r:
         first = r.render(_front_view(), CAM)
-        gl = r._gl
+        gl = _context(r)
         second = r.render(_front_view(), big)
         third = r.render(_front_view(), CAM)
-        assert r._gl is gl  # same OffscreenRenderer, hence the same EGL context
+        assert _context(r) is gl  # the same EGL context
     assert first.rgb.shape == (1, 121, 161, 3) and second.rgb.shape == (1, 241, 321, 3)
     np.testing.assert_array_equal(first.rgb, third.rgb)
     _check_checker(second.rgb[0, ::2, ::2], colours)  # same view at twice the resolution
 
 
-def test_use_from_another_thread_raises():
-    with Renderer(trimesh.creation.box()) as r:
+def test_use_from_another_thread_raises(backend):
+    with Renderer(trimesh.creation.box(), backend=backend) as r:
         r.render(np.eye(4), CAM)
         errors = []
 
@@ -244,22 +265,22 @@ def test_use_from_another_thread_raises():
         r.render(np.eye(4), CAM)
 
 
-def test_bad_inputs_raise_naming_the_value():
-    with Renderer(trimesh.creation.box()) as r:
+def test_bad_inputs_raise_naming_the_value(backend):
+    with Renderer(trimesh.creation.box(), backend=backend) as r:
         with pytest.raises(ValueError, match=r"\(3, 4\)"):
             r.render(np.eye(4)[:3], CAM)
     with pytest.raises(TypeError, match="int"):
-        Renderer(42)
+        Renderer(42, backend=backend)
 
 
-def test_baked_shading_is_grey_view_independent_and_matches_lit_silhouette(tmp_path):
+def test_baked_shading_is_grey_view_independent_and_matches_lit_silhouette(tmp_path, backend):
     cube = trimesh.creation.box((1.0, 1.0, 1.0))
     cube.apply_translation([0.0, 1.0, 1.0])
     view = invert_pose(look_at(np.array([2.0, -1.5, 2.6]), np.array([0.0, 1.0, 1.0])))
-    with Renderer(cube, shading="baked") as r:
-        baked = r.render(view, CAM)
-    with Renderer(cube, shading="lit") as r:
-        lit = r.render(view, CAM)
+    with Renderer(cube, shading="baked", backend=backend) as r:
+        baked = r.render(view, CAM, depth=True)
+    with Renderer(cube, shading="lit", backend=backend) as r:
+        lit = r.render(view, CAM, depth=True)
     hit = baked.depth[0] > 0
     assert np.mean(hit == (lit.depth[0] > 0)) > 0.995
     np.testing.assert_allclose(baked.depth[0][hit], lit.depth[0][hit], atol=1e-4)
@@ -270,15 +291,17 @@ def test_baked_shading_is_grey_view_independent_and_matches_lit_silhouette(tmp_p
     assert top3.sum() > 0.95 * len(px) and top3.min() > 0.1 * len(px)  # three faces, three uniform shades
 
 
-def test_failed_egl_context_raises_renderer_error_naming_packages():
+def test_failed_egl_context_raises_renderer_error_naming_packages(backend):
     """A real EGL failure (no such device) in a fresh process, not a mock."""
     import os
     import subprocess
     import sys
 
     code = ("import trimesh\nfrom mcloc_ros.render import Renderer, RendererError\n"
-            "try:\n    Renderer(trimesh.creation.box())\nexcept RendererError as err:\n    print('ERR', err)\n")
-    env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "EGL_DEVICE_ID": "97"}
+            f"try:\n    Renderer(trimesh.creation.box(), backend={backend!r})\nexcept RendererError as err:\n"
+            "    print('ERR', err)\n")
+    # No such EGL device: pyrender reads EGL_DEVICE_ID, moderngl's glcontext GLCONTEXT_DEVICE_INDEX.
+    env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "EGL_DEVICE_ID": "97", "GLCONTEXT_DEVICE_INDEX": "97"}
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
@@ -286,15 +309,16 @@ def test_failed_egl_context_raises_renderer_error_naming_packages():
     assert out.stdout.startswith("ERR") and "libegl1 libegl-mesa0 libgl1-mesa-dri" in out.stdout
 
 
-def test_import_has_no_gl_side_effects_and_first_renderer_picks_egl():
+def test_import_has_no_gl_side_effects_and_first_renderer_picks_egl(backend):
     import os
     import subprocess
     import sys
 
     code = ("import os, sys, numpy as np, trimesh\nimport mcloc_ros.render as R\n"
-            "print('before', os.environ.get('PYOPENGL_PLATFORM'), 'pyrender' in sys.modules, 'OpenGL' in sys.modules)\n"
+            "print('before', os.environ.get('PYOPENGL_PLATFORM'), 'pyrender' in sys.modules, 'OpenGL' in sys.modules,\n"
+            "      'moderngl' in sys.modules)\n"
             "from mcloc_ros.geometry import Camera\n"
-            "r = R.Renderer(trimesh.creation.box())\n"
+            f"r = R.Renderer(trimesh.creation.box(), backend={backend!r})\n"
             "out = r.render(np.eye(4), Camera(50.0, 50.0, 15.5, 11.5, 32, 24))\n"
             "print('after', os.environ.get('PYOPENGL_PLATFORM'), out.rgb.shape)\n")
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
@@ -302,32 +326,33 @@ def test_import_has_no_gl_side_effects_and_first_renderer_picks_egl():
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert "before None False False" in out.stdout
-    assert "after egl (1, 24, 32, 3)" in out.stdout
+    assert "before None False False False" in out.stdout
+    # pyrender's PyOpenGL needs the platform chosen before its import; moderngl asks for EGL itself.
+    assert f"after {'egl' if backend == 'pyrender' else None} (1, 24, 32, 3)" in out.stdout
 
 
-def test_closing_one_renderer_keeps_the_others_working():
+def test_closing_one_renderer_keeps_the_others_working(backend):
     mesh, colours = _textured_quad()
-    a, b = Renderer(mesh), Renderer(mesh)
+    a, b = Renderer(mesh, backend=backend), Renderer(mesh, backend=backend)
     first = a.render(_front_view(), CAM).rgb
     b.render(_front_view(), CAM)
     b.close()
     np.testing.assert_array_equal(a.render(_front_view(), CAM).rgb, first)
-    with Renderer(mesh) as c:  # a new one after a close
+    with Renderer(mesh, backend=backend) as c:  # a new one after a close
         np.testing.assert_array_equal(c.render(_front_view(), CAM).rgb, first)
     np.testing.assert_array_equal(a.render(_front_view(), CAM).rgb, first)
     a.close()
     _check_checker(first[0], colours)
 
 
-def test_renderer_dropped_in_another_thread_leaves_others_working():
+def test_renderer_dropped_in_another_thread_leaves_others_working(backend):
     mesh, _ = _textured_quad()
-    keep = Renderer(mesh)
+    keep = Renderer(mesh, backend=backend)
     first = keep.render(_front_view(), CAM).rgb
     holder = []
 
     def work():
-        r = Renderer(mesh)
+        r = Renderer(mesh, backend=backend)
         r.render(_front_view(), CAM)
         holder.append(r)  # not closed: collected later, in the main thread
 

@@ -60,7 +60,7 @@ def _depth_error(mesh_path: Path, frame, K: np.ndarray) -> tuple[float, float]:
     h, w = depth.shape
     cam = Camera.from_K(K, w, h)
     with Renderer(mesh_path) as r:
-        out = r.render(invert_pose(frame.world_from_cam())[None], cam)
+        out = r.render(invert_pose(frame.world_from_cam())[None], cam, depth=True)
     rd = out.depth[0]
     valid = (depth > 0) & (depth < 6.0)
     both = valid & (rd > 0)

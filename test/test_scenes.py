@@ -85,7 +85,7 @@ def test_camera_poses_are_plausible(kind):
     if kind == "street":
         assert np.mean(np.abs(fwd[:, 0]) > np.cos(np.deg2rad(55))) > 0.9  # mostly along the street (x)
     with Renderer(scene) as r:
-        out = r.render(invert_pose(poses), CAM)
+        out = r.render(invert_pose(poses), CAM, depth=True)
     centre_depth = out.depth[:, 50:70, 70:90]
     assert np.all(np.median(centre_depth.reshape(12, -1), axis=1) > 1.0)  # not staring into a wall
     assert np.all(out.rgb.reshape(12, -1).std(axis=1) > 15)  # something to see
@@ -106,12 +106,12 @@ def test_colour_and_raw_variants_render(street):
         lit = r.render(poses, CAM)
     # Same geometry: the same pixels are hit (up to anti-aliased edges).
     for out in (col, lit):
-        assert np.mean((out.depth > 0) == (tex.depth > 0)) > 0.99
+        assert np.mean(out.mask == tex.mask) > 0.99
     # The colour mesh shows the texture's colours at low frequency.
     blur = lambda im: im.reshape(3, 12, 10, 16, 10, 3).mean((2, 4))  # noqa: E731
     err = np.abs(blur(col.rgb.astype(float)) - blur(tex.rgb.astype(float))).mean()
     assert err < 25
-    hit = lit.depth > 0
+    hit = lit.mask
     grey = lit.rgb[hit].astype(int)
     assert np.abs(grey[:, 0] - grey[:, 2]).max() <= 2 and grey.mean() > 40
 
@@ -165,9 +165,9 @@ def test_glb_round_trip_renders_like_the_scene(made):
     out, qpath = made
     gt = np.stack([q.gt_world_from_cam for q in load_queries(qpath)])
     with Renderer(build_scene("street", 5)) as r:
-        mem = r.render(invert_pose(gt), CAM)
+        mem = r.render(invert_pose(gt), CAM, depth=True)
     with Renderer(load_mesh(out / "mesh.glb")) as r:
-        disk = r.render(invert_pose(gt), CAM)
+        disk = r.render(invert_pose(gt), CAM, depth=True)
     assert np.abs(mem.rgb.astype(int) - disk.rgb).mean() < 1.0
     np.testing.assert_allclose(mem.depth, disk.depth, atol=1e-3)
     with Renderer(out / "mesh_colour.ply") as r:

@@ -1,0 +1,18 @@
+"""Off-screen mesh renderers: OpenCV cameras in, images out; the only package touching OpenGL.
+
+``Renderer(mesh, ..., backend="batched")`` is the interface; its backends sit side by side:
+
+- ``batched`` (default, :mod:`.batched`): moderngl over headless EGL; all views of a call in
+  one instanced draw per map chunk into a tiled atlas, level of detail (:mod:`.lod`), map
+  chunks with frustum and occlusion culling (:mod:`.chunks`), one colour readback.
+- ``pyrender`` (:mod:`.pyrender_backend`): the reference, one view at a time.
+
+Mesh loading and the draw groups both backends read are in :mod:`.base` and :mod:`.meshdata`.
+Threads: an EGL context is bound to the thread that created it; create a renderer in the
+thread that renders with it (any other thread gets a RendererError).
+"""
+from .base import (BACKENDS, DEFAULT_BACKEND, SHADINGS, MeshLoadError, Renderer, RendererError, RenderOutput,
+                   load_mesh)
+
+__all__ = ["MeshLoadError", "RendererError", "RenderOutput", "Renderer", "load_mesh", "SHADINGS", "BACKENDS",
+           "DEFAULT_BACKEND"]

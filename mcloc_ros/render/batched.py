@@ -1,0 +1,429 @@
+"""The batched backend: every view of a call drawn with one multi-draw per draw group into a
+tiled atlas, one colour readback (moderngl over headless EGL).
+
+Per call: the views' frusta select the map chunks they meet (per view); each (chunk, view)
+pair picks the coarsest level of detail whose triangles still put ``lod_triangles_per_pixel``
+triangles on each pixel of a surface facing the view at the chunk's nearest point. Every
+level of a group lives in one vertex and index buffer, so one glMultiDrawElementsIndirect
+draws all (chunk, level) ranges of the call front to back; each command's instances are the
+views that see the chunk at that level (a per-instance view index), and each view draws
+into its own tile of the atlas (see shaders.py). Colour and coverage come back in one RGBA
+readback (alpha = coverage); depth only when asked.
+
+OpenGL conventions stay in here and in shaders.py: the projection maps OpenCV pixels
+(centres at integers) to window coordinates (centres at i + 0.5) with image rows counted
+from the bottom of the framebuffer, so the readback is top-down as it comes.
+"""
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from ..geometry import Camera, invert_pose
+from . import shaders
+from .base import EGL_PACKAGES, Renderer, RendererError, RenderOutput
+from .chunks import box_distances, boxes_in_frusta, choose_cell_size, frustum_planes, partition
+from .lod import build_levels, default_cache_dir
+from .meshdata import DrawGroup, draw_groups
+
+__all__ = ["BatchedRenderer"]
+
+MAX_VIEWS_PER_DRAW = 256  # per-view block: 256 x 112 bytes, well inside a 64 KiB uniform block
+MAX_ATLAS_PIXELS = 8 << 20  # per draw; a bigger batch is drawn in several
+_GL_CLIP_DISTANCE0 = 0x3000
+# Contexts of renderers collected outside their thread (released at process exit).
+_ORPHANS: list[Any] = []
+
+
+def _import_moderngl():
+    try:
+        import moderngl
+    except Exception as err:
+        raise RendererError(f"cannot import moderngl ({err}): pip install moderngl, or use backend='pyrender'") from err
+    return moderngl
+
+
+def clip_from_cam(camera: Camera, znear: float, zfar: float) -> np.ndarray:
+    """(4, 4) OpenCV camera coordinates -> clip coordinates whose NDC put pixel (u, v) of
+    OpenCV (centre at integers) at window (u + 0.5, v + 0.5), rows counted from the bottom."""
+    w, h = float(camera.width), float(camera.height)
+    P = np.zeros((4, 4))
+    P[0, 0] = 2.0 * camera.fx / w
+    P[0, 2] = 2.0 * (camera.cx + 0.5) / w - 1.0
+    P[1, 1] = 2.0 * camera.fy / h
+    P[1, 2] = 2.0 * (camera.cy + 0.5) / h - 1.0
+    P[2, 2] = (zfar + znear) / (zfar - znear)
+    P[2, 3] = -2.0 * zfar * znear / (zfar - znear)
+    P[3, 2] = 1.0
+    return P
+
+
+class _Atlas:
+    """Framebuffers of one atlas layout: cols x rows tiles of w x h pixels."""
+
+    def __init__(self, ctx, w: int, h: int, cols: int, rows: int, samples: int) -> None:
+        self.w, self.h, self.cols, self.rows = w, h, cols, rows
+        size = (w * cols, h * rows)
+        self.size = size
+        self.colour = ctx.texture(size, 4)
+        self.depth = ctx.depth_texture(size)
+        self.resolved = ctx.framebuffer([self.colour], self.depth)
+        if samples > 1:
+            self._ms = [ctx.renderbuffer(size, 4, samples=samples), ctx.depth_renderbuffer(size, samples=samples)]
+            self.target = ctx.framebuffer([self._ms[0]], self._ms[1])
+        else:
+            self._ms = []
+            self.target = self.resolved
+        self.buffer = np.empty((size[1], size[0], 4), dtype=np.uint8)
+
+    def release(self) -> None:
+        for obj in ([self.target] if self._ms else []) + self._ms + [self.resolved, self.colour, self.depth]:
+            obj.release()
+
+
+class _GroupGPU:
+    """One draw group's buffers: every level of detail in one vertex and one index buffer
+    (level L's indices start at index_offset[L] and are relative to vertex_offset[L]), the
+    per-instance view indices and the indirect draw commands of the current call."""
+
+    def __init__(self, ctx, prog, levels: list[DrawGroup]) -> None:
+        g = levels[0]
+        self.vertex_offset = np.cumsum([0] + [len(lv.positions) for lv in levels[:-1]]).astype(np.int64)
+        self.index_offset = 3 * np.cumsum([0] + [len(lv.faces) for lv in levels[:-1]]).astype(np.int64)
+        self.buffers = [ctx.buffer(np.concatenate([lv.positions for lv in levels]).astype("f4").tobytes())]
+        content = [(self.buffers[0], "3f", "in_pos")]
+        if g.kind == "colour":
+            self.buffers.append(ctx.buffer(np.concatenate([lv.colours for lv in levels]).astype("u1").tobytes()))
+            content.append((self.buffers[-1], "4f1", "in_colour"))
+        elif g.kind == "texture":
+            self.buffers.append(ctx.buffer(np.concatenate([lv.uv for lv in levels]).astype("f4").tobytes()))
+            content.append((self.buffers[-1], "2f", "in_uv"))
+        self.views = ctx.buffer(reserve=4096)
+        self.commands = ctx.buffer(reserve=4096)
+        content.append((self.views, "1i/i", "in_view"))
+        self.ibo = ctx.buffer(np.concatenate([lv.faces for lv in levels]).astype("u4").tobytes())
+        self.vao = ctx.vertex_array(prog, content, index_buffer=self.ibo, index_element_size=4)
+
+    def upload(self, views: np.ndarray, commands: np.ndarray) -> None:
+        for buf, data in ((self.views, views.astype("i4")), (self.commands, commands.astype("u4"))):
+            if buf.size < data.nbytes:
+                buf.orphan(max(data.nbytes, 2 * buf.size))
+            buf.write(data.tobytes())
+
+
+class BatchedRenderer(Renderer):
+    """Batched backend of :class:`mcloc_ros.render.Renderer` (the default).
+
+    Options beyond the common ones (see Renderer):
+    samples: MSAA samples per pixel (0 = none, the default: 4x MSAA costs about 2.5x on
+    llvmpipe; pyrender uses 4). The mask is the pixels that at least half of their samples cover.
+    lod: level of detail for decimatable geometry (vertex-coloured or raw meshes of at least
+    ``lod_min_triangles`` triangles; textured and face-coloured geometry stays at full detail).
+    lod_triangles_per_pixel: a chunk is drawn at the coarsest level that still puts this many
+    triangles on each pixel of a surface facing the view at the chunk's nearest point.
+    lod_cache: keep decimated levels on disk, in ``lod_cache_dir`` (default
+    lod.default_cache_dir()).
+    chunk_size_m: edge of the map chunks' grid cells (m), doubled until chunks hold at least
+    ``min_chunk_triangles`` triangles on average; small meshes are one chunk.
+    pinned_memory: return rgb in page-locked (pinned) host memory (torch), so that a copy
+    to CUDA can be non-blocking. device_index: EGL device (None: the default display).
+    """
+
+    backend = "batched"
+
+    def __init__(
+        self,
+        mesh: str | Path | trimesh.Scene | trimesh.Trimesh,
+        shading: str = "auto",
+        bg_color: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        znear: float = 0.05,
+        zfar: float = 1000.0,
+        cull_faces: bool = False,
+        backend: str = "batched",
+        samples: int = 0,
+        lod: bool = True,
+        lod_triangles_per_pixel: float = 1.0,
+        lod_min_triangles: int = 50_000,
+        lod_cache: bool = True,
+        lod_cache_dir: str | Path | None = None,
+        chunk_size_m: float = 0.5,
+        min_chunk_triangles: int = 500,
+        pinned_memory: bool = False,
+        device_index: int | None = None,
+    ) -> None:
+        if samples not in (0, 1, 2, 4, 8):
+            raise ValueError(f"invalid samples {samples!r}: expected 0, 1, 2, 4 or 8")
+        if not lod_triangles_per_pixel > 0:
+            raise ValueError(f"invalid lod_triangles_per_pixel {lod_triangles_per_pixel!r}: must be > 0")
+        if not chunk_size_m > 0:
+            raise ValueError(f"invalid chunk_size_m {chunk_size_m!r}: must be > 0")
+        scene = self._init_common(mesh, shading, bg_color, znear, zfar)
+        self._ctx = None
+        self._atlases: OrderedDict = OrderedDict()
+        self.samples = int(samples)
+        self.lod_triangles_per_pixel = float(lod_triangles_per_pixel)
+        self.pinned_memory = bool(pinned_memory)
+        self.last_stats: dict[str, Any] = {}
+
+        # -- geometry: groups -> levels of detail -> chunks (all on the CPU, before any GL)
+        groups = draw_groups(scene, self.shading)
+        cache_dir = (Path(lod_cache_dir) if lod_cache_dir is not None else default_cache_dir()) if lod_cache else None
+        levels = [build_levels(g, lod_min_triangles, cache_dir) if lod else [g] for g in groups]
+        cell = choose_cell_size(groups, self.bounds, chunk_size_m, min_chunk_triangles)
+        self._levels, self.chunks = partition(levels, self.bounds, cell)
+        self.n_levels = max(len(lv) for lv in self._levels)
+        self.level_triangles = [sum(len(lv[min(L, len(lv) - 1)].faces) for lv in self._levels)
+                                for L in range(self.n_levels)]
+
+        # -- GL
+        moderngl = _import_moderngl()
+        self._mgl = moderngl
+        kwargs: dict[str, Any] = {"backend": "egl", "require": 330}
+        if device_index is not None:
+            kwargs["device_index"] = int(device_index)
+        try:
+            self._ctx = moderngl.create_standalone_context(**kwargs)
+        except Exception as err:
+            raise RendererError(
+                f"cannot create a headless OpenGL context (moderngl, EGL): {type(err).__name__}: {err}. "
+                f"It needs EGL and Mesa (apt-get install {EGL_PACKAGES}) or an NVIDIA driver") from err
+        try:
+            with self._ctx:
+                self._build_gl(cull_faces)
+        except Exception as err:
+            self.close()
+            raise RendererError(f"cannot set up the batched renderer: {type(err).__name__}: {err}") from err
+
+    # -- set-up --------------------------------------------------------------------------------
+    def _build_gl(self, cull_faces: bool) -> None:
+        ctx = self._ctx
+        if ctx.version_code < 430:
+            raise RendererError(f"the batched renderer needs OpenGL 4.3 (multi-draw indirect), got "
+                                f"{ctx.info['GL_VERSION']}: use backend='pyrender'")
+        self.max_views = MAX_VIEWS_PER_DRAW
+        self._progs: dict[str, Any] = {}
+        self._gpu: list[_GroupGPU] = []
+        self._textures: list[Any] = []
+        for per_level in self._levels:
+            g = per_level[0]
+            self._gpu.append(_GroupGPU(ctx, self._program(g.kind), per_level))
+            tex = None
+            if g.kind == "texture":
+                img = np.ascontiguousarray(np.flip(g.image, axis=0))  # OpenGL rows start at the bottom
+                tex = ctx.texture((img.shape[1], img.shape[0]), 4, img.tobytes())
+                tex.build_mipmaps()
+                tex.filter = (self._mgl.LINEAR_MIPMAP_LINEAR, self._mgl.LINEAR)
+                tex.repeat_x = tex.repeat_y = True
+            self._textures.append(tex)
+        self._ubo = ctx.buffer(reserve=self.max_views * 112)
+        self._cull = bool(cull_faces)
+        self.gl_info = {k: ctx.info[k] for k in ("GL_VENDOR", "GL_RENDERER", "GL_VERSION")}
+
+    def _program(self, kind: str):
+        if kind not in self._progs:
+            prog = self._ctx.program(vertex_shader=shaders.vertex_shader(kind, MAX_VIEWS_PER_DRAW),
+                                     fragment_shader=shaders.fragment_shader(kind, self.shading, MAX_VIEWS_PER_DRAW))
+            prog["Views"].binding = 0
+            self._progs[kind] = prog
+        return self._progs[kind]
+
+    def info(self) -> dict[str, Any]:
+        return {"backend": self.backend, "gl_vendor": self.gl_info["GL_VENDOR"],
+                "gl_renderer": self.gl_info["GL_RENDERER"], "gl_version": self.gl_info["GL_VERSION"],
+                "samples": self.samples, "chunks": len(self.chunks), "chunk_cell_m": self.chunks.cell_m,
+                "level_triangles": list(self.level_triangles)}
+
+    def _atlas(self, w: int, h: int, cols: int, rows: int) -> _Atlas:
+        key = (w, h, cols, rows)
+        if key in self._atlases:
+            self._atlases.move_to_end(key)
+            return self._atlases[key]
+        atlas = _Atlas(self._ctx, w, h, cols, rows, self.samples)
+        self._atlases[key] = atlas
+        while len(self._atlases) > 4:
+            _, old = self._atlases.popitem(last=False)
+            old.release()
+        return atlas
+
+    # -- planning --------------------------------------------------------------------------------
+    def _levels_for(self, eyes: np.ndarray, camera: Camera) -> np.ndarray:
+        """(N, C) level of detail per view and chunk."""
+        C = len(self.chunks)
+        if self.n_levels == 1:
+            return np.zeros((len(eyes), C), dtype=np.int64)
+        d2 = box_distances(eyes, self.chunks.boxes) ** 2  # (N, C) m^2
+        # A surface facing the view at distance d covers area * f^2 / d^2 pixels, so level L puts
+        # d^2 * n_L / (area * f^2) triangles on a pixel: keep the coarsest level with >= target.
+        need = self.lod_triangles_per_pixel * self.chunks.area_m2 * float(camera.fx) * float(camera.fy)
+        level = np.zeros(d2.shape, dtype=np.int64)
+        for L in range(1, self.n_levels):
+            n_L = self.chunks.triangles[L]
+            level[(d2 * n_L[None] >= need[None]) & (n_L[None] > 0)] = L
+        return level
+
+    def _plan(self, T: np.ndarray, camera: Camera, eyes: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per group: (views (M,) int32, commands (K, 5) uint32) of the multi-draw: one command
+        (count, instances, first index, base vertex, base instance) per (chunk, level) that some
+        view draws, nearest chunk first; its instances are views[base : base + instances]."""
+        planes = frustum_planes(T, camera, self.znear, self.zfar)
+        visible = boxes_in_frusta(planes, self.chunks.boxes)  # (N, C)
+        level = self._levels_for(eyes, camera)
+        dist = np.where(visible, box_distances(eyes, self.chunks.boxes), np.inf).min(axis=0)
+        order = np.argsort(dist, kind="stable")  # front to back (early depth test)
+        out = []
+        for gi, per_level in enumerate(self._levels):
+            gpu = self._gpu[gi]
+            lv = np.minimum(level, len(per_level) - 1)[:, order]  # (N, C') in drawing order
+            nl = len(per_level)
+            # One-hot (C', L, N): view n draws chunk order[c'] at level L.
+            sel = np.zeros((len(order), nl, len(eyes)), dtype=bool)
+            cc, nn = np.nonzero(visible[:, order].T)
+            sel[cc, lv[nn, cc], nn] = True
+            offs = np.stack([self.chunks.offsets[gi][L] for L in range(nl)])  # (L, C + 1)
+            faces = (offs[:, 1:] - offs[:, :-1])[:, order].T  # (C', L)
+            sel &= (faces > 0)[:, :, None]
+            c_idx, l_idx, views = np.nonzero(sel)
+            if len(views) == 0:
+                out.append((np.zeros(0, np.int32), np.zeros((0, 5), np.uint32)))
+                continue
+            key = c_idx * nl + l_idx
+            starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+            counts = np.diff(np.r_[starts, len(key)])
+            c_cmd, l_cmd = c_idx[starts], l_idx[starts]
+            first = gpu.index_offset[l_cmd] + 3 * offs[l_cmd, order[c_cmd]]
+            cmds = np.stack([3 * faces[c_cmd, l_cmd], counts, first, gpu.vertex_offset[l_cmd], starts], axis=1)
+            out.append((views.astype(np.int32), cmds.astype(np.uint32)))
+        return out
+
+    # -- rendering --------------------------------------------------------------------------------
+    def _render(self, T: np.ndarray, camera: Camera, depth: bool) -> RenderOutput:
+        w, h = int(camera.width), int(camera.height)
+        n = T.shape[0]
+        per_draw = max(1, min(self.max_views, MAX_ATLAS_PIXELS // (w * h), (16384 // w) * (16384 // h)))
+        rgb = self._alloc_rgb((n, h, w, 3))
+        mask = np.empty((n, h, w), dtype=bool)
+        depth_m = np.empty((n, h, w), dtype=np.float32) if depth else None
+        stats = {"views": n, "commands": 0, "triangles": 0, "chunks": len(self.chunks)}
+        try:
+            with self._ctx:
+                for s in range(0, n, per_draw):
+                    e = min(n, s + per_draw)
+                    self._render_batch(T[s:e], camera, rgb[s:e], mask[s:e],
+                                       None if depth_m is None else depth_m[s:e], stats)
+        except RendererError:
+            raise
+        except Exception as err:
+            raise RendererError(f"rendering failed: {type(err).__name__}: {err}") from err
+        self.last_stats = stats
+        return RenderOutput(rgb, mask, depth_m)
+
+    def _alloc_rgb(self, shape: tuple[int, ...]) -> np.ndarray:
+        if self.pinned_memory:
+            import torch
+
+            return torch.empty(shape, dtype=torch.uint8, pin_memory=True).numpy()
+        return np.empty(shape, dtype=np.uint8)
+
+    def _render_batch(self, T: np.ndarray, camera: Camera, rgb: np.ndarray, mask: np.ndarray,
+                      depth_m: np.ndarray | None, stats: dict) -> None:
+        ctx, mgl = self._ctx, self._mgl
+        n = T.shape[0]
+        w, h = int(camera.width), int(camera.height)
+        cols = max(1, min(n, 16384 // w, math.ceil(math.sqrt(n * h / w))))
+        rows = math.ceil(n / cols)
+        atlas = self._atlas(w, h, cols, rows)
+        world_from_cam = invert_pose(T)
+        eyes = world_from_cam[:, :3, 3]
+
+        # Per-view block (std140): clip_from_world, tile placement, eye, optical axis.
+        M = np.einsum("ij,njk->nik", clip_from_cam(camera, self.znear, self.zfar), T)
+        k = np.arange(n)
+        ix, iy = k % cols, k // cols
+        tile = np.stack([np.full(n, 1.0 / cols), np.full(n, 1.0 / rows),
+                         (2 * ix + 1) / cols - 1.0, (2 * iy + 1) / rows - 1.0], axis=1)
+        mv = self.max_views
+        block = np.zeros((mv * 28,), dtype=np.float32)
+        block[: n * 16] = M.transpose(0, 2, 1).reshape(-1)  # mat4 columns
+        block[mv * 16: mv * 16 + n * 4] = tile.reshape(-1)
+        block[mv * 20: mv * 20 + n * 4] = np.c_[eyes, np.ones(n)].reshape(-1)
+        block[mv * 24: mv * 24 + n * 4] = np.c_[world_from_cam[:, :3, 2], np.zeros(n)].reshape(-1)
+        self._ubo.write(block.tobytes())
+        self._ubo.bind_to_uniform_block(0)
+
+        atlas.target.use()
+        ctx.viewport = (0, 0) + atlas.size
+        ctx.clear(*self.bg_color, 0.0, depth=1.0)
+        ctx.enable_only(mgl.DEPTH_TEST | (mgl.CULL_FACE if self._cull else 0))
+        ctx.front_face = "cw"  # image rows run up the framebuffer: front faces wind clockwise
+        ctx.cull_face = "back"
+        for i in range(4):
+            ctx.enable_direct(_GL_CLIP_DISTANCE0 + i)
+        for gi, (views, cmds) in enumerate(self._plan(T, camera, eyes)):
+            if len(cmds) == 0:
+                continue
+            gpu = self._gpu[gi]
+            gpu.upload(views, cmds)
+            prog = gpu.vao.program
+            if prog.get("factor", None) is not None:
+                prog["factor"].value = tuple(float(x) for x in self._levels[gi][0].factor)
+            if self._textures[gi] is not None:
+                self._textures[gi].use(location=0)
+                prog["tex"].value = 0
+            gpu.vao.render_indirect(gpu.commands, mgl.TRIANGLES, count=len(cmds))
+            stats["commands"] += len(cmds)
+            stats["triangles"] += int((cmds[:, 0].astype(np.int64) // 3 * cmds[:, 1]).sum())
+        for i in range(4):
+            ctx.disable_direct(_GL_CLIP_DISTANCE0 + i)
+
+        if atlas.target is not atlas.resolved:
+            ctx.copy_framebuffer(atlas.resolved, atlas.target)
+        atlas.resolved.read_into(atlas.buffer, components=4, alignment=1)
+        tiles = _tiles(atlas.buffer, n, w, h, cols)
+        rgb[...] = tiles[..., :3]
+        np.greater_equal(tiles[..., 3], 128, out=mask)
+        if depth_m is not None:
+            d = np.frombuffer(atlas.depth.read(alignment=1), dtype=np.float32).reshape(atlas.size[1], atlas.size[0])
+            d = _tiles(d, n, w, h, cols)
+            zn, zf = self.znear, self.zfar
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = 2.0 * zn * zf / (zf + zn - (2.0 * d - 1.0) * (zf - zn))
+            depth_m[...] = np.where(d < 1.0, z, 0.0)
+
+    # -- lifetime ----------------------------------------------------------------------------
+    def close(self) -> None:
+        """Free the GL context (in the creating thread). Idempotent."""
+        if self._closed:
+            return
+        if threading.get_ident() != self._thread and self._ctx is not None:
+            raise RendererError("Renderer.close must run in the thread that created the renderer "
+                                "(EGL contexts are bound to their thread)")
+        self._closed = True
+        ctx, self._ctx = self._ctx, None
+        if ctx is not None:
+            ctx.release()  # frees every object of the context with it
+
+    def __del__(self) -> None:
+        try:
+            if getattr(self, "_closed", True) or self._ctx is None:
+                return
+            if threading.get_ident() == self._thread:
+                self.close()
+            else:
+                _ORPHANS.append(self._ctx)
+                self._ctx = None
+        except Exception:
+            pass
+
+
+def _tiles(atlas: np.ndarray, n: int, w: int, h: int, cols: int) -> np.ndarray:
+    """(rows * h, cols * w, ...) atlas -> (n, h, w, ...) views (a copy-free view where possible)."""
+    rows = atlas.shape[0] // h
+    rest = atlas.shape[2:]
+    t = atlas.reshape((rows, h, cols, w) + rest).swapaxes(1, 2).reshape((rows * cols, h, w) + rest)
+    return t[:n]
