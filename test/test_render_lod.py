@@ -1,0 +1,158 @@
+"""Level of detail and map chunks of the batched backend, on a TSDF mesh fused from real SUN3D
+frames: decimation keeps the colours, levels are cached on disk by content and budget, a view
+renders the same alone or in a batch, culling drops what no view sees without changing the
+image, and a 3x3 map of rooms costs about what one room costs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from mcloc_ros.geometry import invert_pose
+from mcloc_ros.render import Renderer
+from mcloc_ros.render.chunks import boxes_in_frusta, frustum_planes, partition
+from mcloc_ros.render.lod import build_levels, content_key, decimate
+from mcloc_ros.render.meshdata import draw_groups
+from render_fixtures import agreement, edges, fuse_sun3d
+
+
+@pytest.fixture(scope="module")
+def sun3d(tmp_path_factory):
+    return fuse_sun3d(tmp_path_factory.mktemp("sun3d"))
+
+
+@pytest.fixture(scope="module")
+def group(sun3d):
+    (g,) = draw_groups(trimesh.load_scene(str(sun3d["ply_colour"])), "flat")
+    return g
+
+
+def test_decimation_halves_the_triangles_and_keeps_the_colours(group):
+    half = decimate(group, len(group.faces) // 2)
+    assert abs(len(half.faces) - len(group.faces) // 2) < 0.02 * len(group.faces)
+    assert half.colours.shape == (len(half.positions), 4) and half.faces.max() < len(half.positions)
+    # Each new vertex has about the colour of the original surface nearest to it.
+    from scipy.spatial import cKDTree
+
+    _, near = cKDTree(group.positions).query(half.positions)
+    err = np.abs(half.colours[:, :3].astype(int) - group.colours[near, :3]).mean()
+    assert err < 12, err
+    # Mean over vertices (not area-weighted, and decimation moves vertices): about the same.
+    np.testing.assert_allclose(half.colours[:, :3].mean(0), group.colours[:, :3].mean(0), atol=6)
+
+
+def test_levels_are_cached_on_disk_by_content_and_budget(group, tmp_path):
+    levels = build_levels(group, min_triangles=10_000, cache_dir=tmp_path)
+    n = [len(lv.faces) for lv in levels]
+    assert n[0] == len(group.faces) and len(levels) >= 4
+    assert all(b < 0.6 * a for a, b in zip(n, n[1:]))  # each level about half the one before
+    key = content_key(group)
+    files = sorted(tmp_path.glob("*.npz"))
+    assert len(files) == len(levels) - 1 and all(f.name.startswith(key[:32]) for f in files)
+    # A second build reads the files: a level replaced on disk comes back as it is on disk.
+    target = len(group.faces) >> 1
+    path = tmp_path / f"{key[:32]}_{target}.npz"
+    np.savez(path, positions=levels[2].positions, faces=levels[2].faces, colours=levels[2].colours)
+    again = build_levels(group, min_triangles=10_000, cache_dir=tmp_path)
+    np.testing.assert_array_equal(again[1].faces, levels[2].faces)
+    # A damaged file is rebuilt; other content has another key.
+    path.write_bytes(b"not a numpy file")
+    rebuilt = build_levels(group, min_triangles=10_000, cache_dir=tmp_path)
+    np.testing.assert_array_equal(rebuilt[1].faces, levels[1].faces)
+    moved = group.with_geometry(group.positions + np.float32(1.0), group.faces, group.colours)
+    assert content_key(moved) != key
+    # Small or textured geometry gets no levels.
+    assert len(build_levels(group, min_triangles=10 * len(group.faces), cache_dir=tmp_path)) == 1
+
+
+def test_partition_keeps_every_face_once_inside_its_chunk_box(group):
+    levels = [build_levels(group, min_triangles=10_000, cache_dir=None)]
+    bounds = np.stack([group.positions.min(0), group.positions.max(0)]).astype(float)
+    out, chunks = partition(levels, bounds, 0.5)
+    assert len(chunks) > 10
+    for L, (before, after) in enumerate(zip(levels[0], out[0])):
+        np.testing.assert_array_equal(np.sort(after.faces, axis=None), np.sort(before.faces, axis=None))
+        off = chunks.offsets[0][L]
+        assert off[0] == 0 and off[-1] == len(after.faces)
+        for c in range(0, len(chunks), 7):
+            v = after.positions[after.faces[off[c]:off[c + 1]]].reshape(-1, 3)
+            if len(v):
+                assert np.all(v >= chunks.boxes[c, 0] - 1e-5) and np.all(v <= chunks.boxes[c, 1] + 1e-5)
+    assert chunks.triangles[0].sum() == len(group.faces)
+
+
+def test_a_view_renders_the_same_alone_or_in_a_batch(sun3d):
+    """Level of detail and culling are chosen per view, so a candidate's render does not depend
+    on the others of its batch (up to rounding: its tile sits elsewhere in the atlas)."""
+    cam = sun3d["camera"].with_short_side(120)
+    views = sun3d["views"]
+    with Renderer(sun3d["ply_colour"]) as r:
+        batch = r.render(views, cam)
+        for i in (0, 3, len(views) - 1):
+            alone = r.render(views[i], cam)
+            close = np.abs(alone.rgb[0].astype(int) - batch.rgb[i]).max(axis=-1) <= 2
+            assert close.mean() > 0.999
+            assert np.mean(alone.mask[0] == batch.mask[i]) > 0.999
+
+
+def test_level_of_detail_draws_fewer_triangles_and_looks_the_same(sun3d):
+    cam = sun3d["camera"].with_short_side(120)
+    views = sun3d["views"]
+    with Renderer(sun3d["ply_colour"], lod=False) as r:
+        full = r.render(views, cam, depth=True)
+        full_tris = r.last_stats["triangles"]
+    with Renderer(sun3d["ply_colour"], lod_triangles_per_pixel=1.0) as r:
+        assert r.n_levels >= 4
+        lod = r.render(views, cam)
+        lod_tris = r.last_stats["triangles"]
+    assert lod_tris < 0.6 * full_tris, (lod_tris, full_tris)
+    colour, mask = agreement(full, lod, edges(full.depth, full.mask))
+    assert colour >= 0.97 and mask >= 0.99, (colour, mask)
+
+
+def test_frustum_culling_drops_unseen_chunks_without_changing_the_image(sun3d):
+    cam = sun3d["camera"].with_short_side(120)
+    views = sun3d["views"][:4]
+    with Renderer(sun3d["ply_colour"], lod=False, chunk_size_m=1000.0) as r:
+        whole = r.render(views, cam)
+        assert r.info()["chunks"] == 1
+        whole_tris = r.last_stats["triangles"]
+    with Renderer(sun3d["ply_colour"], lod=False, chunk_size_m=0.25, min_chunk_triangles=100) as r:
+        chunked = r.render(views, cam)
+        assert r.info()["chunks"] > 20
+        chunk_tris = r.last_stats["triangles"]
+        seen = boxes_in_frusta(frustum_planes(views, cam, r.znear, r.zfar), r.chunks.boxes)
+    assert 0 < seen.sum() < seen.size  # some chunks are outside some frusta
+    assert chunk_tris < whole_tris
+    # The same faces hit the pixels (draw order may flip exact depth ties only).
+    assert np.mean(np.all(chunked.rgb == whole.rgb, axis=-1)) > 0.999
+    np.testing.assert_array_equal(chunked.mask, whole.mask)
+
+
+def test_map_of_nine_rooms_costs_about_one_room(sun3d, tmp_path):
+    """The fused room repeated on a 3x3 grid (rooms side by side, a gap between them), the
+    views inside the centre room: what the views draw, not the map's size, sets the cost."""
+    room = trimesh.load(str(sun3d["ply_colour"]), process=False)
+    eyes = invert_pose(sun3d["views"])[:, :3, 3]
+    lo = np.minimum(room.bounds[0], eyes.min(0))
+    hi = np.maximum(room.bounds[1], eyes.max(0))
+    step = hi - lo + 0.5
+    assert sun3d["info"]["up_axis"] == "y"  # rooms side by side along x and z
+    offsets = [np.array([i * step[0], 0.0, j * step[2]]) for i in (-1, 0, 1) for j in (-1, 0, 1)]
+    nv = len(room.vertices)
+    big = trimesh.Trimesh(np.concatenate([room.vertices + o for o in offsets]),
+                          np.concatenate([room.faces + k * nv for k in range(9)]),
+                          vertex_colors=np.tile(room.visual.vertex_colors, (9, 1)), process=False)
+    cam = sun3d["camera"].with_short_side(120)
+    with Renderer(room) as r:
+        one = r.render(sun3d["views"], cam)
+        one_tris = r.last_stats["triangles"]
+    with Renderer(big) as r:
+        assert r.triangle_count == 9 * len(room.faces)
+        nine = r.render(sun3d["views"], cam)
+        nine_tris = r.last_stats["triangles"]
+    assert nine_tris < 1.5 * one_tris, (nine_tris / one_tris)
+    # Inside the room the images agree except where the other rooms show through its holes.
+    assert np.mean(nine.mask | ~one.mask) > 0.99  # the room is all there (its levels differ a little)
+    close = np.abs(nine.rgb.astype(int) - one.rgb).max(axis=-1) <= 8  # the map's levels are its own
+    assert np.mean(close[one.mask]) > 0.9
