@@ -7,6 +7,7 @@ plus one feature pass per candidate in isolation (same batch sizes, resolutions 
 as the preset's stages) and prints the ratio of the refiner's cost per candidate to it.
 
     python benchmarks/bench_refiner.py [--scenes street room] [--n 20] [--preset standalone] [--device cpu]
+        [--renderer batched|pyrender]
 """
 from __future__ import annotations
 
@@ -46,14 +47,15 @@ def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -
     return total / count
 
 
-def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed: int) -> dict:
+def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed: int,
+                renderer: str = "batched") -> dict:
     from mcloc_ros.scenes import make_scene
 
     qpath = make_scene(kind, workdir / kind, n_queries=n, seed=seed, init_trans_m=1.5, init_rot_deg=10.0,
                        width=320, height=240)
     queries = load_queries(qpath)
     conf = get_preset(preset)
-    loc = Localizer(workdir / kind / "mesh.glb", device=device)
+    loc = Localizer(workdir / kind / "mesh.glb", device=device, renderer=renderer)
     rows = []
     for i, q in enumerate(tqdm(queries, desc=f"{kind} {preset}", unit="query")):
         image = load_image(q.image, q.camera)
@@ -107,14 +109,17 @@ def main() -> None:
     p.add_argument("--n", type=int, default=20)
     p.add_argument("--preset", default="standalone")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--renderer", default="batched", choices=["batched", "pyrender"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = p.parse_args()
     import torch
 
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}")
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}, "
+          f"renderer {args.renderer}")
     with tempfile.TemporaryDirectory() as tmp:
-        reports = [bench_scene(k, args.n, args.preset, args.device, Path(tmp), args.seed) for k in args.scenes]
+        reports = [bench_scene(k, args.n, args.preset, args.device, Path(tmp), args.seed, args.renderer)
+                   for k in args.scenes]
     for r in reports:
         print_report(r)
     if args.json:

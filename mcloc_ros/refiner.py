@@ -331,12 +331,24 @@ class Localizer:
     """Mesh + backbone + refiner, built lazily in the thread that first refines (EGL rule).
 
     mesh: a path or a trimesh object; backbone, device, checkpoint: see features.py.
+    renderer: the render backend, "batched" (default) or "pyrender" (the reference);
+    renderer_options: extra keyword arguments of that backend (e.g. {"samples": 4}). On a CUDA
+    device the batched renderer returns its images in pinned memory (non-blocking copies).
     """
 
     def __init__(self, mesh: str | Path | Any, backbone: str = "efficientnet-lite0", device: str = "cpu",
-                 checkpoint: str | None = None, shading: str = "auto") -> None:
+                 checkpoint: str | None = None, shading: str = "auto", renderer: str = "batched",
+                 renderer_options: dict[str, Any] | None = None) -> None:
+        from .render import BACKENDS
+
+        if renderer not in BACKENDS:
+            raise ValueError(f"invalid renderer {renderer!r}: expected one of {', '.join(BACKENDS)}")
         self.mesh = mesh
         self.backbone, self.device, self.checkpoint, self.shading = backbone, device, checkpoint, shading
+        self.renderer_backend = renderer
+        self.renderer_options = dict(renderer_options or {})
+        if renderer == "batched" and str(device).startswith("cuda"):
+            self.renderer_options.setdefault("pinned_memory", True)
         self._refiner: Refiner | None = None
 
     @property
@@ -345,7 +357,8 @@ class Localizer:
             from .features import FeatureExtractor
             from .render import Renderer
 
-            renderer = Renderer(self.mesh, shading=self.shading)
+            renderer = Renderer(self.mesh, shading=self.shading, backend=self.renderer_backend,
+                                **self.renderer_options)
             extractor = FeatureExtractor(self.backbone, device=self.device, checkpoint=self.checkpoint)
             self._refiner = Refiner(renderer, extractor)
         return self._refiner

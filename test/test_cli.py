@@ -24,6 +24,7 @@ def test_refine_writes_the_documented_results_file(room, tmp_path):
     assert cli.main(args) == 0
     data = json.loads(out.read_text())
     assert data["preset"] == "refine" and data["config"]["stages.0.steps"] == 3
+    assert data["renderer"] == "batched"
     queries = load_queries(room / "queries.json")
     assert len(data["results"]) == len(queries) == 2
     for q, r in zip(queries, data["results"]):
@@ -41,6 +42,18 @@ def test_refine_writes_the_documented_results_file(room, tmp_path):
         assert r["errors"]["initial_trans_m"] == pytest.approx(0.1)
     # no silent overwrite
     assert cli.main(args) == 2
+
+
+def test_refine_with_the_reference_renderer(room, tmp_path):
+    out = tmp_path / "results.json"
+    args = ["refine", "--mesh", str(room / "mesh.glb"), "--queries", str(room / "queries.json"), "--out", str(out),
+            "--preset", "refine", "--set", "stages.0.steps=2", "--renderer", "pyrender"]
+    assert cli.main(args) == 0
+    data = json.loads(out.read_text())
+    assert data["renderer"] == "pyrender" and len(data["results"]) == 2
+    assert all(np.isfinite(r["score"]) and len(r["covariance"]) == 36 for r in data["results"])
+    with pytest.raises(SystemExit):  # argparse names the choices
+        cli.main(args[:-1] + ["opengl"])
 
 
 def test_refine_reports_bad_queries_by_value(room, tmp_path, capsys):

@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+from ..render.base import BACKENDS
+
 __all__ = ["add_arguments", "run", "main", "ANALYSES"]
 
 ANALYSES = ("views", "accuracy", "convergence", "basin", "ablations", "cost")
@@ -62,7 +64,7 @@ def _count_runs(bc, scene, analyses, n_backbones: int) -> int:
 
 
 def _bench_scene(scene, bc, analyses, out_dir: Path, device: str, resnet18_checkpoint: str | None,
-                 progress: bool) -> dict:
+                 progress: bool, renderer: str = "batched") -> dict:
     from tqdm import tqdm
 
     from ..analysis import analyses as A
@@ -82,7 +84,7 @@ def _bench_scene(scene, bc, analyses, out_dir: Path, device: str, resnet18_check
                          "checkpoint given with --resnet18-checkpoint, and none is bundled or downloadable "
                          "here; EfficientNet-Lite0 (weights from its wheel) is the only pre-trained backbone "
                          "available, so the backbone ablation is features vs photometric only.")
-    renderers = {k: Renderer(p) for k, p in scene.meshes.items()}
+    renderers = {k: Renderer(p, backend=renderer) for k, p in scene.meshes.items()}
     main_key = next(k for k in ("textured", "colour", "raw") if k in renderers)
     refiner = Refiner(renderers[main_key], fx)
     total = _count_runs(bc, scene, analyses, len(extractors))
@@ -148,7 +150,7 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
          grid_trans_m: list[float] | None = None, grid_rot_deg: list[float] | None = None,
          work_dir: str | Path | None = None, sun3d_dir: str | Path | None = None,
          mesh: str | Path | None = None, up_axis: str | None = None, scale: float | None = None,
-         command: str = "", overwrite: bool = False, progress: bool = True) -> dict:
+         command: str = "", overwrite: bool = False, progress: bool = True, renderer: str = "batched") -> dict:
     """Run the analyses on each scene; writes OUT/report.md, OUT/results.json and
     OUT/<scene>/*.png; returns the results dict."""
     from ..analysis.analyses import FULL, QUICK
@@ -195,7 +197,7 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
                               simplify_to=15000 if quick else 20000, mesh=mesh, up=up_axis, scale=scale)
         sdir = out / scene.name
         sdir.mkdir(parents=True, exist_ok=True)
-        r = _bench_scene(scene, bc, analyses, sdir, device, resnet18_checkpoint, progress)
+        r = _bench_scene(scene, bc, analyses, sdir, device, resnet18_checkpoint, progress, renderer)
         r["bench"] = results["bench"]
         results["scenes"][scene.name] = r
         sections.append(scene_section(scene.name, r, img_prefix=f"{scene.name}/"))
@@ -227,6 +229,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder (report.md, results.json, <scene>/*.png)")
     parser.add_argument("--quick", action="store_true", help="minimal sizes: a few minutes on a 2-core CPU")
     parser.add_argument("--device", default="cpu", help="torch device of the features (cpu, cuda)")
+    parser.add_argument("--renderer", default="batched", choices=BACKENDS,
+                        help="render backend: batched (default) or pyrender (the reference)")
     parser.add_argument("--presets", default=None, help="comma-separated presets of the accuracy table")
     parser.add_argument("--seeds", type=int, default=None, help="seeds per convergence cell")
     parser.add_argument("--queries", type=int, default=None, help="queries per scene")
@@ -269,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
                    scale=args.scale,
                    command="mcloc " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"]
                    else "mcloc bench " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
-                   overwrite=args.overwrite, progress=not args.no_progress)
+                   overwrite=args.overwrite, progress=not args.no_progress, renderer=args.renderer)
     except (BenchSceneError, ConfError, ValueError, FileExistsError, ImportError) as err:
         print(f"mcloc bench: error: {err}")
         return 1

@@ -10,6 +10,7 @@ import numpy as np
 from ..geometry import pose_errors
 from ..presets import RefinerConf, get_preset, preset_names
 from ..queries import Query, QueryError, load_image, load_queries, query_to_json
+from ..render.base import BACKENDS
 
 __all__ = ["main", "parse_overrides", "add_arguments", "run"]
 
@@ -28,7 +29,7 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
 def main(mesh: Path, queries: Path, out: Path, preset: str = "standalone", device: str = "cpu",
          up_axis: str | None = None, backbone: str = "efficientnet-lite0", checkpoint: str | None = None,
          overrides: dict[str, str] | None = None, seed: int = 0, overwrite: bool = False,
-         progress: bool = True) -> list[dict]:
+         progress: bool = True, renderer: str = "batched") -> list[dict]:
     """Refine every query; writes ``out`` (results JSON) and returns its entries.
 
     ``up_axis`` None: each query's optional ``up_axis`` key, else "z"."""
@@ -41,7 +42,7 @@ def main(mesh: Path, queries: Path, out: Path, preset: str = "standalone", devic
         raise FileExistsError(f"'{out}' exists; pass --overwrite to replace it")
     conf: RefinerConf = get_preset(preset).replace_flat(overrides or {})
     qs: list[Query] = load_queries(queries)
-    loc = Localizer(mesh, backbone=backbone, device=device, checkpoint=checkpoint)
+    loc = Localizer(mesh, backbone=backbone, device=device, checkpoint=checkpoint, renderer=renderer)
     base = Path(queries).resolve().parent
     results = []
     try:
@@ -63,7 +64,8 @@ def main(mesh: Path, queries: Path, out: Path, preset: str = "standalone", devic
     finally:
         loc.close()
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"preset": preset, "config": conf.to_flat(), "results": results}, indent=1))
+    out.write_text(json.dumps({"preset": preset, "renderer": renderer, "config": conf.to_flat(), "results": results},
+                              indent=1))
     return results
 
 
@@ -73,6 +75,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="results JSON file to write")
     p.add_argument("--preset", default="standalone", choices=preset_names())
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--renderer", default="batched", choices=BACKENDS,
+                   help="render backend: batched (one draw per step, level of detail) or pyrender (the reference)")
     p.add_argument("--up-axis", default=None, choices=["x", "y", "z", "-x", "-y", "-z"],
                    help="the scene's vertical axis (ROS maps: z; glTF: y); default: each query's "
                         "'up_axis' key, else z")
@@ -87,7 +91,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         results = main(args.mesh, args.queries, args.out, args.preset, args.device, args.up_axis, args.backbone,
-                       args.checkpoint, parse_overrides(args.overrides), args.seed, args.overwrite)
+                       args.checkpoint, parse_overrides(args.overrides), args.seed, args.overwrite,
+                       renderer=args.renderer)
     except (QueryError, FileExistsError, ValueError) as err:
         print(f"error: {err}")
         return 2

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ..render.base import BACKENDS
 from ..tracker import FrameOutcome, InputError, Tracker, TrackerConf, build_refiner_confs
 
 __all__ = ["main", "outcome_to_json", "add_arguments", "run"]
@@ -51,7 +52,7 @@ def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = "tracking", pr
          device: str = "cpu", seed: int = 0, up_axis: str = "z", max_frames: int | None = None,
          overwrite: bool = False, backbone: str = "efficientnet-lite0", checkpoint: str | None = None,
          overrides: dict[str, Any] | None = None, tracker_conf: TrackerConf | None = None,
-         progress: bool = True) -> dict[str, Any]:
+         progress: bool = True, renderer: str = "batched") -> dict[str, Any]:
     """Run the tracker over ``bag``; writes OUT/poses.tum, OUT/results.json, OUT/refine_bag.png
     and returns the results.json content. ``overrides``: flat refiner keys prefixed by role
     (``tracking.stages.0.steps``)."""
@@ -72,7 +73,7 @@ def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = "tracking", pr
     frames = seq.frames[:max_frames] if max_frames is not None else seq.frames
     if not frames:
         raise ValueError(f"bag '{bag}' has no image frames")
-    loc = Localizer(mesh, backbone=backbone, device=device, checkpoint=checkpoint)
+    loc = Localizer(mesh, backbone=backbone, device=device, checkpoint=checkpoint, renderer=renderer)
     tracker = Tracker(loc, tconf, confs)
     # Inputs in stamp order; each image sees what the node would have received by then.
     priors = sorted(seq.priors, key=lambda p: p.stamp_ns)
@@ -169,6 +170,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset-tracking", default="tracking", choices=preset_names())
     p.add_argument("--preset-standalone", default="standalone", choices=preset_names())
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--renderer", default="batched", choices=BACKENDS,
+                   help="render backend: batched (one draw per step, level of detail) or pyrender (the reference)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--up-axis", default="z", choices=["x", "y", "z", "-x", "-y", "-z"])
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
@@ -195,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         doc = main(args.mesh, args.bag, args.out, args.preset_tracking, args.preset_standalone, args.device,
                    args.seed, args.up_axis, args.max_frames, args.overwrite, args.backbone, args.checkpoint,
-                   parse_overrides(args.overrides), tconf)
+                   parse_overrides(args.overrides), tconf, renderer=args.renderer)
     except (BagError, FileExistsError, ValueError) as err:
         print(f"error: {err}")
         return 2
