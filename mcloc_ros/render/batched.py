@@ -22,6 +22,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import trimesh
 
@@ -384,8 +385,9 @@ class BatchedRenderer(Renderer):
         if atlas.target is not atlas.resolved:
             ctx.copy_framebuffer(atlas.resolved, atlas.target)
         atlas.resolved.read_into(atlas.buffer, components=4, alignment=1)
-        tiles = _tiles(atlas.buffer, n, w, h, cols)
-        rgb[...] = tiles[..., :3]
+        tiles = _tiles(atlas.buffer, n, w, h, cols)  # (n, h, w, 4), contiguous
+        out = cv2.cvtColor(tiles.reshape(n * h, w, 4), cv2.COLOR_RGBA2RGB, dst=rgb.reshape(n * h, w, 3))
+        assert out.ctypes.data == rgb.ctypes.data  # written in place (pinned memory stays pinned)
         np.greater_equal(tiles[..., 3], 128, out=mask)
         if depth_m is not None:
             d = np.frombuffer(atlas.depth.read(alignment=1), dtype=np.float32).reshape(atlas.size[1], atlas.size[0])
@@ -422,8 +424,8 @@ class BatchedRenderer(Renderer):
 
 
 def _tiles(atlas: np.ndarray, n: int, w: int, h: int, cols: int) -> np.ndarray:
-    """(rows * h, cols * w, ...) atlas -> (n, h, w, ...) views (a copy-free view where possible)."""
+    """(rows * h, cols * w, ...) atlas -> (n, h, w, ...) contiguous copy, view by view."""
     rows = atlas.shape[0] // h
     rest = atlas.shape[2:]
-    t = atlas.reshape((rows, h, cols, w) + rest).swapaxes(1, 2).reshape((rows * cols, h, w) + rest)
-    return t[:n]
+    t = np.ascontiguousarray(atlas.reshape((rows, h, cols, w) + rest).swapaxes(1, 2))
+    return t.reshape((rows * cols, h, w) + rest)[:n]
