@@ -365,3 +365,17 @@ def test_renderer_dropped_in_another_thread_leaves_others_working(backend):
     gc.collect()
     np.testing.assert_array_equal(keep.render(_front_view(), CAM).rgb, first)
     keep.close()
+
+
+def test_cull_faces_skips_back_faces(backend):
+    """A closed box (outward winding): seen from outside its front faces render; from inside
+    every face is a back face, so with culling nothing renders and without it the walls do."""
+    box = trimesh.creation.box((2.0, 2.0, 2.0))
+    box.visual.face_colors = [200, 200, 200, 255]
+    inside = np.eye(4)  # camera at the box centre, looking along +z at the wall z = 1
+    outside = invert_pose(look_at(np.array([0.0, -4.0, 0.0]), np.zeros(3)))
+    with Renderer(box, cull_faces=True, backend=backend) as r:
+        assert r.render(outside, CAM).mask[0].mean() > 0.05
+        assert not r.render(inside, CAM).mask[0].any()
+    with Renderer(box, backend=backend) as r:
+        assert r.render(inside, CAM).mask[0].all()
