@@ -3,8 +3,8 @@
 ``Renderer(mesh, ..., backend="batched")`` is the interface; its backends sit side by side:
 
 - ``batched`` (default, :mod:`.batched`): moderngl over headless EGL; all views of a call in
-  one instanced draw per map chunk into a tiled atlas, level of detail (:mod:`.lod`), map
-  chunks with frustum and occlusion culling (:mod:`.chunks`), one colour readback.
+  one multi-draw per draw group into a tiled atlas, level of detail per view and chunk
+  (:mod:`.lod`), map chunks culled per view by its frustum (:mod:`.chunks`), one RGBA readback.
 - ``pyrender`` (:mod:`.pyrender_backend`): the reference, one view at a time.
 
 Mesh loading and the draw groups both backends read are in :mod:`.base` and :mod:`.meshdata`.
