@@ -1,14 +1,15 @@
 """Which GL binding for the batched renderer: moderngl (own EGL context) or PyOpenGL inside
-pyrender's EGL context. The same shaders, mesh, views and atlas in both; prints per view
-the time of one instanced draw of all views plus one RGBA readback, and the cost of one small
-draw call (API overhead), medians over interleaved rounds.
+pyrender's EGL context. The same shaders, mesh, views and layered target (one texture-array
+layer per view) in both; prints per view the time of one instanced draw of all views plus one
+RGBA readback of the array, and the cost of one small draw call (API overhead), medians over
+interleaved rounds.
 
     python benchmarks/bench_gl_binding.py --mesh runs/sun3d/mesh.ply [--short-side 120] [--views 48]
 """
 from __future__ import annotations
 
 import argparse
-import math
+import ctypes
 import os
 import time
 
@@ -33,19 +34,16 @@ def _views(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
     return invert_pose(perturb_poses(np.repeat(base[None], n, 0), np.random.default_rng(seed), 0.1, 0.03, 5.0, "y"))
 
 
-def _block(T: np.ndarray, cam: Camera, cols: int, rows: int) -> np.ndarray:
+def _block(T: np.ndarray, cam: Camera) -> np.ndarray:
+    """The per-view uniform block of shaders.py (std140)."""
     n = len(T)
     M = np.einsum("ij,njk->nik", clip_from_cam(cam, 0.05, 1000.0), T)
-    k = np.arange(n)
-    tile = np.stack([np.full(n, 1 / cols), np.full(n, 1 / rows), (2 * (k % cols) + 1) / cols - 1,
-                     (2 * (k // cols) + 1) / rows - 1], 1)
     wfc = invert_pose(T)
     mv = MAX_VIEWS_PER_DRAW
-    b = np.zeros(mv * 28, np.float32)
+    b = np.zeros(mv * 24, np.float32)
     b[: n * 16] = M.transpose(0, 2, 1).reshape(-1)
-    b[mv * 16: mv * 16 + n * 4] = tile.reshape(-1)
-    b[mv * 20: mv * 20 + n * 4] = np.c_[wfc[:, :3, 3], np.ones(n)].reshape(-1)
-    b[mv * 24: mv * 24 + n * 4] = np.c_[wfc[:, :3, 2], np.zeros(n)].reshape(-1)
+    b[mv * 16: mv * 16 + n * 4] = np.c_[wfc[:, :3, 3], np.ones(n)].reshape(-1)
+    b[mv * 20: mv * 20 + n * 4] = np.c_[wfc[:, :3, 2], np.zeros(n)].reshape(-1)
     return b
 
 
@@ -54,6 +52,8 @@ class ModernGL:
 
     def __init__(self, g, size, n):
         import moderngl
+
+        from mcloc_ros.render import _gl
 
         self.mgl = moderngl
         self.ctx = moderngl.create_standalone_context(backend="egl", require=430)
@@ -69,10 +69,13 @@ class ModernGL:
         self.vao = ctx.vertex_array(self.prog, [(self.vbo, "3f", "in_pos"), (self.cbo, "4f1", "in_colour"),
                                                 (self.views, "1i/i", "in_view")], index_buffer=self.ibo,
                                     index_element_size=4)
-        self.ubo = ctx.buffer(reserve=MAX_VIEWS_PER_DRAW * 112)
-        self.fbo = ctx.framebuffer([ctx.texture(size, 4)], ctx.depth_texture(size))
+        self.ubo = ctx.buffer(reserve=MAX_VIEWS_PER_DRAW * 96)
+        # moderngl has no depth texture arrays: the layered target's textures come from raw GL
+        # (allocation only; every per-frame call below goes through moderngl).
+        self.target = _gl.LayeredTarget(size[0], size[1], n, 0)
+        self.fbo = ctx.detect_framebuffer(self.target.fbo)
         self.size = size
-        self.buf = np.empty((size[1], size[0], 4), np.uint8)
+        self.buf = np.empty((n, size[1], size[0], 4), np.uint8)
 
     def frame(self, block, n, n_indices):
         ctx, mgl = self.ctx, self.mgl
@@ -83,16 +86,14 @@ class ModernGL:
         ctx.clear(0, 0, 0, 0, depth=1.0)
         ctx.enable_only(mgl.DEPTH_TEST)
         ctx.front_face = "cw"
-        for i in range(4):
-            ctx.enable_direct(0x3000 + i)
         self.vao.render(mgl.TRIANGLES, vertices=n_indices, instances=n)
-        self.fbo.read_into(self.buf, components=4, alignment=1)
+        self.target.read_colour(self.buf)
         return self.buf
 
     def small_draws(self):
         for i in range(SMALL_DRAWS):
             self.vao.render(self.mgl.TRIANGLES, vertices=300, first=300 * i, instances=1)
-        self.fbo.read_into(self.buf, components=4, alignment=1)
+        self.target.read_colour(self.buf)
 
 
 class PyOpenGLInPyrender:
@@ -145,18 +146,20 @@ class PyOpenGLInPyrender:
         GL.glBufferData(GL.GL_ELEMENT_ARRAY_BUFFER, g.faces.nbytes, g.faces, GL.GL_STATIC_DRAW)
         self.ubo = GL.glGenBuffers(1)
         GL.glBindBuffer(GL.GL_UNIFORM_BUFFER, self.ubo)
-        GL.glBufferData(GL.GL_UNIFORM_BUFFER, MAX_VIEWS_PER_DRAW * 112, None, GL.GL_DYNAMIC_DRAW)
+        GL.glBufferData(GL.GL_UNIFORM_BUFFER, MAX_VIEWS_PER_DRAW * 96, None, GL.GL_DYNAMIC_DRAW)
         self.fbo = GL.glGenFramebuffers(1)
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, self.fbo)
         col, dep = GL.glGenTextures(2)
-        GL.glBindTexture(GL.GL_TEXTURE_2D, col)
-        GL.glTexImage2D(GL.GL_TEXTURE_2D, 0, GL.GL_RGBA8, size[0], size[1], 0, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, None)
-        GL.glFramebufferTexture2D(GL.GL_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_TEXTURE_2D, col, 0)
-        GL.glBindTexture(GL.GL_TEXTURE_2D, dep)
-        GL.glTexImage2D(GL.GL_TEXTURE_2D, 0, GL.GL_DEPTH_COMPONENT24, size[0], size[1], 0, GL.GL_DEPTH_COMPONENT,
-                        GL.GL_FLOAT, None)
-        GL.glFramebufferTexture2D(GL.GL_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_TEXTURE_2D, dep, 0)
+        for tex, internal, fmt, typ, att in ((col, GL.GL_RGBA8, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, GL.GL_COLOR_ATTACHMENT0),
+                                             (dep, GL.GL_DEPTH_COMPONENT32F, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT,
+                                              GL.GL_DEPTH_ATTACHMENT)):
+            GL.glBindTexture(GL.GL_TEXTURE_2D_ARRAY, tex)
+            GL.glTexImage3D(GL.GL_TEXTURE_2D_ARRAY, 0, internal, size[0], size[1], n, 0, fmt, typ, None)
+            GL.glTexParameteri(GL.GL_TEXTURE_2D_ARRAY, GL.GL_TEXTURE_MIN_FILTER, GL.GL_NEAREST)
+            GL.glFramebufferTexture(GL.GL_FRAMEBUFFER, att, tex, 0)
+        self.col = col
         self.size = size
+        self.buf = np.empty((n, size[1], size[0], 4), np.uint8)
 
     def frame(self, block, n, n_indices):
         GL = self.GL
@@ -173,19 +176,21 @@ class PyOpenGLInPyrender:
         GL.glEnable(GL.GL_DEPTH_TEST)
         GL.glDisable(GL.GL_CULL_FACE)
         GL.glFrontFace(GL.GL_CW)
-        for i in range(4):
-            GL.glEnable(GL.GL_CLIP_DISTANCE0 + i)
         GL.glDrawElementsInstanced(GL.GL_TRIANGLES, n_indices, GL.GL_UNSIGNED_INT, None, n)
-        data = GL.glReadPixels(0, 0, self.size[0], self.size[1], GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
-        return np.frombuffer(data, np.uint8).reshape(self.size[1], self.size[0], 4)
+        self._read()
+        return self.buf
+
+    def _read(self):
+        GL = self.GL
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+        GL.glBindTexture(GL.GL_TEXTURE_2D_ARRAY, self.col)
+        GL.glGetTexImage(GL.GL_TEXTURE_2D_ARRAY, 0, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, self.buf.ctypes.data_as(ctypes.c_void_p))
 
     def small_draws(self):
-        import ctypes
-
         GL = self.GL
         for i in range(SMALL_DRAWS):
             GL.glDrawElementsInstanced(GL.GL_TRIANGLES, 300, GL.GL_UNSIGNED_INT, ctypes.c_void_p(1200 * i), 1)
-        GL.glReadPixels(0, 0, self.size[0], self.size[1], GL.GL_RGBA, GL.GL_UNSIGNED_BYTE)
+        self._read()
 
 
 def main() -> None:
@@ -199,11 +204,9 @@ def main() -> None:
     (g,) = draw_groups(trimesh.Scene(mesh), "flat")
     cam = Camera(570.3, 570.3, 320.0, 240.0, 640, 480).with_short_side(args.short_side)
     n = args.views
-    cols = math.ceil(math.sqrt(n * cam.height / cam.width))
-    rows = math.ceil(n / cols)
-    size = (cols * cam.width, rows * cam.height)
+    size = (cam.width, cam.height)
     T = _views(mesh, n)
-    block = _block(T, cam, cols, rows)
+    block = _block(T, cam)
     backends = [ModernGL(g, size, n), PyOpenGLInPyrender(g, size, n)]
     images = [b.frame(block, n, 3 * len(g.faces)).copy() for b in backends]
     same = float(np.mean(np.all(images[0] == images[1], axis=-1)))
@@ -217,7 +220,7 @@ def main() -> None:
             t2 = time.perf_counter()
             times[b.name]["frame"].append((t1 - t0) / n)
             times[b.name]["small"].append((t2 - t1) / SMALL_DRAWS)
-    print(f"{len(g.faces)} triangles, {n} views at {cam.width}x{cam.height}, atlas {size[0]}x{size[1]}, "
+    print(f"{len(g.faces)} triangles, {n} views at {cam.width}x{cam.height} (one layer each), "
           f"{args.rounds} interleaved rounds; identical pixels between the two: {same:.4f}")
     for name, t in times.items():
         print(f"{name:38s} one instanced draw + readback: {1e3 * np.median(t['frame']):7.2f} ms/view; "

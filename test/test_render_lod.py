@@ -81,18 +81,22 @@ def test_partition_keeps_every_face_once_inside_its_chunk_box(group):
     assert chunks.triangles[0].sum() == len(group.faces)
 
 
-def test_a_view_renders_the_same_alone_or_in_a_batch(sun3d):
-    """Level of detail and culling are chosen per view, so a candidate's render does not depend
-    on the others of its batch (up to rounding: its tile sits elsewhere in the atlas)."""
+@pytest.mark.parametrize("samples", [0, 4])
+def test_a_view_renders_the_same_alone_or_in_a_batch(sun3d, samples):
+    """Level of detail and culling are chosen per view and every view has its own layer with
+    the same viewport, so a candidate's render does not depend on the rest of its batch."""
     cam = sun3d["camera"].with_short_side(120)
     views = sun3d["views"]
-    with Renderer(sun3d["ply_colour"]) as r:
-        batch = r.render(views, cam)
+    with Renderer(sun3d["ply_colour"], samples=samples) as r:
+        batch = r.render(views, cam, depth=True)
         for i in (0, 3, len(views) - 1):
-            alone = r.render(views[i], cam)
-            close = np.abs(alone.rgb[0].astype(int) - batch.rgb[i]).max(axis=-1) <= 2
-            assert close.mean() > 0.999
-            assert np.mean(alone.mask[0] == batch.mask[i]) > 0.999
+            alone = r.render(views[i], cam, depth=True)
+            np.testing.assert_array_equal(alone.rgb[0], batch.rgb[i])
+            np.testing.assert_array_equal(alone.mask[0], batch.mask[i])
+            np.testing.assert_array_equal(alone.depth[0], batch.depth[i])
+        # In reverse order and in another batch size: the same images.
+        again = r.render(views[::-1][:5], cam)
+        np.testing.assert_array_equal(again.rgb, batch.rgb[::-1][:5])
 
 
 def test_level_of_detail_draws_fewer_triangles_and_looks_the_same(sun3d):

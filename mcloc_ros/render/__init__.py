@@ -3,7 +3,7 @@
 ``Renderer(mesh, ..., backend="batched")`` is the interface; its backends sit side by side:
 
 - ``batched`` (default, :mod:`.batched`): moderngl over headless EGL; all views of a call in
-  one multi-draw per draw group into a tiled atlas, level of detail per view and chunk
+  one multi-draw per draw group into a texture array (a layer per view), level of detail per view and chunk
   (:mod:`.lod`), map chunks culled per view by its frustum (:mod:`.chunks`), one RGBA readback.
 - ``pyrender`` (:mod:`.pyrender_backend`): the reference, one view at a time.
 

@@ -1,5 +1,5 @@
 """The batched backend: every view of a call drawn with one multi-draw per draw group into a
-tiled atlas, one colour readback (moderngl over headless EGL).
+texture array (one layer per view), one colour readback (moderngl over headless EGL).
 
 Per call: the views' frusta select the map chunks they meet (per view); each (chunk, view)
 pair picks the coarsest level of detail whose triangles still put ``lod_triangles_per_pixel``
@@ -7,12 +7,13 @@ triangles on each pixel of a surface facing the view at the chunk's nearest poin
 level of a group lives in one vertex and index buffer, so one glMultiDrawElementsIndirect
 draws all (chunk, level) ranges of the call front to back; each command's instances are the
 views that see the chunk at that level (a per-instance view index), and each view draws
-into its own tile of the atlas (see shaders.py). Colour and coverage come back in one RGBA
-readback (alpha = coverage); depth only when asked.
+into its own layer of a texture-array target (see shaders.py), so that a view renders the
+same whatever else is in its batch. Colour and coverage come back in one RGBA readback of the
+whole array (alpha = coverage); depth only when asked.
 
-OpenGL conventions stay in here and in shaders.py: the projection maps OpenCV pixels
-(centres at integers) to window coordinates (centres at i + 0.5) with image rows counted
-from the bottom of the framebuffer, so the readback is top-down as it comes.
+OpenGL conventions stay in here, in shaders.py and in _gl.py: the projection maps OpenCV
+pixels (centres at integers) to window coordinates (centres at i + 0.5) with image rows
+counted from the bottom of the framebuffer, so the readback is top-down as it comes.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ import numpy as np
 import trimesh
 
 from ..geometry import Camera, invert_pose
-from . import shaders
+from . import _gl, shaders
 from .base import EGL_PACKAGES, Renderer, RendererError, RenderOutput
 from .chunks import box_distances, boxes_in_frusta, choose_cell_size, frustum_planes, partition
 from .lod import build_levels, default_cache_dir
@@ -35,9 +36,8 @@ from .meshdata import DrawGroup, draw_groups
 
 __all__ = ["BatchedRenderer"]
 
-MAX_VIEWS_PER_DRAW = 256  # per-view block: 256 x 112 bytes, well inside a 64 KiB uniform block
-MAX_ATLAS_PIXELS = 8 << 20  # per draw; a bigger batch is drawn in several
-_GL_CLIP_DISTANCE0 = 0x3000
+MAX_VIEWS_PER_DRAW = 256  # per-view block: 256 x 96 bytes, well inside a 64 KiB uniform block
+MAX_PIXELS_PER_DRAW = 8 << 20  # a bigger batch is drawn in several
 # Contexts of renderers collected outside their thread (released at process exit).
 _ORPHANS: list[Any] = []
 
@@ -65,27 +65,18 @@ def clip_from_cam(camera: Camera, znear: float, zfar: float) -> np.ndarray:
     return P
 
 
-class _Atlas:
-    """Framebuffers of one atlas layout: cols x rows tiles of w x h pixels."""
+class _Target:
+    """The render target of one batch shape: a LayeredTarget of w x h x n, the moderngl
+    framebuffer that draws into it, and the readback buffer."""
 
-    def __init__(self, ctx, w: int, h: int, cols: int, rows: int, samples: int) -> None:
-        self.w, self.h, self.cols, self.rows = w, h, cols, rows
-        size = (w * cols, h * rows)
-        self.size = size
-        self.colour = ctx.texture(size, 4)
-        self.depth = ctx.depth_texture(size)
-        self.resolved = ctx.framebuffer([self.colour], self.depth)
-        if samples > 1:
-            self._ms = [ctx.renderbuffer(size, 4, samples=samples), ctx.depth_renderbuffer(size, samples=samples)]
-            self.target = ctx.framebuffer([self._ms[0]], self._ms[1])
-        else:
-            self._ms = []
-            self.target = self.resolved
-        self.buffer = np.empty((size[1], size[0], 4), dtype=np.uint8)
+    def __init__(self, ctx, w: int, h: int, n: int, samples: int) -> None:
+        self.layers = _gl.LayeredTarget(w, h, n, samples)
+        self.fbo = ctx.detect_framebuffer(self.layers.draw_fbo)
+        self.size = (w, h)
+        self.buffer = np.empty((n, h, w, 4), dtype=np.uint8)
 
     def release(self) -> None:
-        for obj in ([self.target] if self._ms else []) + self._ms + [self.resolved, self.colour, self.depth]:
-            obj.release()
+        self.layers.release()
 
 
 class _GroupGPU:
@@ -166,7 +157,7 @@ class BatchedRenderer(Renderer):
             raise ValueError(f"invalid chunk_size_m {chunk_size_m!r}: must be > 0")
         scene = self._init_common(mesh, shading, bg_color, znear, zfar)
         self._ctx = None
-        self._atlases: OrderedDict = OrderedDict()
+        self._targets: OrderedDict = OrderedDict()
         self.samples = int(samples)
         self.lod_triangles_per_pixel = float(lod_triangles_per_pixel)
         self.pinned_memory = bool(pinned_memory)
@@ -204,9 +195,13 @@ class BatchedRenderer(Renderer):
     # -- set-up --------------------------------------------------------------------------------
     def _build_gl(self, cull_faces: bool) -> None:
         ctx = self._ctx
-        if ctx.version_code < 430:
-            raise RendererError(f"the batched renderer needs OpenGL 4.3 (multi-draw indirect), got "
-                                f"{ctx.info['GL_VERSION']}: use backend='pyrender'")
+        layered = ("GL_ARB_shader_viewport_layer_array" in ctx.extensions
+                   or "GL_AMD_vertex_shader_layer" in ctx.extensions)
+        if ctx.version_code < 430 or not layered:
+            raise RendererError(f"the batched renderer needs OpenGL 4.3 (multi-draw indirect) and "
+                                f"GL_ARB_shader_viewport_layer_array, got {ctx.info['GL_VERSION']}: "
+                                "use backend='pyrender'")
+        self.max_layers = int(ctx.info.get("GL_MAX_ARRAY_TEXTURE_LAYERS", 256))
         self.max_views = MAX_VIEWS_PER_DRAW
         self._progs: dict[str, Any] = {}
         self._gpu: list[_GroupGPU] = []
@@ -222,7 +217,7 @@ class BatchedRenderer(Renderer):
                 tex.filter = (self._mgl.LINEAR_MIPMAP_LINEAR, self._mgl.LINEAR)
                 tex.repeat_x = tex.repeat_y = True
             self._textures.append(tex)
-        self._ubo = ctx.buffer(reserve=self.max_views * 112)
+        self._ubo = ctx.buffer(reserve=self.max_views * 96)
         self._cull = bool(cull_faces)
         self.gl_info = {k: ctx.info[k] for k in ("GL_VENDOR", "GL_RENDERER", "GL_VERSION")}
 
@@ -240,17 +235,17 @@ class BatchedRenderer(Renderer):
                 "samples": self.samples, "chunks": len(self.chunks), "chunk_cell_m": self.chunks.cell_m,
                 "level_triangles": list(self.level_triangles)}
 
-    def _atlas(self, w: int, h: int, cols: int, rows: int) -> _Atlas:
-        key = (w, h, cols, rows)
-        if key in self._atlases:
-            self._atlases.move_to_end(key)
-            return self._atlases[key]
-        atlas = _Atlas(self._ctx, w, h, cols, rows, self.samples)
-        self._atlases[key] = atlas
-        while len(self._atlases) > 4:
-            _, old = self._atlases.popitem(last=False)
+    def _target(self, w: int, h: int, n: int) -> _Target:
+        key = (w, h, n)
+        if key in self._targets:
+            self._targets.move_to_end(key)
+            return self._targets[key]
+        target = _Target(self._ctx, w, h, n, self.samples)
+        self._targets[key] = target
+        while len(self._targets) > 4:
+            _, old = self._targets.popitem(last=False)
             old.release()
-        return atlas
+        return target
 
     # -- planning --------------------------------------------------------------------------------
     def _levels_for(self, eyes: np.ndarray, camera: Camera) -> np.ndarray:
@@ -306,7 +301,7 @@ class BatchedRenderer(Renderer):
     def _render(self, T: np.ndarray, camera: Camera, depth: bool) -> RenderOutput:
         w, h = int(camera.width), int(camera.height)
         n = T.shape[0]
-        per_draw = max(1, min(self.max_views, MAX_ATLAS_PIXELS // (w * h), (16384 // w) * (16384 // h)))
+        per_draw = max(1, min(self.max_views, self.max_layers, MAX_PIXELS_PER_DRAW // (w * h)))
         rgb = self._alloc_rgb((n, h, w, 3))
         mask = np.empty((n, h, w), dtype=bool)
         depth_m = np.empty((n, h, w), dtype=np.float32) if depth else None
@@ -336,35 +331,26 @@ class BatchedRenderer(Renderer):
         ctx, mgl = self._ctx, self._mgl
         n = T.shape[0]
         w, h = int(camera.width), int(camera.height)
-        cols = max(1, min(n, 16384 // w, math.ceil(math.sqrt(n * h / w))))
-        rows = math.ceil(n / cols)
-        atlas = self._atlas(w, h, cols, rows)
+        target = self._target(w, h, n)
         world_from_cam = invert_pose(T)
         eyes = world_from_cam[:, :3, 3]
 
-        # Per-view block (std140): clip_from_world, tile placement, eye, optical axis.
+        # Per-view block (std140): clip_from_world, eye, optical axis.
         M = np.einsum("ij,njk->nik", clip_from_cam(camera, self.znear, self.zfar), T)
-        k = np.arange(n)
-        ix, iy = k % cols, k // cols
-        tile = np.stack([np.full(n, 1.0 / cols), np.full(n, 1.0 / rows),
-                         (2 * ix + 1) / cols - 1.0, (2 * iy + 1) / rows - 1.0], axis=1)
         mv = self.max_views
-        block = np.zeros((mv * 28,), dtype=np.float32)
+        block = np.zeros((mv * 24,), dtype=np.float32)
         block[: n * 16] = M.transpose(0, 2, 1).reshape(-1)  # mat4 columns
-        block[mv * 16: mv * 16 + n * 4] = tile.reshape(-1)
-        block[mv * 20: mv * 20 + n * 4] = np.c_[eyes, np.ones(n)].reshape(-1)
-        block[mv * 24: mv * 24 + n * 4] = np.c_[world_from_cam[:, :3, 2], np.zeros(n)].reshape(-1)
+        block[mv * 16: mv * 16 + n * 4] = np.c_[eyes, np.ones(n)].reshape(-1)
+        block[mv * 20: mv * 20 + n * 4] = np.c_[world_from_cam[:, :3, 2], np.zeros(n)].reshape(-1)
         self._ubo.write(block.tobytes())
         self._ubo.bind_to_uniform_block(0)
 
-        atlas.target.use()
-        ctx.viewport = (0, 0) + atlas.size
+        target.fbo.use()
+        ctx.viewport = (0, 0, w, h)
         ctx.clear(*self.bg_color, 0.0, depth=1.0)
         ctx.enable_only(mgl.DEPTH_TEST | (mgl.CULL_FACE if self._cull else 0))
         ctx.front_face = "cw"  # image rows run up the framebuffer: front faces wind clockwise
         ctx.cull_face = "back"
-        for i in range(4):
-            ctx.enable_direct(_GL_CLIP_DISTANCE0 + i)
         for gi, (views, cmds) in enumerate(self._plan(T, camera, eyes)):
             if len(cmds) == 0:
                 continue
@@ -379,19 +365,15 @@ class BatchedRenderer(Renderer):
             gpu.vao.render_indirect(gpu.commands, mgl.TRIANGLES, count=len(cmds))
             stats["commands"] += len(cmds)
             stats["triangles"] += int((cmds[:, 0].astype(np.int64) // 3 * cmds[:, 1]).sum())
-        for i in range(4):
-            ctx.disable_direct(_GL_CLIP_DISTANCE0 + i)
 
-        if atlas.target is not atlas.resolved:
-            ctx.copy_framebuffer(atlas.resolved, atlas.target)
-        atlas.resolved.read_into(atlas.buffer, components=4, alignment=1)
-        tiles = _tiles(atlas.buffer, n, w, h, cols)  # (n, h, w, 4), contiguous
-        out = cv2.cvtColor(tiles.reshape(n * h, w, 4), cv2.COLOR_RGBA2RGB, dst=rgb.reshape(n * h, w, 3))
+        target.layers.resolve(n)
+        target.layers.read_colour(target.buffer)  # (n, h, w, 4): all views in one readback
+        out = cv2.cvtColor(target.buffer.reshape(n * h, w, 4), cv2.COLOR_RGBA2RGB, dst=rgb.reshape(n * h, w, 3))
         assert out.ctypes.data == rgb.ctypes.data  # written in place (pinned memory stays pinned)
-        np.greater_equal(tiles[..., 3], 128, out=mask)
+        np.greater_equal(target.buffer[..., 3], 128, out=mask)
         if depth_m is not None:
-            d = np.frombuffer(atlas.depth.read(alignment=1), dtype=np.float32).reshape(atlas.size[1], atlas.size[0])
-            d = _tiles(d, n, w, h, cols)
+            d = np.empty((n, h, w), dtype=np.float32)
+            target.layers.read_depth(d)
             zn, zf = self.znear, self.zfar
             with np.errstate(divide="ignore", invalid="ignore"):
                 z = 2.0 * zn * zf / (zf + zn - (2.0 * d - 1.0) * (zf - zn))
@@ -421,11 +403,3 @@ class BatchedRenderer(Renderer):
                 self._ctx = None
         except Exception:
             pass
-
-
-def _tiles(atlas: np.ndarray, n: int, w: int, h: int, cols: int) -> np.ndarray:
-    """(rows * h, cols * w, ...) atlas -> (n, h, w, ...) contiguous copy, view by view."""
-    rows = atlas.shape[0] // h
-    rest = atlas.shape[2:]
-    t = np.ascontiguousarray(atlas.reshape((rows, h, cols, w) + rest).swapaxes(1, 2))
-    return t.reshape((rows * cols, h, w) + rest)[:n]

@@ -1,12 +1,12 @@
-"""GLSL of the batched backend (GL 3.3 core).
+"""GLSL of the batched backend (GL 3.3 core + ARB_shader_viewport_layer_array).
 
 Every instance of a draw is one view: its index into the per-view block is a per-instance
 attribute (one multi-draw command per chunk and level of detail, whose base instance points
-at the list of views that see that chunk at that level), its clip-space position is
-confined to its atlas tile with gl_ClipDistance and then shifted and scaled into the tile,
-which keeps perspective-correct interpolation and depth. The projection maps OpenCV pixel
-rows to framebuffer rows (row v of the image is row v of the tile, counted from the bottom
-of the framebuffer), so a readback is already top-down and front faces wind clockwise.
+at the list of views that see that chunk at that level), and the vertex shader sends it to
+that view's layer of a texture-array render target (gl_Layer), so that every view is drawn
+with the same viewport, whatever else is in its batch. The projection maps OpenCV pixel rows
+to framebuffer rows (row v of the image is row v of the layer, counted from the bottom), so a
+readback is already top-down and front faces wind clockwise.
 
 Shading follows pyrender's, so that both backends agree: "flat" is colour factor x texture x
 vertex colour, unlit, with no sRGB conversion; "lit" is pyrender's metallic-roughness BRDF
@@ -22,20 +22,9 @@ __all__ = ["vertex_shader", "fragment_shader"]
 _VIEWS = """
 layout(std140) uniform Views {
     mat4 clip_from_world[MAX_VIEWS];
-    vec4 tile[MAX_VIEWS];   // atlas NDC = tile.xy * view NDC + tile.zw
     vec4 eye[MAX_VIEWS];    // camera centre, world
     vec4 fwd[MAX_VIEWS];    // optical axis (camera +z), world
 };
-
-vec4 place(vec3 world, int view) {
-    vec4 c = clip_from_world[view] * vec4(world, 1.0);
-    vec4 t = tile[view];
-    gl_ClipDistance[0] = c.w + c.x;
-    gl_ClipDistance[1] = c.w - c.x;
-    gl_ClipDistance[2] = c.w + c.y;
-    gl_ClipDistance[3] = c.w - c.y;
-    return vec4(t.x * c.x + t.z * c.w, t.y * c.y + t.w * c.w, c.z, c.w);
-}
 """
 
 
@@ -45,6 +34,7 @@ def vertex_shader(kind: str, max_views: int) -> str:
              "plain": ""}[kind]
     copy = {"colour": "v_colour = in_colour;", "texture": "v_uv = in_uv;", "plain": ""}[kind]
     return f"""#version 330 core
+#extension GL_ARB_shader_viewport_layer_array : require
 #define MAX_VIEWS {max_views}
 {_VIEWS}
 in vec3 in_pos;
@@ -57,7 +47,8 @@ void main() {{
     v_view = view;
     v_world = in_pos;
     {copy}
-    gl_Position = place(in_pos, view);
+    gl_Layer = view;
+    gl_Position = clip_from_world[view] * vec4(in_pos, 1.0);
 }}
 """
 
@@ -96,7 +87,6 @@ def fragment_shader(kind: str, shading: str, max_views: int) -> str:
 #define MAX_VIEWS {max_views}
 layout(std140) uniform Views {{
     mat4 clip_from_world[MAX_VIEWS];
-    vec4 tile[MAX_VIEWS];
     vec4 eye[MAX_VIEWS];
     vec4 fwd[MAX_VIEWS];
 }};
