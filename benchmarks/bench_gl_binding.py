@@ -150,9 +150,9 @@ class PyOpenGLInPyrender:
         self.fbo = GL.glGenFramebuffers(1)
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, self.fbo)
         col, dep = GL.glGenTextures(2)
-        for tex, internal, fmt, typ, att in ((col, GL.GL_RGBA8, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, GL.GL_COLOR_ATTACHMENT0),
-                                             (dep, GL.GL_DEPTH_COMPONENT32F, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT,
-                                              GL.GL_DEPTH_ATTACHMENT)):
+        layers = ((col, GL.GL_RGBA8, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, GL.GL_COLOR_ATTACHMENT0),
+                  (dep, GL.GL_DEPTH_COMPONENT32F, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT, GL.GL_DEPTH_ATTACHMENT))
+        for tex, internal, fmt, typ, att in layers:
             GL.glBindTexture(GL.GL_TEXTURE_2D_ARRAY, tex)
             GL.glTexImage3D(GL.GL_TEXTURE_2D_ARRAY, 0, internal, size[0], size[1], n, 0, fmt, typ, None)
             GL.glTexParameteri(GL.GL_TEXTURE_2D_ARRAY, GL.GL_TEXTURE_MIN_FILTER, GL.GL_NEAREST)
@@ -184,7 +184,8 @@ class PyOpenGLInPyrender:
         GL = self.GL
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
         GL.glBindTexture(GL.GL_TEXTURE_2D_ARRAY, self.col)
-        GL.glGetTexImage(GL.GL_TEXTURE_2D_ARRAY, 0, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, self.buf.ctypes.data_as(ctypes.c_void_p))
+        GL.glGetTexImage(GL.GL_TEXTURE_2D_ARRAY, 0, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE,
+                         self.buf.ctypes.data_as(ctypes.c_void_p))
 
     def small_draws(self):
         GL = self.GL

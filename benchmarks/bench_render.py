@@ -196,7 +196,8 @@ def main() -> None:
             if args.map_pyrender:
                 rens["room pyrender"] = Renderer(mesh, backend="pyrender")
                 rens["map pyrender"] = Renderer(map_path, backend="pyrender")
-            print(f"\n== map: {map_path} ({big.triangle_count} triangles = {big.triangle_count / room.triangle_count:.1f}"
+            times_room = big.triangle_count / room.triangle_count
+            print(f"\n== map: {map_path} ({big.triangle_count} triangles = {times_room:.1f}"
                   f"x the room; {big.info()['chunks']} chunks; built in {build_s:.1f} s)", flush=True)
             for side in args.sides:
                 cam = cam0.with_short_side(side)

@@ -17,7 +17,6 @@ counted from the bottom of the framebuffer, so the readback is top-down as it co
 """
 from __future__ import annotations
 
-import math
 import threading
 from collections import OrderedDict
 from pathlib import Path

@@ -110,7 +110,8 @@ def draw_groups(scene: trimesh.Scene, shading: str) -> list[DrawGroup]:
             img = _texture_image(mat)
             uv = None if vis.uv is None else np.asarray(vis.uv, dtype=np.float32)
             if img is not None and uv is not None and len(uv) == len(v):
-                textured.append(DrawGroup("texture", v, f, uv=uv, image=img))  # factor ignored, as in pyrender's adapter
+                # The colour factor is ignored beside a texture, as in the pyrender backend.
+                textured.append(DrawGroup("texture", v, f, uv=uv, image=img))
                 continue
             col = np.tile(np.round(_colour_factor(mat) * 255).astype(np.uint8), (len(v), 1))
             smooth.append(DrawGroup("colour", v, f, colours=col, decimatable=True))
