@@ -188,7 +188,7 @@ def test_renders_at_held_out_poses_overlay_the_queries(room):
             ren = r.render(invert_pose(np.stack([x.gt_world_from_cam, moved])), x.camera)
             ncc = []
             for k in range(2):
-                m = ren.depth[k] > 0
+                m = ren.mask[k]
                 a, b = img[m], ren.rgb[k].mean(-1)[m]
                 ncc.append(float(np.mean((a - a.mean()) * (b - b.mean())) / (a.std() * b.std())))
             assert ncc[0] > 0.5

@@ -180,10 +180,10 @@ def test_render_at_held_out_frame_reproduces_its_depth(fused):
     depth = frame.depth_m()
     cam = Camera.from_K(K, depth.shape[1], depth.shape[0])
     with Renderer(out) as r:
-        good = r.render(invert_pose(frame.world_from_cam())[None], cam).depth[0]
+        good = r.render(invert_pose(frame.world_from_cam())[None], cam, depth=True).depth[0]
         T = frame.world_from_cam().copy()
         T[:3, 3] += 0.3 * T[:3, 0]
-        moved = r.render(invert_pose(T)[None], cam).depth[0]
+        moved = r.render(invert_pose(T)[None], cam, depth=True).depth[0]
     valid = (depth > 0) & (depth < 3.0)
     for rd, lo, hi in ((good, 0, 1.0 * VOXEL_M), (moved, 2 * VOXEL_M, np.inf)):
         both = valid & (rd > 0)
