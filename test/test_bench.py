@@ -4,13 +4,15 @@ from __future__ import annotations
 import json
 import os
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-PNGS = ("views", "accuracy", "convergence", "basin_levels", "basin_variants", "ablations", "cost")
+PNGS = ("views", "sigma", "accuracy", "convergence", "basin_levels", "basin_variants", "ablations", "cost")
+SETS = ["standalone 0.3 m / 10 deg no cov", "refine 0.1 m / 5 deg no cov"]
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +22,7 @@ def bench_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
     res = main(["room"], out, quick=True, presets=["standalone", "refine"], n_queries=1, width=160, height=120,
                steps_scale=0.1, grid_trans_m=[0.25, 5.0], grid_rot_deg=[5.0, 30.0], command="test_bench",
-               progress=False)
+               progress=False, sets=SETS)
     return out, res
 
 
@@ -110,3 +112,50 @@ def test_refuses_to_overwrite(bench_run):
     out, _ = bench_run
     with pytest.raises(FileExistsError, match="overwrite"):
         main(["room"], out, quick=True, progress=False)
+
+
+def test_query_sets_match_json(bench_run):
+    from mcloc_ros.geometry import pose_errors
+    from mcloc_ros.queries import pose_from_json
+
+    out, res = bench_run
+    report = (out / "report.md").read_text()
+    sets = res["scenes"]["room"]["sets"]["sets"]
+    assert list(sets) == SETS
+    for name, v in sets.items():
+        assert v["n"] == 1 and len(v["results"]) == 1
+        pr = v["per_result"]
+        assert v["before"]["median_trans_m"] == pytest.approx(v["start_trans_m"], abs=1e-6)
+        assert pr["rot0_deg"][0] == pytest.approx(v["start_rot_deg"], abs=1e-3)
+        # The per-result errors are those of the refined poses in the results.
+        est = pose_from_json(v["results"][0]["refined"])
+        assert v["median_trans_m"] == pytest.approx(pr["trans_err_m"][0])
+        assert v["flags"]["n_not_converged"] == sum(not r["converged"] for r in v["results"])
+        assert v["calibration_published"]["n"] == sum(r["converged"] for r in v["results"])
+        assert np.isfinite(pose_errors(est, est)[0])
+        row = _row(report, name)
+        assert row[3] == f"{v['median_trans_m']:.3f}" and row[4] == f"{v['median_rot_deg']:.2f}"
+        assert row[5] == f"{100 * v['recall']['0.05m_5deg']:.0f}" and row[14] == f"{v['seconds_per_query']['median']:.1f}"
+    assert sets[SETS[1]]["preset"] == "refine" and sets[SETS[0]]["prior_cov"] is False
+    assert "## Query sets on all scenes" in report and "error vs reported sigma" in report
+
+
+def test_fused_and_tum_scenes(tmp_path):
+    """The bench builds room-fused and a TUM folder (a 30-image subset) itself and runs a set."""
+    from mcloc_ros.tools.bench import main
+
+    tum = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_teddy"
+    if not (tum / "rgb.txt").is_file():
+        pytest.skip(f"TUM data not found at {tum}")
+    pytest.importorskip("open3d")
+    import test_tum
+
+    sub = test_tum._subset(tum, tmp_path / "teddy", 30)
+    res = main(["room-fused", "tum"], tmp_path / "out", quick=True, n_queries=1, width=80, height=60,
+               analyses=["sets"], sets=SETS[1:], steps_scale=0.1, tum_dir=sub, progress=False, command="t")
+    for name in ("room-fused", "tum"):
+        r = res["scenes"][name]
+        assert r["sets"]["sets"][SETS[1]]["n"] == 1
+        assert (tmp_path / "out" / name / "sigma.png").is_file()
+    assert "fused back from" in " ".join(res["scenes"]["room-fused"]["scene"]["notes"])
+    assert "TUM RGB-D fr3/teddy" in " ".join(res["scenes"]["tum"]["scene"]["notes"])

@@ -83,7 +83,7 @@ def test_calibration_of_gaussian_errors(tmp_path: Path, source: str) -> None:
     cov = A @ A.T + np.diag([0.04, 0.04, 0.01, 3e-4, 3e-4, 1e-3])
     gt_bag = bagio.write_sequence(tmp_path / "gt_bag", bagio.Sequence(
         ground_truth=[bagio.PoseStamp(int(round(s * 1e9)), t) for s, t in zip(stamps, T)]))
-    fractions = {}
+    fractions, ratios = {}, {}
     for scale in (1.0, 3.0):
         est = _gaussian_estimates(T, cov, scale, rng)
         if source == "bag":
@@ -100,11 +100,17 @@ def test_calibration_of_gaussian_errors(tmp_path: Path, source: str) -> None:
             results.write_text(json.dumps({"frames": frames}))
             m = evaluate.main(gt_bag, est_path, tmp_path / f"out_{scale}", results=results)
         assert m["n_paired"] == n and m["calibration"]["n"] == n
-        fractions[scale] = m["calibration"]["fraction"]
+        fractions[scale] = m["calibration"]["fraction"], m["calibration"]["fraction_3dof"]
         _pngs_ok(tmp_path / f"out_{scale}")
-    assert fractions[1.0] == pytest.approx(0.95, abs=0.03)
-    # 3x larger errors: P(chi2_6 <= 12.59 / 9) is about 0.03.
-    assert fractions[3.0] < 0.15
+        with Image.open(tmp_path / f"out_{scale}" / "sigma.png") as im:
+            assert im.format == "PNG" and im.size[0] > 200
+        sig = m["frames"]["reported_sigma"]
+        ratios[scale] = np.median(np.asarray(m["frames"]["trans_m"]) / np.asarray(sig["trans_sigma_along_m"]))
+    assert fractions[1.0][0] == pytest.approx(0.95, abs=0.03) and fractions[1.0][1] == pytest.approx(0.95, abs=0.03)
+    # 3x larger errors: P(chi2_6 <= 12.59 / 9) is about 0.03, P(chi2_3 <= 7.81 / 9) about 0.17.
+    assert fractions[3.0][0] < 0.15 and fractions[3.0][1] < 0.3
+    # The reported sigma along the error is the covariance's, whatever the error: the ratio scales with it.
+    assert ratios[3.0] / ratios[1.0] == pytest.approx(3.0, rel=0.15)
 
 
 def test_associate_nearest_within_window() -> None:

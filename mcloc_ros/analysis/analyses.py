@@ -9,7 +9,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..geometry import invert_pose, offset_poses, pose_errors, rotvec_to_matrix, up_vector
-from ..metrics import THRESHOLDS, summarize_errors
+from ..metrics import THRESHOLDS, summarize_errors, summarize_set
 from ..presets import RefinerConf, get_preset
 from ..queries import load_image
 from ..refiner import Refiner, feature_distance, resize_image
@@ -31,9 +31,32 @@ __all__ = [
     "run_backbone_ablation",
     "run_cost",
     "run_views",
+    "QuerySet",
+    "QUERY_SETS",
+    "run_sets",
 ]
 
 LEVELS = ("coarse", "mid", "fine")
+
+
+@dataclass(frozen=True)
+class QuerySet:
+    """A set of refinements: ``preset`` from starts exactly ``trans_m`` / ``rot_deg`` from the
+    truth (seeded directions), with a matched ``prior_covariance`` or none (as a user with a
+    retrieval prior runs it)."""
+
+    name: str
+    preset: str
+    trans_m: float
+    rot_deg: float
+    prior_cov: bool
+
+
+# The query sets of issue 7, on every scene.
+QUERY_SETS: tuple[QuerySet, ...] = tuple(
+    QuerySet(f"standalone {t:g} m / {r:g} deg {'cov' if c else 'no cov'}", "standalone", t, r, c)
+    for t, r in ((0.3, 10.0), (0.6, 20.0), (1.0, 30.0)) for c in (False, True)
+) + (QuerySet("refine 0.1 m / 5 deg no cov", "refine", 0.1, 5.0, False),)
 _STRIDES = {"coarse": 16, "mid": 8, "fine": 4}
 
 
@@ -62,6 +85,7 @@ class BenchConf:
     cand_list: tuple[int, ...] = (8, 16, 32, 64)
     res_list: tuple[int, ...] = (60, 120, 240, 480)
     cost_repeats: int = 2
+    sets: tuple[str, ...] = tuple(q.name for q in QUERY_SETS)
     extras: dict[str, Any] = field(default_factory=dict)
 
 
@@ -338,3 +362,48 @@ def run_views(scene: BenchScene, renderers: dict, bc: BenchConf) -> dict:
         images[f"{variant} @ initial pose"] = out[1]
     t, rdeg = pose_errors(scene.initial[0], q.gt_world_from_cam)
     return {"images": images, "initial_trans_m": float(t), "initial_rot_deg": float(rdeg)}
+
+
+def _free_offsets(gt: np.ndarray, rng: np.random.Generator, trans_m: float, rot_deg: float, up: str,
+                  is_free: Callable | None, tries: int = 200) -> np.ndarray:
+    """offset_poses per pose, redrawing the direction until the start lies in free space."""
+    if is_free is None:
+        return offset_poses(gt, rng, trans_m, rot_deg, up=up)
+    out = np.zeros_like(gt)
+    for i, T in enumerate(gt):
+        for _ in range(tries):
+            cand = offset_poses(T[None], rng, trans_m, rot_deg, up=up)[0]
+            if is_free(cand[:3, 3]):
+                break
+        out[i] = cand
+    return out
+
+
+def run_sets(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Callable) -> dict:
+    """Each query set of ``bc.sets`` (:data:`QUERY_SETS` by name) on the scene's queries: the
+    metrics of :func:`mcloc_ros.metrics.summarize_set` (medians, recalls, calibration of the
+    published results, flags, farther than the start, time) and the per-result JSON."""
+    by_name = {q.name: q for q in QUERY_SETS}
+    unknown = [n for n in bc.sets if n not in by_name]
+    if unknown:
+        raise ValueError(f"unknown query set {unknown[0]!r}; choose from: {'; '.join(by_name)}")
+    images = _images(scene)
+    gt = scene.gt
+    out: dict[str, Any] = {"sets": {}}
+    for k, name in enumerate(bc.sets):
+        qs = by_name[name]
+        conf = scaled_preset(qs.preset, bc)
+        rng = np.random.default_rng(20_000 + 101 * k)
+        init = _free_offsets(gt, rng, qs.trans_m, qs.rot_deg, scene.up, scene.is_free)
+        cov = prior_covariance(qs.trans_m, qs.rot_deg, scene.up) if qs.prior_cov else None
+        results = []
+        for i, (q, img) in enumerate(zip(scene.queries, images)):
+            r = refiner.refine(img, q.camera, init[i], conf, seed=i, prior_cov=cov, up=scene.up)
+            results.append(r.to_json())
+            progress()
+        summ = summarize_set(init, results, gt)
+        summ.update({"preset": qs.preset, "start_trans_m": qs.trans_m, "start_rot_deg": qs.rot_deg,
+                     "prior_cov": qs.prior_cov, "steps": conf.total_steps,
+                     "results": [{k2: v for k2, v in r.items() if k2 != "timings"} for r in results]})
+        out["sets"][name] = summ
+    return out

@@ -6,7 +6,15 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["plot_convergence", "plot_basin_levels", "plot_basin_variants", "plot_cost", "plot_accuracy",
-           "plot_ablations", "plot_views"]
+           "plot_ablations", "plot_views", "plot_sigma_scatter", "SIGMA_NOTE"]
+
+# What the sigma plots show, for captions and reports.
+SIGMA_NOTE = ("x: the reported 2-sigma of each result along its own error's direction (sqrt(e^T S e) / |e| of the "
+              "3x3 position or rotation block S of its covariance), y: its error. A calibrated 3-D Gaussian puts "
+              "74 % of the points below the diagonal (|e| < 2 sigma) and at least 95 % below the dashed line "
+              "(|e| < 2.80 sigma, the radius of the 95 % ellipsoid with 3 dof); points far above are over-confident, "
+              "far below under-confident.")
+_R95_3DOF = 2.7954  # sqrt(chi2_3(0.95))
 
 _LEVEL_COLOURS = {"coarse": "tab:blue", "mid": "tab:orange", "fine": "tab:green"}
 _VARIANT_STYLES = {"textured": "-", "colour": "--", "raw": ":"}
@@ -170,5 +178,57 @@ def plot_views(views: dict, path: Path, title: str) -> Path:
         ax.axis("off")
     fig.suptitle(f"{title}: query and renders (initial pose {views['initial_trans_m']:.2f} m / "
                  f"{views['initial_rot_deg']:.1f} deg off)", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_sigma_scatter(groups: dict, path: Path, title: str) -> Path:
+    """Error against reported 2-sigma, one column per group (a query set, a bag), rows
+    position (m) and rotation (deg), log-log with the diagonal. ``groups``: name -> dict with
+    lists ``trans_err_m``, ``trans_sigma_along_m``, ``rot_err_deg``, ``rot_sigma_along_deg`` and
+    optionally ``converged`` (filled: converged, x: flagged not converged)."""
+    plt = _plt()
+    names = list(groups)
+    n = max(len(names), 1)
+    fig, axes = plt.subplots(2, n, figsize=(2.9 * n + 0.4, 5.8), squeeze=False)
+    for col, name in enumerate(names):
+        g = groups[name]
+        conv = np.asarray(g.get("converged") or [True] * len(g["trans_err_m"]), dtype=bool)
+        for row, key, unit in ((0, "trans", "m"), (1, "rot", "deg")):
+            ax = axes[row, col]
+            err = np.maximum(np.asarray(g[f"{key}_err_{unit}"], dtype=float), 1e-5)
+            sig2 = np.maximum(2 * np.asarray(g[f"{key}_sigma_along_{unit}"], dtype=float), 1e-5)
+            if err.size:
+                ax.scatter(sig2[conv], err[conv], s=14, color="tab:blue", label="converged")
+                if np.any(~conv):
+                    ax.scatter(sig2[~conv], err[~conv], s=20, marker="x", color="tab:red", label="not converged")
+                lo = min(err.min(), sig2.min()) / 2
+                hi = max(err.max(), sig2.max()) * 2
+                if hi / lo < 30:  # at least 1.5 decades, so that the log axes get labelled ticks
+                    mid = np.sqrt(hi * lo)
+                    lo, hi = mid / np.sqrt(30), mid * np.sqrt(30)
+                xs = np.array([lo, hi])
+                ax.plot(xs, xs, color="k", lw=0.8)
+                ax.plot(xs, xs * _R95_3DOF / 2, color="k", lw=0.8, ls="--")
+                ax.set_xlim(lo, hi)
+                ax.set_ylim(lo, hi)
+                below = f"{100 * np.mean(err[conv] <= sig2[conv]):.0f} %" if np.any(conv) else "-"
+                what = "position" if row == 0 else "rotation"
+                ax.set_title((f"{name}\n" if row == 0 else "") + f"{what}: {below} of converged below diagonal",
+                             fontsize=7)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            from matplotlib.ticker import LogLocator, NullFormatter
+
+            for axis in (ax.xaxis, ax.yaxis):
+                axis.set_major_locator(LogLocator(base=10.0, numticks=5))
+                axis.set_minor_formatter(NullFormatter())
+            ax.set_xlabel(f"reported 2-sigma ({unit})", fontsize=7)
+            ax.set_ylabel(f"{'position' if row == 0 else 'rotation'} error ({unit})", fontsize=7)
+            ax.tick_params(labelsize=6)
+            if col == 0 and row == 0 and err.size:
+                ax.legend(fontsize=6, loc="upper left")
+    fig.suptitle(f"{title}: error vs reported 2-sigma (line: error = 2 sigma; dashed: 95 % ellipsoid radius, 3 dof)",
+                 fontsize=9)
     fig.tight_layout()
     return _save(fig, path)

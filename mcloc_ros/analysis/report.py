@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["scene_section", "accuracy_rows", "fmt_m", "fmt_deg", "fmt_pct", "fmt_ms"]
+__all__ = ["scene_section", "accuracy_rows", "sets_rows", "sets_overview", "fmt_m", "fmt_deg", "fmt_pct", "fmt_ms"]
 
 
 def fmt_m(v: float) -> str:
@@ -38,6 +38,49 @@ def accuracy_rows(acc: dict) -> list[list[str]]:
     return rows
 
 
+def _pct_or_dash(v: float) -> str:
+    return "-" if v != v else fmt_pct(v)  # NaN: no published result
+
+
+SETS_HEADER = ["set", "n", "median t / R before", "median t (m)", "median R (deg)", "5 cm, 5 deg (%)",
+               "10 cm, 5 deg (%)", "0.25 m, 2 deg (%)", "0.5 m, 5 deg (%)", "5 m, 10 deg (%)",
+               "inside 95 % 6 dof / 3 dof (%, of published)", "not converged", "failures flagged / failures",
+               "converged farther (t / R / either)", "s / query"]
+
+
+def sets_rows(sets: dict) -> list[list[str]]:
+    """One row per query set (see SETS_HEADER) from the ``sets`` analysis."""
+    rows = []
+    for name, v in sets.items():
+        rec = v["recall"]
+        cal = v["calibration_published"]
+        fl, far = v["flags"], v["farther"]
+        rows.append([name, str(v["n"]), f"{fmt_m(v['before']['median_trans_m'])} / {fmt_deg(v['before']['median_rot_deg'])}",
+                     fmt_m(v["median_trans_m"]), fmt_deg(v["median_rot_deg"]),
+                     *[fmt_pct(rec[k]) for k in ("0.05m_5deg", "0.1m_5deg", "0.25m_2deg", "0.5m_5deg", "5m_10deg")],
+                     f"{_pct_or_dash(cal['inside_95_6dof'])} / {_pct_or_dash(cal['inside_95_3dof'])} (n={cal['n']})",
+                     str(fl["n_not_converged"]), f"{fl['failures_flagged']} / {fl['n_failures']}",
+                     f"{far['farther_trans']} / {far['farther_rot']} / {far['farther_either']}",
+                     f"{v['seconds_per_query']['median']:.1f}"])
+    return rows
+
+
+def sets_overview(scenes: dict) -> list[str]:
+    """Markdown: every scene's query sets in one table (empty when no scene ran them)."""
+    rows = []
+    for sname, r in scenes.items():
+        if "sets" in r:
+            rows += [[sname] + row for row in sets_rows(r["sets"]["sets"])]
+    if not rows:
+        return []
+    return (["## Query sets on all scenes", "",
+             "Failures: error above 10 cm or 5 deg. Published = flagged converged. Calibration: share of the "
+             "published results whose error lies inside the 95 % ellipsoid of their covariance (chi-square, 6 dof; "
+             "3 dof: position block only); 95 % when calibrated. Converged farther: converged results whose final "
+             "translation / rotation / either error exceeds their start's.", ""]
+            + _table(["scene"] + SETS_HEADER, rows) + [""])
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
 
@@ -54,6 +97,17 @@ def scene_section(name: str, r: dict[str, Any], img_prefix: str = "") -> str:
     L.append("")
     if "views" in r:
         L += [f"![views]({img_prefix}views.png)", ""]
+    if "sets" in r:
+        from .plots import SIGMA_NOTE
+
+        b = r["bench"]
+        L += ["### Query sets (issue 7)", "",
+              f"Presets with steps x{b['steps_scale']:g}, working short side capped at {b['short_side_px']} px; "
+              "starts exactly at the set's error from the truth (seeded directions; synthetic scenes: in free space); "
+              "'cov': a prior covariance matched to the start error, 'no cov': none, as a user with a retrieval "
+              "prior runs it.", ""]
+        L += _table(SETS_HEADER, sets_rows(r["sets"]["sets"]))
+        L += ["", f"![error vs reported sigma]({img_prefix}sigma.png)", "", SIGMA_NOTE, ""]
     if "accuracy" in r:
         acc = r["accuracy"]
         L += [f"### Accuracy (start error {fmt_m(acc['start_trans_m'])} m / {fmt_deg(acc['start_rot_deg'])} deg, "

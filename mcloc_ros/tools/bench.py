@@ -1,9 +1,14 @@
-"""``mcloc bench``: accuracy, convergence, basin, ablation and cost report with plots.
+"""``mcloc bench``: query sets with calibration, accuracy, convergence, basin, ablation and
+cost report with plots.
 
-For each scene (street, room, sun3d or a folder with queries.json), writes
-OUT/<scene>/*.png, and for all of them OUT/report.md and OUT/results.json (every number of
-the report comes from results.json). ``--quick`` shrinks everything to a few minutes on a
-2-core CPU; the full run takes about 15 minutes per scene there.
+For each scene (street, room, street-fused, room-fused, sun3d, tum or a folder with
+queries.json), writes OUT/<scene>/*.png, and for all of them OUT/report.md and
+OUT/results.json (every number of the report comes from results.json). The ``sets`` analysis
+runs issue 7's query sets (standalone from 0.3 m / 10 deg, 0.6 m / 20 deg and 1 m / 30 deg,
+each with and without prior covariance, and the refine preset from 0.1 m / 5 deg) and reports
+per set the medians, recalls, covariance calibration, convergence flags, results farther than
+their start and time (``mcloc_ros.metrics.summarize_set``), with an error-vs-reported-sigma
+plot. ``--quick`` shrinks everything to a few minutes on a 2-core CPU.
 """
 from __future__ import annotations
 
@@ -20,7 +25,7 @@ from pathlib import Path
 
 __all__ = ["add_arguments", "run", "main", "ANALYSES"]
 
-ANALYSES = ("views", "accuracy", "convergence", "basin", "ablations", "cost")
+ANALYSES = ("views", "sets", "accuracy", "convergence", "basin", "ablations", "cost")
 
 
 def _machine() -> dict:
@@ -47,6 +52,8 @@ def _machine() -> dict:
 def _count_runs(bc, scene, analyses, n_backbones: int) -> int:
     nq = len(scene.queries)
     n = 0
+    if "sets" in analyses:
+        n += nq * len(bc.sets)
     if "accuracy" in analyses:
         n += nq * len(bc.presets)
     if "convergence" in analyses:
@@ -96,6 +103,10 @@ def _bench_scene(scene, bc, analyses, out_dir: Path, device: str, resnet18_check
             v = A.run_views(scene, renderers, bc)
             P.plot_views(v, out_dir / "views.png", scene.name)
             res["views"] = {k: v[k] for k in ("initial_trans_m", "initial_rot_deg")}
+        if "sets" in analyses:
+            res["sets"] = A.run_sets(scene, refiner, bc, step)
+            P.plot_sigma_scatter({k: {**v["per_result"]} for k, v in res["sets"]["sets"].items()},
+                                 out_dir / "sigma.png", scene.name)
         if "accuracy" in analyses:
             res["accuracy"] = A.run_accuracy(scene, refiner, bc, step)
             P.plot_accuracy(res["accuracy"], out_dir / "accuracy.png", scene.name)
@@ -148,10 +159,12 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
          grid_trans_m: list[float] | None = None, grid_rot_deg: list[float] | None = None,
          work_dir: str | Path | None = None, sun3d_dir: str | Path | None = None,
          mesh: str | Path | None = None, up_axis: str | None = None, scale: float | None = None,
-         command: str = "", overwrite: bool = False, progress: bool = True) -> dict:
+         command: str = "", overwrite: bool = False, progress: bool = True, sets: list[str] | None = None,
+         tum_dir: str | Path | None = None, simplify_to: int | None = None) -> dict:
     """Run the analyses on each scene; writes OUT/report.md, OUT/results.json and
     OUT/<scene>/*.png; returns the results dict."""
     from ..analysis.analyses import FULL, QUICK
+    from ..analysis.analyses import QUERY_SETS
     from ..analysis.report import scene_section
     from ..analysis.scene import prepare_scene
     from ..presets import get_preset
@@ -180,6 +193,12 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
         upd["grid_trans_m"] = tuple(grid_trans_m)
     if grid_rot_deg:
         upd["grid_rot_deg"] = tuple(grid_rot_deg)
+    if sets:
+        known = [q.name for q in QUERY_SETS]
+        bad_sets = [x for x in sets if x not in known]
+        if bad_sets:
+            raise ValueError(f"unknown query set {bad_sets[0]!r}; choose from: {'; '.join(known)}")
+        upd["sets"] = tuple(sets)
     bc = dataclasses.replace(bc, **upd)
     w = width or (160 if quick else 320)
     h = height or (120 if quick else 240)
@@ -191,8 +210,9 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
     sections = []
     t_all = time.perf_counter()
     for s in scenes:
+        tri = simplify_to if simplify_to is not None else (15000 if quick else 20000)
         scene = prepare_scene(s, work, n_queries=bc.n_queries, width=w, height=h, sun3d_dir=sun3d_dir,
-                              simplify_to=15000 if quick else 20000, mesh=mesh, up=up_axis, scale=scale)
+                              simplify_to=tri, mesh=mesh, up=up_axis, scale=scale, tum_dir=tum_dir, quick=quick)
         sdir = out / scene.name
         sdir.mkdir(parents=True, exist_ok=True)
         r = _bench_scene(scene, bc, analyses, sdir, device, resnet18_checkpoint, progress)
@@ -206,12 +226,15 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
 
 
 def _write(out: Path, results: dict, sections: list[str]) -> None:
+    from ..analysis.report import sets_overview
+
     m = results["machine"]
     head = [f"# mcloc bench report{' (quick)' if results['quick'] else ''}", "",
             f"Command: `{results['command']}`", "",
             f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads), "
             f"Python {m['python']}, {m['os']}; commit {m['commit'] or 'unknown'}; {m['date_utc']}. "
             f"Total wall time {results['seconds']:.0f} s.", ""]
+    head += sets_overview(results["scenes"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "report.md").write_text("\n".join(head) + "\n" + "\n".join(sections))
@@ -223,7 +246,8 @@ def _floats(s: str | None) -> list[float] | None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", required=True,
-                        help="comma-separated: street, room, sun3d, or a folder with queries.json (+ info.json)")
+                        help="comma-separated: street, room, street-fused, room-fused, sun3d, tum, or a folder with "
+                             "queries.json (+ info.json)")
     parser.add_argument("--out", required=True, help="output folder (report.md, results.json, <scene>/*.png)")
     parser.add_argument("--quick", action="store_true", help="minimal sizes: a few minutes on a 2-core CPU")
     parser.add_argument("--device", default="cpu", help="torch device of the features (cpu, cuda)")
@@ -241,6 +265,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid-rot", default=None, help="convergence grid rotations (deg)")
     parser.add_argument("--work", default=None, help="folder for generated scenes (default OUT/scenes)")
     parser.add_argument("--sun3d-dir", default=None, help="SUN3D study-room folder (default ../shared/data/...)")
+    parser.add_argument("--tum-dir", default=None, help="TUM fr3/teddy folder (default ../shared/data/tum_fr3_teddy)")
+    parser.add_argument("--sets", default=None,
+                        help="';'-separated query sets of the sets analysis (default: all seven, e.g. "
+                             "'standalone 0.3 m / 10 deg no cov;refine 0.1 m / 5 deg no cov')")
+    parser.add_argument("--simplify-to", type=int, default=None,
+                        help="triangles of the TSDF meshes (real and fused scenes; default 20000, quick 15000; 0 = all)")
     parser.add_argument("--mesh", default=None, help="folder scenes: the mesh (default: from info.json)")
     parser.add_argument("--up-axis", default=None, help="folder scenes: world vertical (default: info.json or z)")
     parser.add_argument("--scale", type=float, default=None,
@@ -266,7 +296,8 @@ def run(args: argparse.Namespace) -> int:
                    short_side_px=args.short_side, steps_scale=args.steps_scale, conv_steps=conv,
                    grid_trans_m=_floats(args.grid_trans), grid_rot_deg=_floats(args.grid_rot),
                    work_dir=args.work, sun3d_dir=args.sun3d_dir, mesh=args.mesh, up_axis=args.up_axis,
-                   scale=args.scale,
+                   scale=args.scale, sets=[x.strip() for x in args.sets.split(";") if x.strip()] if args.sets else None,
+                   tum_dir=args.tum_dir, simplify_to=args.simplify_to,
                    command="mcloc " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"]
                    else "mcloc bench " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
                    overwrite=args.overwrite, progress=not args.no_progress)

@@ -13,11 +13,14 @@ Inputs, each a rosbag2 folder (or its .mcap / .db3 file) or a TUM file
   accepted too), source of the covariances for a TUM estimate.
 
 Each ground-truth pose is paired with the nearest estimate in time if within ``max_dt_s``.
-Outputs in OUT: ``metrics.json``, ``errors_over_time.png``, ``error_cdf.png``; a short table on
-stdout. Recalls are given over the paired frames (``recall``) and over all ground-truth frames,
+Outputs in OUT: ``metrics.json``, ``errors_over_time.png``, ``error_cdf.png`` and, where the
+estimates have covariances, ``sigma.png`` (each frame's error against the 2-sigma its covariance
+reports along the error's direction, position and rotation: over- or under-confidence at a
+glance); a short table on stdout. Recalls are given over the paired frames (``recall``) and over all ground-truth frames,
 an unpaired one counting as a failure (``recall_all_gt``). Calibration: share of paired frames
 whose true pose lies inside the 95 % ellipsoid of the estimate's covariance (0.95 when
-calibrated); ``null`` with a reason when no covariance is available.
+calibrated; ``fraction_3dof``: the position block's 95 % ellipsoid, 3 dof); ``null`` with a
+reason when no covariance is available.
 """
 from __future__ import annotations
 
@@ -32,7 +35,8 @@ from typing import Any
 import numpy as np
 
 from ..bagio import GT_TOPIC, BagError, bag_topics, read_poses
-from ..metrics import CHI2_6DOF_95, THRESHOLDS, mahalanobis_sq, read_tum, recall, summarize_errors
+from ..metrics import (CHI2_3DOF_95, CHI2_6DOF_95, THRESHOLDS, mahalanobis_sq, mahalanobis_sq_position, read_tum,
+                       recall, reported_sigma, summarize_errors)
 
 __all__ = ["EST_TOPIC", "EST_TOPIC_FALLBACKS", "EvaluateError", "Trajectory", "is_bag", "load_trajectory", "load_results_covariances",
            "associate", "format_table", "main", "add_arguments", "run"]
@@ -40,7 +44,7 @@ __all__ = ["EST_TOPIC", "EST_TOPIC_FALLBACKS", "EvaluateError", "Trajectory", "i
 EST_TOPIC = "/mcloc/pose"
 # Tried in turn when the default topic is absent: mcloc_node publishes "~/pose".
 EST_TOPIC_FALLBACKS = ("/mcloc_node/pose",)
-_OUTPUTS = ("metrics.json", "errors_over_time.png", "error_cdf.png")
+_OUTPUTS = ("metrics.json", "errors_over_time.png", "error_cdf.png", "sigma.png")
 
 
 class EvaluateError(ValueError):
@@ -190,6 +194,7 @@ def main(
     calib: dict[str, Any] = {"fraction": None, "n": 0, "source": cov_source, "reason": None,
                              "chi2_6dof_95": CHI2_6DOF_95}
     d2_all = np.full(gi.size, np.nan)
+    sigma = None
     if covs is None:
         calib["reason"] = ("no covariances: the estimate is a TUM file and no --results was given"
                            if results is None else "no covariances")
@@ -203,8 +208,11 @@ def main(
             except np.linalg.LinAlgError as err:
                 raise EvaluateError(f"singular covariance in {cov_source}: {err}") from err
             d2_all[have] = d2
+            d3 = mahalanobis_sq_position(e.poses[ej][have], g.poses[gi][have], covs[have])
             calib.update(fraction=float(np.mean(d2 <= CHI2_6DOF_95)), n=int(have.sum()),
-                         median_mahalanobis_sq=float(np.median(d2)))
+                         median_mahalanobis_sq=float(np.median(d2)),
+                         fraction_3dof=float(np.mean(d3 <= CHI2_3DOF_95)), chi2_3dof_95=CHI2_3DOF_95)
+            sigma = reported_sigma(e.poses[ej][have], g.poses[gi][have], covs[have])
 
     metrics: dict[str, Any] = {
         "gt": g.source,
@@ -231,9 +239,16 @@ def main(
             "unpaired_gt_stamp": (np.delete(g.stamps_ns, gi) * 1e-9).tolist(),
         },
     }
+    if sigma is not None:
+        # Per frame with a covariance (in the order of the paired frames that have one).
+        metrics["frames"]["reported_sigma"] = {k: v for k, v in sigma.items() if "sigma" in k}
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=1))
     _plot(g, gi, t_err, r_err, out)
+    if sigma is not None:
+        from ..analysis.plots import plot_sigma_scatter
+
+        plot_sigma_scatter({f"{calib['n']} frames with a covariance": sigma}, out / "sigma.png", Path(str(est)).name)
     return metrics
 
 
@@ -304,7 +319,8 @@ def format_table(m: dict[str, Any]) -> str:
                                        for k, v in m["recall"].items()),
     ]
     c = m["calibration"]
-    lines.append(f"calibration   {f(c['fraction'], '.3f')} inside the 95 % ellipsoid (n={c['n']})"
+    lines.append(f"calibration   {f(c['fraction'], '.3f')} inside the 95 % ellipsoid (n={c['n']}; position only "
+                 f"{f(c.get('fraction_3dof'), '.3f')})"
                  if c["fraction"] is not None else f"calibration   unavailable: {c['reason']}")
     return "\n".join(lines)
 
@@ -328,5 +344,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"mcloc evaluate: error: {err}", file=sys.stderr)
         return 2
     print(format_table(m))
-    print(f"wrote {args.out / 'metrics.json'}, {args.out / 'errors_over_time.png'}, {args.out / 'error_cdf.png'}")
+    sig = ", " + str(args.out / "sigma.png") if m["calibration"]["fraction"] is not None else ""
+    print(f"wrote {args.out / 'metrics.json'}, {args.out / 'errors_over_time.png'}, {args.out / 'error_cdf.png'}{sig}")
     return 0
