@@ -210,7 +210,7 @@ def main(scenes: list[str], out: str | Path, quick: bool = False, device: str = 
     sections = []
     t_all = time.perf_counter()
     for s in scenes:
-        tri = simplify_to if simplify_to is not None else (15000 if quick else 20000)
+        tri = simplify_to if simplify_to is not None else (15000 if quick else 100000)
         scene = prepare_scene(s, work, n_queries=bc.n_queries, width=w, height=h, sun3d_dir=sun3d_dir,
                               simplify_to=tri, mesh=mesh, up=up_axis, scale=scale, tum_dir=tum_dir, quick=quick)
         sdir = out / scene.name
@@ -270,7 +270,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="';'-separated query sets of the sets analysis (default: all seven, e.g. "
                              "'standalone 0.3 m / 10 deg no cov;refine 0.1 m / 5 deg no cov')")
     parser.add_argument("--simplify-to", type=int, default=None,
-                        help="triangles of the TSDF meshes (real and fused scenes; default 20000, quick 15000; 0 = all)")
+                        help="triangles of the TSDF meshes (real and fused scenes; default 100000, quick 15000; 0 = all)")
     parser.add_argument("--mesh", default=None, help="folder scenes: the mesh (default: from info.json)")
     parser.add_argument("--up-axis", default=None, help="folder scenes: world vertical (default: info.json or z)")
     parser.add_argument("--scale", type=float, default=None,
