@@ -116,9 +116,10 @@ def test_refuses_to_overwrite(bench_run):
 
 def test_query_sets_match_json(bench_run):
     from mcloc_ros.geometry import pose_errors
-    from mcloc_ros.queries import pose_from_json
+    from mcloc_ros.queries import load_queries, pose_from_json
 
     out, res = bench_run
+    gt = load_queries(out / "scenes" / "room_160x120_n1_s0" / "queries.json")[0].gt_world_from_cam
     report = (out / "report.md").read_text()
     sets = res["scenes"]["room"]["sets"]["sets"]
     assert list(sets) == SETS
@@ -132,7 +133,9 @@ def test_query_sets_match_json(bench_run):
         assert v["median_trans_m"] == pytest.approx(pr["trans_err_m"][0])
         assert v["flags"]["n_not_converged"] == sum(not r["converged"] for r in v["results"])
         assert v["calibration_published"]["n"] == sum(r["converged"] for r in v["results"])
-        assert np.isfinite(pose_errors(est, est)[0])
+        t, r = pose_errors(est, gt)
+        assert pr["trans_err_m"][0] == pytest.approx(float(t), abs=1e-9)
+        assert pr["rot_err_deg"][0] == pytest.approx(float(r), abs=1e-4)
         row = _row(report, name)
         assert row[3] == f"{v['median_trans_m']:.3f}" and row[4] == f"{v['median_rot_deg']:.2f}"
         assert row[5] == f"{100 * v['recall']['0.05m_5deg']:.0f}" and row[14] == f"{v['seconds_per_query']['median']:.1f}"

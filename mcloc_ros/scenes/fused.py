@@ -34,7 +34,7 @@ import numpy as np
 
 from ..geometry import Camera, invert_pose, look_at
 from .appearance import domain_shift
-from .cameras import default_camera, is_free
+from .cameras import default_camera
 from .layout import _check_kind
 
 __all__ = ["FUSED_KINDS", "SensorConf", "SENSORS", "FUSION_DEFAULTS", "sensor_camera", "sensor_depth",
@@ -255,19 +255,6 @@ def fused_mesh_checks(truth_mesh: str | Path, fused_mesh: str | Path, poses: np.
             "n_views": int(len(poses)), "max_depth_m": float(max_depth_m)}
 
 
-def _free_offsets(scene, true_wfc, rng, trans_m, rot_deg, tries: int = 200) -> np.ndarray:
-    from ..geometry import offset_poses
-
-    out = np.zeros_like(true_wfc)
-    for i, T in enumerate(true_wfc):
-        for _ in range(tries):
-            cand = offset_poses(T[None], rng, trans_m, rot_deg, "z")[0]
-            if is_free(scene, cand[:3, 3], 0.1):
-                break
-        out[i] = cand
-    return out
-
-
 def make_fused_scene(
     kind: str,
     out_dir: str | Path,
@@ -312,7 +299,7 @@ def make_fused_scene(
     from ..render import Renderer
     from ..rgbd import RGBDError
     from ..tools.mesh_from_rgbd import main as mesh_from_rgbd
-    from .make import build_scene
+    from .make import _free_offsets, build_scene
 
     base = split_fused_kind(kind)
     d = FUSION_DEFAULTS[base]
