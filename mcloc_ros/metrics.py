@@ -200,6 +200,8 @@ def summarize_set(initial: np.ndarray, results: list[dict], gt: np.ndarray) -> d
                        "seconds": secs.tolist(), **reported_sigma(est, gt, cov),
                        "mahalanobis_sq_6dof": calibration(est, gt, cov).get("mahalanobis_sq_6dof", [])},
     }
+    if any("quality" in r for r in results):  # the refiner's numeric quality, where it reports one
+        out["per_result"]["quality"] = [None if r.get("quality") is None else float(r["quality"]) for r in results]
     return out
 
 
