@@ -54,6 +54,7 @@ __all__ = [
     "fuse_tsdf",
     "simplify_mesh",
     "frame_to_mesh_distance",
+    "frames_to_mesh_distance",
     "mesh_alignment",
 ]
 
@@ -643,16 +644,41 @@ def simplify_mesh(mesh, n_triangles: int):
     return trimesh.Trimesh(V2, F2, vertex_colors=colors[idx], process=False)
 
 
-def frame_to_mesh_distance(mesh, frame: RGBDFrame, K: np.ndarray, stride: int = 4,
-                           max_depth_m: float = 6.0) -> np.ndarray:
-    """(M,) distances (m) from a frame's depth points, moved to world with its pose, to the
-    nearest mesh vertex: a renderer-free check that a frame agrees with a mesh (e.g. one
-    fused from another fragment)."""
-    from scipy.spatial import cKDTree
+def frames_to_mesh_distance(mesh, frames: Sequence[RGBDFrame], K: np.ndarray, stride: int = 4,
+                            max_depth_m: float = 6.0, to: str = "surface") -> list[np.ndarray]:
+    """Per frame, (M,) distances (m) from its depth points (every ``stride``-th pixel, moved
+    to world with its pose) to the mesh: to its triangles (``to="surface"``, Open3D
+    RaycastingScene) or to its nearest vertex (``"vertices"``, scipy; an overestimate by up
+    to half the vertex spacing). A renderer-free check that frames agree with a mesh."""
+    if to == "surface":
+        o3d = _import_open3d()
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                            o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
 
-    P = backproject(frame.depth_m(), K, frame.world_from_cam(), stride=stride, max_depth_m=max_depth_m)
-    d, _ = cKDTree(np.asarray(mesh.vertices)).query(P)
-    return d
+        def dist(P: np.ndarray) -> np.ndarray:
+            return scene.compute_distance(o3d.core.Tensor(P.astype(np.float32))).numpy().astype(np.float64)
+    elif to == "vertices":
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(np.asarray(mesh.vertices))
+
+        def dist(P: np.ndarray) -> np.ndarray:
+            return tree.query(P)[0]
+    else:
+        raise ValueError(f"invalid distance target {to!r}: expected 'surface' or 'vertices'")
+    out = []
+    for f in frames:
+        P = backproject(f.depth_m(), K, f.world_from_cam(), stride=stride, max_depth_m=max_depth_m)
+        out.append(dist(P) if len(P) else np.zeros(0))
+    return out
+
+
+def frame_to_mesh_distance(mesh, frame: RGBDFrame, K: np.ndarray, stride: int = 4,
+                           max_depth_m: float = 6.0, to: str = "surface") -> np.ndarray:
+    """(M,) distances (m) from one frame's depth points to the mesh (see
+    :func:`frames_to_mesh_distance`)."""
+    return frames_to_mesh_distance(mesh, [frame], K, stride, max_depth_m, to)[0]
 
 
 def mesh_alignment(mesh_src, mesh_dst, max_dist_m: float = 0.1, sample_m: float = 0.03) -> dict:

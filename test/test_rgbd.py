@@ -207,3 +207,38 @@ def test_tiled_fusion_matches_one_volume(fused):
     for a, b in ((one, tiled), (tiled, one)):
         d, _ = cKDTree(np.asarray(a.vertices)).query(np.asarray(b.vertices))
         assert np.mean(d < 0.005) > 0.99 and np.percentile(d, 99.9) < 0.05
+
+
+def test_distance_to_the_surface_and_to_vertices(fused):
+    """Held-out depth lies within a voxel of the fused surface, closer than to the nearest
+    vertex; the same frame 20 cm sideways lies far from it."""
+    import trimesh
+
+    from mcloc_ros.rgbd import frames_to_mesh_distance
+
+    frames_dir, k_path, out, info = fused
+    K = read_intrinsics(k_path)
+    mesh = trimesh.load(out, process=False)
+    frame = next(f for f in list_frames(frames_dir) if f.name == info["held_out_frames"][0])
+    surf, = frames_to_mesh_distance(mesh, [frame], K)
+    vert, = frames_to_mesh_distance(mesh, [frame], K, to="vertices")
+    assert np.median(surf) < np.median(vert) and np.median(surf) < 0.6 * VOXEL_M
+    assert np.all(surf <= vert + 1e-6)
+    assert info["held_out_dist_median_m"] == pytest.approx(
+        np.median([np.median(d) for d in frames_to_mesh_distance(mesh, [f for f in list_frames(frames_dir)
+                                                                       if f.name in info["held_out_frames"]],
+                                                                 K, stride=8)]), rel=1e-6)
+
+    class Moved:
+        def depth_m(self):
+            return frame.depth_m()
+
+        def world_from_cam(self):
+            T = frame.world_from_cam().copy()
+            T[:3, 3] += 0.2 * T[:3, 0]
+            return T
+
+    moved, = frames_to_mesh_distance(mesh, [Moved()], K)
+    assert np.median(moved) > 3 * np.median(surf)
+    with pytest.raises(ValueError, match="distance target"):
+        frames_to_mesh_distance(mesh, [frame], K, to="edges")

@@ -158,7 +158,7 @@ def _rgbd(name: str, frames: Path, work: Path, width: int, height: int, seed: in
              f"{side['n_fused']} frames ({side['n_triangles_before_simplify']} triangles in "
              f"{side['seconds']:.0f} s), {kept}; queries = the {info['n_queries']} held-out frames (every 5th, "
              f"never fused; their depth lies a median {100 * side['held_out_dist_median_m']:.1f} cm from the mesh's "
-             "vertices). No textured mesh: the TSDF mesh is colour-only."]
+             "surface). No textured mesh: the TSDF mesh is colour-only."]
     return {"colour": mesh, "raw": raw}, load_queries(qdir / "queries.json"), info["up_axis"], notes
 
 

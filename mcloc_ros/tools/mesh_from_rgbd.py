@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..rgbd import (RGBDError, estimate_up_axis, frame_to_mesh_distance, fuse_tsdf, load_sequence,
+from ..rgbd import (RGBDError, estimate_up_axis, frames_to_mesh_distance, fuse_tsdf, load_sequence,
                     read_intrinsics, simplify_mesh, split_every)
 
 __all__ = ["add_arguments", "run", "main"]
@@ -49,9 +49,9 @@ def main(frames: str | Path, intrinsics: str | Path | None, out: str | Path, vox
         mesh = simplify_mesh(mesh, simplify_to)
     seconds = time.perf_counter() - t0
     up, up_angle = estimate_up_axis(np.stack([f.world_from_cam() for f in all_frames]))
-    # Agreement of the held-out frames' depth with the mesh (renderer-free sanity check).
-    held_dist = [float(np.median(frame_to_mesh_distance(mesh, f, K, stride=8, max_depth_m=max_depth_m)))
-                 for f in held]
+    # Agreement of the held-out frames' depth with the mesh's surface (renderer-free check).
+    held_dist = [float(np.median(d)) if d.size else float("nan")
+                 for d in frames_to_mesh_distance(mesh, held, K, stride=8, max_depth_m=max_depth_m)]
     out.parent.mkdir(parents=True, exist_ok=True)
     mesh.export(out)
     info = {
@@ -73,7 +73,7 @@ def main(frames: str | Path, intrinsics: str | Path | None, out: str | Path, vox
         "up_axis": up,
         "up_axis_angle_deg": up_angle,
         "held_out_median_dist_to_mesh_m": held_dist,
-        "held_out_dist_median_m": float(np.median(held_dist)) if held_dist else None,
+        "held_out_dist_median_m": float(np.nanmedian(held_dist)) if held_dist else None,
         "frames": seq.stats,
         "seconds": seconds,
     }
@@ -116,5 +116,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: {info['n_triangles']} triangles from {info['n_fused']} frames "
           f"({len(info['held_out_frames'])} held out), voxel {info['voxel_m']} m, depth cut {info['max_depth_m']} m, "
           f"up axis {info['up_axis']}, {info['seconds']:.1f} s"
-          + (f"; held-out frames' depth to mesh: median {100 * held:.1f} cm" if held is not None else ""))
+          + (f"; held-out frames' depth to the mesh surface: median {100 * held:.1f} cm" if held is not None else ""))
     return 0
