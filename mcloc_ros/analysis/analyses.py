@@ -9,7 +9,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..geometry import invert_pose, offset_poses, pose_errors, rotvec_to_matrix, up_vector
-from ..metrics import THRESHOLDS, summarize_errors
+from ..metrics import THRESHOLDS, summarize_errors, summarize_set
 from ..presets import RefinerConf, get_preset
 from ..queries import load_image
 from ..refiner import Refiner, feature_distance, resize_image
@@ -31,9 +31,32 @@ __all__ = [
     "run_backbone_ablation",
     "run_cost",
     "run_views",
+    "QuerySet",
+    "QUERY_SETS",
+    "run_sets",
 ]
 
 LEVELS = ("coarse", "mid", "fine")
+
+
+@dataclass(frozen=True)
+class QuerySet:
+    """A set of refinements: ``preset`` from starts exactly ``trans_m`` / ``rot_deg`` from the
+    truth (seeded directions), with a matched ``prior_covariance`` or none (as a user with a
+    retrieval prior runs it)."""
+
+    name: str
+    preset: str
+    trans_m: float
+    rot_deg: float
+    prior_cov: bool
+
+
+# The query sets of issue 7, on every scene.
+QUERY_SETS: tuple[QuerySet, ...] = tuple(
+    QuerySet(f"standalone {t:g} m / {r:g} deg {'cov' if c else 'no cov'}", "standalone", t, r, c)
+    for t, r in ((0.3, 10.0), (0.6, 20.0), (1.0, 30.0)) for c in (False, True)
+) + (QuerySet("refine 0.1 m / 5 deg no cov", "refine", 0.1, 5.0, False),)
 _STRIDES = {"coarse": 16, "mid": 8, "fine": 4}
 
 
@@ -62,6 +85,7 @@ class BenchConf:
     cand_list: tuple[int, ...] = (8, 16, 32, 64)
     res_list: tuple[int, ...] = (60, 120, 240, 480)
     cost_repeats: int = 2
+    sets: tuple[str, ...] = tuple(q.name for q in QUERY_SETS)
     extras: dict[str, Any] = field(default_factory=dict)
 
 
@@ -99,12 +123,32 @@ class PhotometricExtractor:
         return torch.cat([torch.cos(a), torch.sin(a)], dim=1)
 
 
+def _fields(obj) -> set[str]:
+    import dataclasses
+
+    return {f.name for f in dataclasses.fields(obj)}
+
+
+def _stage_candidates(conf: RefinerConf, i: int, n: int) -> dict[str, Any]:
+    """Flat keys giving stage i ``n`` candidates per beam and step (one elite per beam), in
+    whichever form the presets have: ``candidates_per_beam`` or ``kept_per_beam`` x
+    ``new_per_kept``."""
+    names = _fields(conf.stages[i])
+    if "candidates_per_beam" in names:
+        return {f"stages.{i}.candidates_per_beam": max(4, int(n))}
+    return {f"stages.{i}.kept_per_beam": 1, f"stages.{i}.new_per_kept": int(n)}
+
+
 def _cap(conf: RefinerConf, short_side_px: int, steps_scale: float) -> RefinerConf:
     upd: dict[str, Any] = {}
     for i, st in enumerate(conf.stages):
+        names = _fields(st)
+        steps = max(1, int(round(st.steps * steps_scale)))
         upd[f"stages.{i}.short_side_px"] = min(st.short_side_px, short_side_px)
-        upd[f"stages.{i}.steps"] = max(1, int(round(st.steps * steps_scale)))
-        if st.restart_every:
+        upd[f"stages.{i}.steps"] = steps
+        if "min_steps" in names:
+            upd[f"stages.{i}.min_steps"] = min(st.min_steps, steps)
+        if getattr(st, "restart_every", 0):
             upd[f"stages.{i}.restart_every"] = max(1, int(round(st.restart_every * steps_scale)))
     return conf.replace_flat(upd)
 
@@ -119,13 +163,18 @@ def bench_schedule(bc: BenchConf, beams: int | None = None) -> RefinerConf:
     mid, fine) with ``bc.conv_steps`` steps, one elite per beam, ``conv_new_per_kept`` new
     candidates each, at ``bc.short_side_px``."""
     base = get_preset("standalone")
-    upd: dict[str, Any] = {"beams": int(beams or bc.conv_beams), "pool_every": max(2, sum(bc.conv_steps) // 3)}
+    upd: dict[str, Any] = {"beams": int(beams or bc.conv_beams)}
+    if "pool_every" in _fields(base):
+        upd["pool_every"] = max(2, sum(bc.conv_steps) // 3)
     for i, n in enumerate(bc.conv_steps):
         upd[f"stages.{i}.steps"] = int(n)
         upd[f"stages.{i}.short_side_px"] = bc.short_side_px
-        upd[f"stages.{i}.kept_per_beam"] = 1
-        upd[f"stages.{i}.new_per_kept"] = bc.conv_new_per_kept
-        upd[f"stages.{i}.restart_every"] = 0
+        upd.update(_stage_candidates(base, i, bc.conv_new_per_kept))
+        names = _fields(base.stages[i])
+        if "restart_every" in names:
+            upd[f"stages.{i}.restart_every"] = 0
+        if "min_steps" in names:
+            upd[f"stages.{i}.min_steps"] = min(base.stages[i].min_steps, int(n))
     return base.replace_flat(upd)
 
 
@@ -297,9 +346,9 @@ def run_cost(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Calla
     steps = 2
 
     def measure(new: int, short: int) -> dict:
-        conf = base.replace_flat({"beams": 1, "stages.0.steps": steps, "stages.0.kept_per_beam": 1,
-                                  "stages.0.new_per_kept": new, "stages.0.short_side_px": short,
-                                  "stages.0.level": "mid"})
+        conf = base.replace_flat({"beams": 1, "stages.0.steps": steps, **_stage_candidates(base, 0, new),
+                                  "stages.0.short_side_px": short, "stages.0.level": "mid",
+                                  **({"stages.0.min_steps": steps} if "min_steps" in _fields(base.stages[0]) else {})})
         acc = {k: 0.0 for k in ("render", "features", "score", "other", "total")}
         n = 0
         for rep in range(bc.cost_repeats):
@@ -314,8 +363,9 @@ def run_cost(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Calla
     # Warm-up at every resolution (first calls pay for allocations and lazy initialisation).
     for s in bc.res_list:
         refiner.refine(img, q.camera, scene.initial[0], base.replace_flat(
-            {"beams": 1, "stages.0.steps": 1, "stages.0.kept_per_beam": 1, "stages.0.new_per_kept": 2,
-             "stages.0.short_side_px": s, "stages.0.level": "mid"}), seed=0, up=scene.up)
+            {"beams": 1, "stages.0.steps": 1, **_stage_candidates(base, 0, 2),
+             "stages.0.short_side_px": s, "stages.0.level": "mid",
+             **({"stages.0.min_steps": 1} if "min_steps" in _fields(base.stages[0]) else {})}), seed=0, up=scene.up)
     cand = {str(c): measure(c, bc.short_side_px) for c in bc.cand_list}
     res = {}
     for s in bc.res_list:
@@ -338,3 +388,48 @@ def run_views(scene: BenchScene, renderers: dict, bc: BenchConf) -> dict:
         images[f"{variant} @ initial pose"] = out[1]
     t, rdeg = pose_errors(scene.initial[0], q.gt_world_from_cam)
     return {"images": images, "initial_trans_m": float(t), "initial_rot_deg": float(rdeg)}
+
+
+def _free_offsets(gt: np.ndarray, rng: np.random.Generator, trans_m: float, rot_deg: float, up: str,
+                  is_free: Callable | None, tries: int = 200) -> np.ndarray:
+    """offset_poses per pose, redrawing the direction until the start lies in free space."""
+    if is_free is None:
+        return offset_poses(gt, rng, trans_m, rot_deg, up=up)
+    out = np.zeros_like(gt)
+    for i, T in enumerate(gt):
+        for _ in range(tries):
+            cand = offset_poses(T[None], rng, trans_m, rot_deg, up=up)[0]
+            if is_free(cand[:3, 3]):
+                break
+        out[i] = cand
+    return out
+
+
+def run_sets(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Callable) -> dict:
+    """Each query set of ``bc.sets`` (:data:`QUERY_SETS` by name) on the scene's queries: the
+    metrics of :func:`mcloc_ros.metrics.summarize_set` (medians, recalls, calibration of the
+    published results, flags, farther than the start, time) and the per-result JSON."""
+    by_name = {q.name: q for q in QUERY_SETS}
+    unknown = [n for n in bc.sets if n not in by_name]
+    if unknown:
+        raise ValueError(f"unknown query set {unknown[0]!r}; choose from: {'; '.join(by_name)}")
+    images = _images(scene)
+    gt = scene.gt
+    out: dict[str, Any] = {"sets": {}}
+    for k, name in enumerate(bc.sets):
+        qs = by_name[name]
+        conf = scaled_preset(qs.preset, bc)
+        rng = np.random.default_rng(20_000 + 101 * k)
+        init = _free_offsets(gt, rng, qs.trans_m, qs.rot_deg, scene.up, scene.is_free)
+        cov = prior_covariance(qs.trans_m, qs.rot_deg, scene.up) if qs.prior_cov else None
+        results = []
+        for i, (q, img) in enumerate(zip(scene.queries, images)):
+            r = refiner.refine(img, q.camera, init[i], conf, seed=i, prior_cov=cov, up=scene.up)
+            results.append(r.to_json())
+            progress()
+        summ = summarize_set(init, results, gt)
+        summ.update({"preset": qs.preset, "start_trans_m": qs.trans_m, "start_rot_deg": qs.rot_deg,
+                     "prior_cov": qs.prior_cov, "steps": conf.total_steps,
+                     "results": [{k2: v for k2, v in r.items() if k2 != "timings"} for r in results]})
+        out["sets"][name] = summ
+    return out
