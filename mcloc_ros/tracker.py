@@ -11,15 +11,26 @@ Frames:
       fixed world axes (the ROS convention, see :func:`mcloc_ros.geometry.pose_residuals`).
 
 Which prior a frame gets, in order:
-    1. a pending relocalization request (``initialpose`` or ``~/relocalize``) -> standalone;
+    1. a pending relocalization request (``initialpose``, ``~/relocalize``, a saved or
+       configured initial pose) -> standalone; a request with a pose stamped earlier is first
+       moved by the odometry between its stamp and the frame's (as AMCL does), and a 2-D pose
+       (z, roll and pitch variances <= ``planar_var_max``, e.g. rviz's "2D Pose Estimate")
+       keeps height, roll and pitch from the track (or a level base when there is none) and
+       its heading is searched over a wide fan of yaws before the refinement;
     2. a ``prior_pose`` within ``prior_tolerance_s`` of the image stamp -> standalone, with
        the prior's covariance passed on to the refiner; while tracking only when the tracked
        pose lies outside the prior's ``prior_gate_chi2`` ellipsoid (or always with
        ``tracking_uses_priors``);
     3. tracking: the last good pose moved by the odometry motion between the two image
        stamps -> tracking preset; lost with ``auto_relocalize``: the same propagated pose
-       with a widened covariance -> standalone;
+       with a widened covariance -> standalone; while tracking, a frame for which odometry
+       says the base moved less than ``update_min_d`` (m) and ``update_min_a`` (rad) since the
+       last refinement is not refined: the propagated pose is returned ("propagated");
     4. otherwise the frame is skipped ("no prior").
+
+A stamp older than the newest of its stream by more than ``time_jump_tolerance_s`` (a bag
+loop, a simulation reset) resets the tracker: buffers, track and gate are cleared and the
+state goes back to waiting (``reset_on_time_jump``).
 """
 from __future__ import annotations
 
@@ -55,6 +66,9 @@ __all__ = [
     "cam_to_base",
     "base_to_cam",
     "position_heading_std",
+    "map_from_odom",
+    "is_planar",
+    "complete_planar_pose",
     "ROLES",
     "build_refiner_confs",
 ]
@@ -114,6 +128,20 @@ class TrackerConf:
     tracking_preset: str = "tracking"
     standalone_preset: str = "standalone"
     base_from_cam: tuple[float, ...] = tuple(np.eye(4).ravel())  # (16,) row-major
+    # Motion gate (AMCL's update_min_d / update_min_a): while tracking, no refinement until the
+    # base moved more than this (m, rad) by odometry since the last one. 0: refine every frame
+    # (the default here and in refine-bag; the node's parameters default to AMCL's 0.25 / 0.2).
+    update_min_d: float = 0.0
+    update_min_a: float = 0.0
+    # An initial pose whose z, roll and pitch variances are all <= this is a 2-D pose (m^2, rad^2).
+    planar_var_max: float = 1e-4
+    # 2-D initial poses: yaws within yaw_search_sigmas * its yaw std (at least one step) are
+    # scored every yaw_search_step_deg before the refinement starts from the best (0: off).
+    yaw_search_step_deg: float = 10.0
+    yaw_search_sigmas: float = 3.0
+    planar_yaw_std_deg: float = 15.0     # yaw std of a 2-D pose that gives none (AMCL: pi / 12)
+    reset_on_time_jump: bool = True
+    time_jump_tolerance_s: float = 1.0   # a stamp this much older than its stream's newest is a jump
 
     def base_from_cam_matrix(self) -> np.ndarray:
         return np.asarray(self.base_from_cam, dtype=float).reshape(4, 4)
@@ -123,10 +151,13 @@ class TrackerConf:
 class FrameOutcome:
     """What happened to one image.
 
-    status: "published" (pose and covariance valid and trusted), "failed" (refined but not
-    trusted: not converged, gated, invalid, error) or "skipped" (not refined). ``reason``
-    says why for the last two. ``world_from_cam`` / ``covariance`` are set when published
-    (and for "failed" when a result exists, for reporting only).
+    status: "published" (pose and covariance valid and trusted), "propagated" (not refined:
+    the base moved less than the motion gate; the last refined pose moved by odometry, with
+    the last covariance), "failed" (refined but not trusted: not converged, gated, invalid,
+    error) or "skipped" (not refined). ``reason`` says why for the last three.
+    ``world_from_cam`` / ``covariance`` are set when published or propagated (and for
+    "failed" when a result exists, for reporting only). ``error``: the exception of a failed
+    refinement, if any.
     """
 
     stamp_ns: int
@@ -140,10 +171,17 @@ class FrameOutcome:
     covariance: np.ndarray | None = None
     seconds: float = 0.0
     request_ids: tuple[int, ...] = ()
+    error: BaseException | None = None
 
     @property
     def published(self) -> bool:
+        """Refined and trusted."""
         return self.status == "published"
+
+    @property
+    def has_pose(self) -> bool:
+        """A pose to publish: refined and trusted, or propagated by the motion gate."""
+        return self.status in ("published", "propagated")
 
 
 # --------------------------------------------------------------------------- pure helpers
@@ -249,6 +287,78 @@ def position_heading_std(cov: np.ndarray, up: str = "z") -> tuple[float, float]:
     return pos, math.degrees(head)
 
 
+def map_from_odom(world_from_base: np.ndarray, odom_from_base: np.ndarray) -> np.ndarray:
+    """AMCL's map->odom: world_from_odom = world_from_base(t) odom_from_base(t)^-1, both (4, 4) at
+    the same stamp t."""
+    return np.asarray(world_from_base, dtype=float) @ invert_pose(odom_from_base)
+
+
+def _up(up: str | np.ndarray) -> np.ndarray:
+    from .geometry import up_vector
+
+    u = up_vector(up) if isinstance(up, str) else np.asarray(up, dtype=float)
+    return u / np.linalg.norm(u)
+
+
+def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle_rad`` about the unit ``axis`` (right hand)."""
+    return geometry.rotvec_to_matrix(np.asarray(axis, dtype=float) * float(angle_rad))
+
+
+def is_planar(cov: np.ndarray | None, var_max: float, up: str | np.ndarray = "z") -> bool:
+    """True for a 2-D pose covariance (6, 6): the variance along ``up`` and the rotation
+    variances about the horizontal axes are all <= ``var_max`` (m^2, rad^2), as in rviz's
+    "2D Pose Estimate" (zero z, roll and pitch variance)."""
+    if cov is None:
+        return False
+    C = np.asarray(cov, dtype=float)
+    u = _up(up)
+    P = np.eye(3) - np.outer(u, u)
+    tilt = np.linalg.eigvalsh(P @ C[3:, 3:] @ P)[-1]  # largest rotation variance about a horizontal axis
+    return bool(u @ C[:3, :3] @ u <= var_max and tilt <= var_max)
+
+
+def _signed_angle(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> float:
+    """Angle (rad) about ``u`` from the horizontal part of ``a`` to that of ``b``."""
+    P = np.eye(3) - np.outer(u, u)
+    a, b = P @ a, P @ b
+    return math.atan2(float(u @ np.cross(a, b)), float(a @ b))
+
+
+def complete_planar_pose(world_from_base: np.ndarray, reference: np.ndarray | None,
+                         up: str | np.ndarray = "z") -> np.ndarray:
+    """A 2-D base pose (position and heading of its x axis; height, roll, pitch unknown) made
+    6-DoF: height along ``up`` and tilt from ``reference`` (e.g. the tracked base pose), or
+    a level base at the given height without one. (4, 4) in, (4, 4) out."""
+    T = np.asarray(world_from_base, dtype=float)
+    u = _up(up)
+    x = T[:3, 0] - (T[:3, 0] @ u) * u
+    if np.linalg.norm(x) < 1e-6:
+        raise InputError(f"2-D pose: its x axis {T[:3, 0].tolist()} is vertical, it has no heading")
+    if reference is None:
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(u, x), u], axis=1)
+        return make_pose(R, T[:3, 3])
+    ref = np.asarray(reference, dtype=float)
+    yaw = _signed_angle(ref[:3, 0], T[:3, 0], u)
+    R = rotation_about(u, yaw) @ ref[:3, :3]
+    p = T[:3, 3] + (float(ref[:3, 3] @ u) - float(T[:3, 3] @ u)) * u
+    return make_pose(R, p)
+
+
+def planar_covariance(cov: np.ndarray, yaw_var: float, up: str | np.ndarray = "z",
+                      height_std_m: float = 0.05, tilt_std_rad: float = math.radians(1.0)) -> np.ndarray:
+    """(6, 6) covariance of a completed 2-D pose: the horizontal position block of ``cov``,
+    ``yaw_var`` (rad^2) about ``up``, small height and tilt variances."""
+    C = np.asarray(cov, dtype=float)
+    u = _up(up)
+    P = np.eye(3) - np.outer(u, u)
+    out = np.zeros((6, 6))
+    out[:3, :3] = P @ C[:3, :3] @ P + height_std_m ** 2 * np.outer(u, u)
+    out[3:, 3:] = tilt_std_rad ** 2 * P + float(yaw_var) * np.outer(u, u)
+    return 0.5 * (out + out.T)
+
+
 def build_refiner_confs(tracking_preset: str = "tracking", standalone_preset: str = "standalone",
                         overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """{"tracking": RefinerConf, "standalone": RefinerConf} from preset names and flat keys
@@ -270,9 +380,11 @@ def build_refiner_confs(tracking_preset: str = "tracking", standalone_preset: st
 @dataclass
 class _Request:
     rid: int
-    world_from_cam: np.ndarray | None
-    cov: np.ndarray | None
+    world_from_base: np.ndarray | None   # None: around the frame's prior or the propagated last pose
+    cov: np.ndarray | None               # of world_from_base, (6, 6)
     source: str
+    stamp_ns: int = 0                    # the pose's stamp (0: now), for odometry propagation
+    planar: bool = False
 
 
 @dataclass
@@ -282,12 +394,14 @@ class TrackerStats:
     frames_in: int = 0
     processed: int = 0
     published: int = 0
+    propagated: int = 0                 # frames not refined (motion gate), propagated pose returned
     failed: int = 0
     skipped: collections.Counter = field(default_factory=collections.Counter)
     failed_reasons: collections.Counter = field(default_factory=collections.Counter)
     rejected_inputs: collections.Counter = field(default_factory=collections.Counter)
     priors_agreeing: int = 0            # priors while tracking that agreed with the track (not used)
     priors_disagreeing: int = 0         # ... that disagreed (standalone run around them)
+    time_jumps: int = 0                 # resets after a stamp jumped back
     last_score: float = float("nan")
     last_seconds: float = float("nan")
     last_reason: str = ""
@@ -299,6 +413,10 @@ def _reason_key(reason: str) -> str:
     return reason.split(":", 1)[0].strip()
 
 
+def _rotation_angle(R: np.ndarray) -> float:
+    return float(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))))
+
+
 class Tracker:
     """Stateful per-frame localization over a :class:`LocalizerLike`.
 
@@ -306,6 +424,8 @@ class Tracker:
     (``RefinerConf``, see :func:`build_refiner_confs`); a role missing there is passed to
     ``localizer.refine`` as the preset name of ``conf.tracking_preset`` / ``standalone_preset``.
     Thread-safe: inputs may be added from other threads while ``process_frame`` runs.
+    ``initial_pose_on_reset``: (world_from_base, covariance, planar) requested again after a
+    reset (the node's configured initial pose), or None.
     """
 
     def __init__(self, localizer: LocalizerLike | None, conf: TrackerConf = TrackerConf(),
@@ -322,10 +442,12 @@ class Tracker:
         self._next_rid = 1
         self._last_good: tuple[int, np.ndarray, np.ndarray] | None = None   # stamp, pose, cov
         self._last_stamp: int | None = None
+        self._newest: dict[str, int] = {}                                   # stream -> newest stamp
         self._scores: collections.deque = collections.deque(maxlen=max(1, conf.gate_window))
         self._state = TrackerState.WAITING
         self._disabled_reason = ""
         self._running: str | None = None
+        self.initial_pose_on_reset: tuple[np.ndarray, np.ndarray | None, bool] | None = None
         self.stats = TrackerStats()
 
     # ------------------------------------------------------------------ inputs
@@ -341,6 +463,19 @@ class Tracker:
         """(stamp ns, world_from_cam, covariance) of the last published pose, or None."""
         with self._lock:
             return self._last_good
+
+    @property
+    def pending_requests(self) -> tuple[int, ...]:
+        """Ids of the relocalization requests that wait for a frame."""
+        with self._lock:
+            return tuple(r.rid for r in self._requests)
+
+    def set_conf(self, conf: TrackerConf) -> None:
+        """Replace the configuration (run-time parameter changes); the gate window keeps its scores."""
+        with self._lock:
+            if conf.gate_window != self.conf.gate_window:
+                self._scores = collections.deque(self._scores, maxlen=max(1, conf.gate_window))
+            self.conf = conf
 
     def disable(self, reason: str) -> None:
         """Refuse to localize (e.g. unreadable mesh): every frame is skipped with ``reason``."""
@@ -359,6 +494,39 @@ class Tracker:
             self.stats.frames_in += 1
             self.stats.skipped[_reason_key(reason)] += 1
             self.stats.last_reason = reason
+
+    def reset(self, reason: str) -> None:
+        """Forget the track and all buffered inputs (a clock that jumped back); state -> waiting.
+        Pending relocalization requests stay (their stamps are dropped); the configured
+        ``initial_pose_on_reset`` is requested again."""
+        with self._lock:
+            self._reset_locked(reason)
+
+    def _reset_locked(self, reason: str) -> None:
+        self._priors.clear()
+        self._odom.clear()
+        self._newest.clear()
+        for r in self._requests:
+            r.stamp_ns = 0
+        self._last_good = None
+        self._last_stamp = None
+        self._scores.clear()
+        self._state = TrackerState.WAITING
+        self.stats.time_jumps += 1
+        self.stats.last_reason = f"reset: {reason}"
+        if self.initial_pose_on_reset is not None:
+            T, cov, planar = self.initial_pose_on_reset
+            self._queue(T, cov, "initial pose (after reset)", 0, planar)
+
+    def _note_stamp(self, stream: str, stamp_ns: int) -> None:
+        """Track the newest stamp per input stream; a jump back beyond the tolerance resets."""
+        last = self._newest.get(stream)
+        tol = int(self.conf.time_jump_tolerance_s * _NS)
+        if last is not None and stamp_ns < last - tol and self.conf.reset_on_time_jump:
+            self._reset_locked(f"time jumped back by {(last - stamp_ns) / _NS:.3f} s on {stream} "
+                               f"({last} ns -> {stamp_ns} ns)")
+            last = None
+        self._newest[stream] = stamp_ns if last is None else max(last, stamp_ns)
 
     def _check_cov(self, cov: np.ndarray | None, what: str) -> np.ndarray | None:
         if cov is None:
@@ -382,6 +550,7 @@ class Tracker:
             self.note_rejected("prior_pose", str(err))
             raise
         with self._lock:
+            self._note_stamp("prior_pose", int(stamp_ns))
             bisect.insort(self._priors, (int(stamp_ns), T.copy(), cov), key=lambda e: e[0])
             if len(self._priors) > 1000:
                 del self._priors[: len(self._priors) - 1000]
@@ -394,27 +563,63 @@ class Tracker:
             self.note_rejected("odom", str(err))
             raise
         with self._lock:
-            bisect.insort(self._odom, (int(stamp_ns), T.copy()), key=lambda e: e[0])
+            self._note_stamp("odom", int(stamp_ns))
+            entry = (int(stamp_ns), T.copy())
+            if not self._odom or entry[0] >= self._odom[-1][0]:
+                self._odom.append(entry)  # the usual case, O(1)
+            else:
+                bisect.insort(self._odom, entry, key=lambda e: e[0])
             if len(self._odom) > 20000:
                 del self._odom[: len(self._odom) - 20000]
 
+    def _queue(self, world_from_base: np.ndarray | None, cov: np.ndarray | None, source: str,
+               stamp_ns: int = 0, planar: bool = False) -> int:
+        rid = self._next_rid
+        self._next_rid += 1
+        self._requests.append(_Request(rid, world_from_base, cov, source, int(stamp_ns), planar))
+        return rid
+
     def request_relocalization(self, world_from_cam: np.ndarray | None = None, cov: np.ndarray | None = None,
                                source: str = "relocalize") -> int:
-        """Make the next frame run the standalone preset, around ``world_from_cam`` when given,
-        else around the frame's prior or the propagated last pose. Returns a request id that
-        appears in the outcome's ``request_ids``."""
-        if world_from_cam is not None:
-            try:
-                world_from_cam = validate_pose(world_from_cam, source).copy()
-                cov = self._check_cov(cov, f"{source} covariance")
-            except InputError as err:
-                self.note_rejected(source, str(err))
-                raise
+        """Make the next frame run the standalone preset, around ``world_from_cam`` (camera
+        pose, 6-DoF) when given, else around the frame's prior or the propagated last pose.
+        Returns a request id that appears in the outcome's ``request_ids``."""
+        if world_from_cam is None:
+            with self._lock:
+                return self._queue(None, None, source)
+        T, cov = self._checked(world_from_cam, cov, source)
+        Tb, cb = cam_to_base(T, cov, self.conf.base_from_cam_matrix())
         with self._lock:
-            rid = self._next_rid
-            self._next_rid += 1
-            self._requests.append(_Request(rid, world_from_cam, cov, source))
-            return rid
+            return self._queue(Tb, cb, source)
+
+    def set_initial_pose(self, stamp_ns: int, world_from_base: np.ndarray, cov: np.ndarray | None = None,
+                         source: str = "initialpose", planar: bool | None = None) -> int:
+        """Relocalize around a base pose (4, 4) in the global frame, like AMCL's initialpose.
+
+        ``stamp_ns`` > 0: the pose is moved by the odometry between that stamp and the frame's.
+        ``planar`` (None: decided by :func:`is_planar` with ``planar_var_max``): a 2-D pose
+        whose height, roll and pitch come from the track (or a level base), whose heading is
+        searched over a fan of yaws. Returns the request id."""
+        T, cov = self._checked(world_from_base, cov, source, singular_ok=True)
+        if planar is None:
+            planar = is_planar(cov, self.conf.planar_var_max, self.conf.up_axis)
+        with self._lock:
+            return self._queue(T, cov, source, stamp_ns, bool(planar))
+
+    def _checked(self, T: np.ndarray, cov: np.ndarray | None, source: str,
+                 singular_ok: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        try:
+            T = validate_pose(T, source).copy()
+            if cov is not None and singular_ok:
+                c = np.asarray(cov, dtype=float)
+                if c.shape == (6, 6) and np.all(np.isfinite(c)) and np.allclose(c, c.T) \
+                        and np.linalg.eigvalsh(c).min() >= -1e-12:
+                    return T, c.copy()  # singular (a 2-D pose): completed later
+            cov = self._check_cov(cov, f"{source} covariance")
+        except InputError as err:
+            self.note_rejected(source, str(err))
+            raise
+        return T, cov
 
     # ------------------------------------------------------------------ prior selection
     def _nearest_prior(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray | None] | None:
@@ -437,15 +642,14 @@ class Tracker:
         with self._lock:
             if not self._odom:
                 return None
-            stamps = [e[0] for e in self._odom]
             tol = int(self.conf.odom_tolerance_s * _NS)
-            i = bisect.bisect_left(stamps, stamp_ns)
-            if i < len(stamps) and stamps[i] == stamp_ns:
+            i = bisect.bisect_left(self._odom, stamp_ns, key=lambda e: e[0])
+            if i < len(self._odom) and self._odom[i][0] == stamp_ns:
                 return self._odom[i][1].copy()
             if i == 0:
-                return self._odom[0][1].copy() if stamps[0] - stamp_ns <= tol else None
-            if i == len(stamps):
-                return self._odom[-1][1].copy() if stamp_ns - stamps[-1] <= tol else None
+                return self._odom[0][1].copy() if self._odom[0][0] - stamp_ns <= tol else None
+            if i == len(self._odom):
+                return self._odom[-1][1].copy() if stamp_ns - self._odom[-1][0] <= tol else None
             (t0, T0), (t1, T1) = self._odom[i - 1], self._odom[i]
             return interpolate_pose(T0, T1, (stamp_ns - t0) / (t1 - t0))
 
@@ -457,6 +661,16 @@ class Tracker:
         if o0 is None or o1 is None:
             return T0.copy(), "last_pose"
         return T0 @ camera_motion(o0, o1, self.conf.base_from_cam_matrix()), "odometry"
+
+    def _motion_since_refinement(self, stamp_ns: int) -> tuple[float, float] | None:
+        """(m, rad) the base moved by odometry since the last refined pose, or None (no odometry)."""
+        if self._last_good is None:
+            return None
+        o0, o1 = self.odom_at(self._last_good[0]), self.odom_at(stamp_ns)
+        if o0 is None or o1 is None:
+            return None
+        rel = invert_pose(o0) @ o1
+        return float(np.linalg.norm(rel[:3, 3])), _rotation_angle(rel[:3, :3])
 
     def _prior_distance(self, prior: tuple[np.ndarray, np.ndarray | None], stamp_ns: int) -> float:
         """Squared Mahalanobis distance of the propagated track from a prior (its covariance
@@ -471,6 +685,67 @@ class Tracker:
         r = pose_residuals(prop[0], prior[0])
         C = prior[1] + self._last_good[2]
         return float(r @ np.linalg.solve(C, r))
+
+    def _request_pose(self, req: _Request, stamp_ns: int) -> tuple[np.ndarray, np.ndarray | None, str]:
+        """A request's base pose at ``stamp_ns``: moved by odometry from its stamp, completed when 2-D."""
+        c = self.conf
+        T, cov, notes = req.world_from_base, req.cov, []
+        if req.stamp_ns > 0 and req.stamp_ns != stamp_ns:
+            o0, o1 = self.odom_at(req.stamp_ns), self.odom_at(stamp_ns)
+            if o0 is not None and o1 is not None:
+                T = T @ invert_pose(o0) @ o1
+                notes.append(f"moved by odometry over {(stamp_ns - req.stamp_ns) / _NS:.3f} s")
+        if req.planar:
+            B = c.base_from_cam_matrix()
+            ref = None if self._last_good is None else self._last_good[1] @ invert_pose(B)
+            T = complete_planar_pose(T, ref, c.up_axis)
+            u = _up(c.up_axis)
+            yaw_var = float(u @ cov[3:, 3:] @ u) if cov is not None else 0.0
+            if yaw_var <= c.planar_var_max:
+                yaw_var = math.radians(c.planar_yaw_std_deg) ** 2
+            xy = cov if cov is not None else np.diag([0.25, 0.25, 0.0, 0.0, 0.0, 0.0])
+            cov = floor_covariance(planar_covariance(xy, yaw_var, c.up_axis), c.cov_floor_trans_m,
+                                   math.radians(c.cov_floor_rot_deg))
+            notes.append("2-D: height, roll, pitch from the " + ("track" if ref is not None else "extrinsic (level base)"))
+        elif cov is not None:
+            cov = self._check_cov(cov, f"{req.source} covariance")
+        return T, cov, "; ".join(notes)
+
+    def _yaw_sweep(self, image: np.ndarray, camera: Camera, world_from_base: np.ndarray, cov: np.ndarray,
+                   conf: Any) -> tuple[np.ndarray, np.ndarray, str]:
+        """Score a fan of yaws about the up axis (through the base origin) at the standalone
+        conf's first stage and return the best base pose, its covariance (yaw std one step)
+        and a note. One render per yaw (a refinement of one zero-noise step)."""
+        from .presets import RefinerConf, StageConf, get_preset
+
+        c = self.conf
+        u = _up(c.up_axis)
+        B = c.base_from_cam_matrix()
+        base_conf = get_preset(conf) if isinstance(conf, str) else conf
+        st = base_conf.stages[0]
+        probe = RefinerConf(stages=(StageConf(steps=1, level=st.level, short_side_px=st.short_side_px, trans_std_m=0.0,
+                                              vert_std_m=0.0, rot_max_deg=0.0, kept_per_beam=1, new_per_kept=1),),
+                            beams=1, cov_window_steps=1, converge_window_steps=1)
+        step = math.radians(c.yaw_search_step_deg)
+        half = min(math.pi, max(step, c.yaw_search_sigmas * math.sqrt(float(u @ cov[3:, 3:] @ u))))
+        n = int(half // step)
+        best = (math.inf, 0.0)
+        for k in range(-n, n + 1):
+            d = k * step
+            Tk = make_pose(rotation_about(u, d) @ world_from_base[:3, :3], world_from_base[:3, 3])
+            res = self.localizer.refine(image, camera, Tk @ B, probe, seed=0, prior_cov=None, up=c.up_axis)
+            if math.isfinite(float(res.initial_score)) and float(res.initial_score) < best[0]:
+                best = (float(res.initial_score), d)
+        if not math.isfinite(best[0]):
+            raise FloatingPointError(f"yaw search: no finite score over {2 * n + 1} yaws")
+        T = make_pose(rotation_about(u, best[1]) @ world_from_base[:3, :3], world_from_base[:3, 3])
+        cov = cov.copy()
+        P = np.eye(3) - np.outer(u, u)
+        cov[3:, 3:] = P @ cov[3:, 3:] @ P + step ** 2 * np.outer(u, u)
+        cov[3:, :3] = 0.0
+        cov[:3, 3:] = 0.0
+        note = f"yaw search: {math.degrees(best[1]):+.0f} deg best of {2 * n + 1} in +-{math.degrees(n * step):.0f}"
+        return T, cov, note
 
     # ------------------------------------------------------------------ frames
     def _skip(self, stamp_ns: int, reason: str, rids: tuple[int, ...] = ()) -> FrameOutcome:
@@ -495,6 +770,7 @@ class Tracker:
             self.stats.frames_in += 1
             if self._disabled_reason:
                 return self._skip(stamp_ns, self._disabled_reason)
+            self._note_stamp("image", stamp_ns)
             if self._last_stamp is not None and stamp_ns <= self._last_stamp:
                 return self._skip(stamp_ns, f"stamp went backwards: {stamp_ns} ns is not after the last frame "
                                             f"{self._last_stamp} ns")
@@ -508,12 +784,22 @@ class Tracker:
             requests, self._requests = self._requests, []
             rids = tuple(r.rid for r in requests)
             c = self.conf
+            B = c.base_from_cam_matrix()
             prior = self._nearest_prior(stamp_ns)
             init = cov = None
             preset = source = None
+            sweep: tuple[np.ndarray, np.ndarray] | None = None
             req = requests[-1] if requests else None
-            if req is not None and req.world_from_cam is not None:
-                init, cov, preset, source = req.world_from_cam, req.cov, "standalone", req.source
+            if req is not None and req.world_from_base is not None:
+                try:
+                    Tb, cov_b, note = self._request_pose(req, stamp_ns)
+                except InputError as err:
+                    self.stats.rejected_inputs[req.source] += 1
+                    return self._skip(stamp_ns, f"{req.source} rejected: {err}", rids)
+                preset, source = "standalone", req.source + (f" ({note})" if note else "")
+                if req.planar and c.yaw_search_step_deg > 0 and cov_b is not None:
+                    sweep = (Tb, cov_b)
+                init, cov = base_to_cam(Tb, cov_b, B)
             elif prior is not None and (req is not None or self._state != TrackerState.TRACKING or c.tracking_uses_priors):
                 init, cov, preset, source = prior[0], prior[1], "standalone", "prior_pose"
             elif prior is not None and (d2 := self._prior_distance(prior, stamp_ns)) > c.prior_gate_chi2:
@@ -526,6 +812,15 @@ class Tracker:
                 if prop is not None and req is not None:
                     init, cov, preset, source = prop[0], None, "standalone", f"relocalize ({prop[1]})"
                 elif prop is not None and self._state == TrackerState.TRACKING:
+                    moved = self._motion_since_refinement(stamp_ns) if prop[1] == "odometry" else None
+                    if moved is not None and moved[0] <= c.update_min_d and moved[1] <= c.update_min_a \
+                            and (c.update_min_d > 0 or c.update_min_a > 0):
+                        self.stats.propagated += 1
+                        return FrameOutcome(stamp_ns, "propagated",
+                                            f"moved {moved[0]:.3f} m / {moved[1]:.3f} rad since the last refinement "
+                                            f"(update_min_d {c.update_min_d:g} m, update_min_a {c.update_min_a:g} rad)",
+                                            self.state, None, "odometry", None, prop[0], self._last_good[2].copy(),
+                                            0.0, rids)
                     init, cov, preset, source = prop[0], None, "tracking", prop[1]
                 elif prop is not None and self._state == TrackerState.LOST and c.auto_relocalize:
                     init, cov, preset, source = prop[0], self._lost_cov(), "standalone", f"auto relocalize ({prop[1]})"
@@ -537,6 +832,10 @@ class Tracker:
         seed = frame_seed(c.seed, stamp_ns)
         t0 = self._clock()
         try:
+            if sweep is not None:
+                Tb, cov_b, note = self._yaw_sweep(img, camera, sweep[0], sweep[1], self._conf_for("standalone"))
+                init, cov = base_to_cam(Tb, cov_b, B)
+                source = f"{source}; {note}"
             res = self.localizer.refine(img, camera, init, self._conf_for(preset), seed=seed, prior_cov=cov,
                                         up=c.up_axis)
             err = None
@@ -558,7 +857,7 @@ class Tracker:
             self.stats.failed_reasons[_reason_key(reason)] += 1
             self.stats.last_reason = reason
             self._state = TrackerState.LOST
-            return FrameOutcome(stamp_ns, "failed", reason, self.state, preset, source, res, T, cov, secs, rids)
+            return FrameOutcome(stamp_ns, "failed", reason, self.state, preset, source, res, T, cov, secs, rids, err)
 
         if err is not None:
             return fail(f"refiner error: {type(err).__name__}: {err}")

@@ -223,3 +223,69 @@ def test_tracker_states_over_the_real_refiner(street):
         print("seconds per refinement:", [round(o.seconds, 2) for o in (o1, o2, o3, o4, o5)])
     finally:
         loc.close()
+
+
+# ----------------------------------------------------------------------------- node logic: frames, 2-D poses, resets
+def test_map_from_odom_is_amcls():
+    # The robot is at (2, 1) heading 90 deg in map; odometry believes it is at (1, 0) heading 0.
+    map_from_base = make_pose(_rz(90), [2.0, 1.0, 0.0])
+    odom_from_base = make_pose(np.eye(3), [1.0, 0.0, 0.0])
+    from mcloc_ros.tracker import map_from_odom
+
+    M = map_from_odom(map_from_base, odom_from_base)
+    # odom's origin lies 1 m behind the robot along its heading: at (2, 0) in map, rotated 90 deg.
+    assert np.allclose(M, make_pose(_rz(90), [2.0, 0.0, 0.0]))
+    assert np.allclose(M @ odom_from_base, map_from_base)
+
+
+def test_planar_detection_and_completion():
+    from mcloc_ros.tracker import complete_planar_pose, is_planar, planar_covariance
+
+    rviz = np.zeros((6, 6))
+    rviz[0, 0] = rviz[1, 1] = 0.25
+    rviz[5, 5] = 0.06853891945200942  # rviz2's "2D Pose Estimate" covariance
+    assert is_planar(rviz, 1e-4)
+    full = np.diag([0.25, 0.25, 0.01, 0.01, 0.01, 0.07])
+    assert not is_planar(full, 1e-4) and not is_planar(None, 1e-4)
+    # A 2-D pose (z = 0, level) at (3, 4) heading 30 deg; the track is at 1.2 m, pitched 5 deg
+    # (about its y axis) and heading 10 deg.
+    pose2d = make_pose(_rz(30), [3.0, 4.0, 0.0])
+    pitch = rotvec_to_matrix(np.array([0.0, math.radians(5.0), 0.0]))
+    track = make_pose(_rz(10) @ pitch, [2.5, 4.5, 1.2])
+    T = complete_planar_pose(pose2d, track)
+    assert np.allclose(T[:3, 3], [3.0, 4.0, 1.2])
+    assert np.allclose(T[:3, :3], _rz(30) @ pitch, atol=1e-12)
+    # Without a track: a level base at the given height with the given heading, even when
+    # the message carries a tilt.
+    tilted = make_pose(_rz(30) @ pitch, [3.0, 4.0, 0.5])
+    assert np.allclose(complete_planar_pose(tilted, None), make_pose(_rz(30), [3.0, 4.0, 0.5]))
+    cov = planar_covariance(rviz, math.radians(20.0) ** 2)
+    assert np.allclose(np.diag(cov), [0.25, 0.25, 0.05 ** 2] + [math.radians(1.0) ** 2] * 2 + [math.radians(20.0) ** 2])
+    validate_covariance(cov)
+
+
+def test_time_jump_back_resets_the_tracker():
+    from mcloc_ros.geometry import Camera
+
+    cam = Camera(10.0, 10.0, 3.5, 2.5, 8, 6)
+    img = np.zeros((6, 8, 3), dtype=np.uint8)
+    tr = Tracker(None, TrackerConf(time_jump_tolerance_s=1.0))
+    for k in range(5):
+        tr.add_odom(50_000_000_000 + k * 10_000_000, np.eye(4))
+    tr.process_frame(50_040_000_000, img, cam)
+    # A frame a little older: out of order, skipped.
+    o = tr.process_frame(49_500_000_000, img, cam)
+    assert o.status == "skipped" and "backwards" in o.reason and tr.stats.time_jumps == 0
+    # The bag loops: 40 s back. Buffers are cleared, the frame goes on (here: no localizer).
+    rid = tr.request_relocalization()
+    tr.initial_pose_on_reset = (make_pose(np.eye(3), [1.0, 2.0, 0.0]), None, True)
+    tr.add_odom(10_000_000_000, np.eye(4))
+    assert tr.stats.time_jumps == 1 and "time jumped back by 40.040 s on odom" in tr.stats.last_reason
+    assert tr.odom_at(50_040_000_000) is None and tr.odom_at(10_000_000_000) is not None
+    assert tr.state == TrackerState.RELOCALIZING and len(tr.pending_requests) == 2 and tr.pending_requests[0] == rid
+    o = tr.process_frame(10_000_000_000, img, cam)
+    assert o.reason == "no localizer" and tr.stats.time_jumps == 1
+    # With reset_on_time_jump off, the old behaviour: skipped.
+    tr2 = Tracker(None, TrackerConf(reset_on_time_jump=False))
+    tr2.process_frame(50_000_000_000, img, cam)
+    assert "backwards" in tr2.process_frame(10_000_000_000, img, cam).reason and tr2.stats.time_jumps == 0
