@@ -42,6 +42,8 @@ setup(
             "ros-kilted-nav-msgs",
             "ros-kilted-diagnostic-msgs",
             "ros-kilted-rmw-fastrtps-cpp",
+            "ros-kilted-lifecycle-msgs",
+            "ros-kilted-rosgraph-msgs",
         ],
         "mesh": ["open3d-cpu>=0.18", "fast-simplification>=0.1"],
         "test": ["pytest>=7"],
@@ -55,7 +57,7 @@ setup(
     entry_points={
         "console_scripts": [
             "mcloc = mcloc_ros.cli:main",
-            "mcloc_node = mcloc_ros.node:main",
+            "mcloc_node = mcloc_ros.ros.node:main",
         ],
     },
 )

@@ -1,4 +1,4 @@
-"""Launch mcloc_node with a parameters file.
+"""Launch mcloc_node (a managed node) with a parameters file.
 
     ros2 launch mcloc_ros mcloc.launch.py params_file:=/path/to/mcloc.yaml namespace:=robot1 use_sim_time:=true
 
@@ -8,6 +8,10 @@ Arguments:
     namespace     namespace of the node and of its relative topics (image, camera_info,
                   prior_pose, odom, initialpose, ~/pose, ...)
     use_sim_time  use /clock (e.g. while a bag plays with --clock)
+    autostart     the node configures and activates itself (true); false when a lifecycle
+                  manager (e.g. nav2_lifecycle_manager with 'mcloc_node' in node_names) does it
+    use_respawn   restart the node if it exits (respawn_delay 2 s), as in nav2_bringup
+    log_level     rcutils log level of the node (debug, info, warn, error, fatal)
 """
 import os
 
@@ -24,11 +28,18 @@ def generate_launch_description() -> LaunchDescription:
     params_file = LaunchConfiguration("params_file")
     namespace = LaunchConfiguration("namespace")
     use_sim_time = LaunchConfiguration("use_sim_time")
+    autostart = LaunchConfiguration("autostart")
+    use_respawn = LaunchConfiguration("use_respawn")
+    log_level = LaunchConfiguration("log_level")
     return LaunchDescription([
         DeclareLaunchArgument("params_file", default_value=default_params,
                               description="parameters YAML of mcloc_node"),
         DeclareLaunchArgument("namespace", default_value="", description="namespace of the node and its topics"),
         DeclareLaunchArgument("use_sim_time", default_value="false", description="use /clock"),
+        DeclareLaunchArgument("autostart", default_value="true",
+                              description="configure and activate by itself (false under a lifecycle manager)"),
+        DeclareLaunchArgument("use_respawn", default_value="false", description="respawn the node if it exits"),
+        DeclareLaunchArgument("log_level", default_value="info", description="log level"),
         Node(
             package="mcloc_ros",
             executable="mcloc_node",
@@ -36,6 +47,10 @@ def generate_launch_description() -> LaunchDescription:
             namespace=namespace,
             output="screen",
             emulate_tty=True,
-            parameters=[params_file, {"use_sim_time": ParameterValue(use_sim_time, value_type=bool)}],
+            respawn=use_respawn,
+            respawn_delay=2.0,
+            arguments=["--ros-args", "--log-level", log_level],
+            parameters=[params_file, {"use_sim_time": ParameterValue(use_sim_time, value_type=bool),
+                                      "autostart": ParameterValue(autostart, value_type=bool)}],
         ),
     ])

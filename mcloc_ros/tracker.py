@@ -402,6 +402,7 @@ class TrackerStats:
     priors_agreeing: int = 0            # priors while tracking that agreed with the track (not used)
     priors_disagreeing: int = 0         # ... that disagreed (standalone run around them)
     time_jumps: int = 0                 # resets after a stamp jumped back
+    resets: int = 0                     # all resets (time jumps, new maps)
     last_score: float = float("nan")
     last_seconds: float = float("nan")
     last_reason: str = ""
@@ -448,6 +449,7 @@ class Tracker:
         self._disabled_reason = ""
         self._running: str | None = None
         self.initial_pose_on_reset: tuple[np.ndarray, np.ndarray | None, bool] | None = None
+        self.on_reset: Callable[[str], None] | None = None   # called (under the lock) with the reason
         self.stats = TrackerStats()
 
     # ------------------------------------------------------------------ inputs
@@ -495,14 +497,14 @@ class Tracker:
             self.stats.skipped[_reason_key(reason)] += 1
             self.stats.last_reason = reason
 
-    def reset(self, reason: str) -> None:
-        """Forget the track and all buffered inputs (a clock that jumped back); state -> waiting.
-        Pending relocalization requests stay (their stamps are dropped); the configured
-        ``initial_pose_on_reset`` is requested again."""
+    def reset(self, reason: str, time_jump: bool = False) -> None:
+        """Forget the track and all buffered inputs (a clock that jumped back, a new map);
+        state -> waiting. Pending relocalization requests stay (their stamps are dropped);
+        the configured ``initial_pose_on_reset`` is requested again."""
         with self._lock:
-            self._reset_locked(reason)
+            self._reset_locked(reason, time_jump)
 
-    def _reset_locked(self, reason: str) -> None:
+    def _reset_locked(self, reason: str, time_jump: bool = True) -> None:
         self._priors.clear()
         self._odom.clear()
         self._newest.clear()
@@ -512,11 +514,14 @@ class Tracker:
         self._last_stamp = None
         self._scores.clear()
         self._state = TrackerState.WAITING
-        self.stats.time_jumps += 1
+        self.stats.time_jumps += int(time_jump)
+        self.stats.resets += 1
         self.stats.last_reason = f"reset: {reason}"
         if self.initial_pose_on_reset is not None:
             T, cov, planar = self.initial_pose_on_reset
             self._queue(T, cov, "initial pose (after reset)", 0, planar)
+        if self.on_reset is not None:
+            self.on_reset(reason)
 
     def _note_stamp(self, stream: str, stamp_ns: int) -> None:
         """Track the newest stamp per input stream; a jump back beyond the tolerance resets."""

@@ -13,7 +13,7 @@ from geometry_msgs.msg import Pose, PoseWithCovarianceStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
 
-from mcloc_ros import conversions as cv  # noqa: E402
+from mcloc_ros.ros import conversions as cv  # noqa: E402
 
 
 def _pattern(h=6, w=5):
@@ -52,6 +52,115 @@ def test_image_encodings(pad):
     mono = rgb[..., 0].copy()
     out = cv.image_to_rgb(_image_msg(mono, "mono8", pad))
     assert out.shape == rgb.shape and all(np.array_equal(out[..., c], mono) for c in range(3))
+
+
+def _info_p(w, h, P):
+    m = CameraInfo(width=w, height=h, distortion_model="plumb_bob")
+    m.k = np.array([500.0, 0, 10, 0, 500, 10, 0, 0, 1])
+    m.d = [-0.3, 0.1, 0.0, 0.0, 0.0]
+    m.p = np.asarray(P, dtype=float)
+    return m
+
+
+def test_16_bit_encodings_and_endianness():
+    v = np.array([[0, 257, 32896], [65535, 1000, 40000]], dtype=np.uint16)  # (2, 3) mono16
+    want = np.round(v * 255.0 / 65535.0).astype(np.uint8)  # cv_bridge's 16 -> 8 bit scaling
+    assert want.tolist() == [[0, 1, 128], [255, 4, 156]]
+    for big in (False, True):
+        raw = v.astype(">u2" if big else "<u2").tobytes()
+        msg = Image(height=2, width=3, encoding="mono16", step=6, is_bigendian=big, data=raw)
+        out = cv.image_to_rgb(msg, use_cv_bridge=False)
+        assert out.dtype == np.uint8 and all(np.array_equal(out[..., c], want) for c in range(3))
+    rgb16 = np.stack([v, v // 2, 65535 - v], axis=-1)
+    bgr = np.ascontiguousarray(rgb16[..., ::-1]).astype(">u2").tobytes()
+    msg = Image(height=2, width=3, encoding="bgr16", step=18, is_bigendian=True, data=bgr)
+    assert np.array_equal(cv.image_to_rgb(msg, use_cv_bridge=False), np.round(rgb16 * 255.0 / 65535.0).astype(np.uint8))
+
+
+def _mosaic(rgb, pattern):
+    # Sample each pixel's channel by the 2x2 pattern: pattern[0:2] is row 0, pattern[2:4] row 1.
+    h, w, _ = rgb.shape
+    ch = {"r": 0, "g": 1, "b": 2}
+    out = np.zeros((h, w), dtype=rgb.dtype)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = rgb[y, x, ch[pattern[2 * (y % 2) + (x % 2)]]]
+    return out
+
+
+@pytest.mark.parametrize("pattern", ["rggb", "bggr", "gbrg", "grbg"])
+def test_bayer_patterns(pattern):
+    h, w = 10, 12
+    colour = np.array([210, 120, 40], dtype=np.uint8)
+    flat = np.broadcast_to(colour, (h, w, 3)).copy()
+    raw = _mosaic(flat, pattern)
+    msg = Image(height=h, width=w, encoding=f"bayer_{pattern}8", step=w, data=raw.tobytes())
+    out = cv.image_to_rgb(msg, use_cv_bridge=False)
+    assert np.abs(out[2:-2, 2:-2].astype(int) - colour).max() <= 1  # a wrong pattern swaps red and blue
+    raw16 = _mosaic(flat.astype(np.uint16) * 257, pattern)  # 8-bit value v is 257 v in 16 bit
+    msg16 = Image(height=h, width=w, encoding=f"bayer_{pattern}16", step=2 * w, data=raw16.astype("<u2").tobytes())
+    assert np.abs(cv.image_to_rgb(msg16, use_cv_bridge=False)[2:-2, 2:-2].astype(int) - colour).max() <= 1
+
+
+def _bt601(y, u, v):
+    # ITU-R BT.601, video range: the YUV -> RGB of V4L2 / OpenCV, written out here.
+    c, d, e = y - 16.0, u - 128.0, v - 128.0
+    rgb = np.stack([1.164 * c + 1.596 * e, 1.164 * c - 0.392 * d - 0.813 * e, 1.164 * c + 2.017 * d], axis=-1)
+    return np.clip(np.round(rgb), 0, 255)
+
+
+def test_yuv_encodings():
+    Y = np.array([[30, 90, 150, 220], [60, 120, 180, 235]], dtype=np.uint8)   # (2, 4)
+    U = np.array([[100, 170], [128, 60]], dtype=np.uint8)                      # per pixel pair
+    V = np.array([[200, 90], [128, 140]], dtype=np.uint8)
+    want = _bt601(Y.astype(float), np.repeat(U, 2, axis=1).astype(float), np.repeat(V, 2, axis=1).astype(float))
+    uyvy = np.stack([U, Y[:, 0::2], V, Y[:, 1::2]], axis=-1).reshape(2, 8)    # U0 Y0 V0 Y1
+    yuyv = np.stack([Y[:, 0::2], U, Y[:, 1::2], V], axis=-1).reshape(2, 8)    # Y0 U0 Y1 V0
+    for enc, rows in (("yuv422", uyvy), ("uyvy", uyvy), ("yuv422_yuy2", yuyv), ("yuyv", yuyv)):
+        padded = np.concatenate([rows, np.full((2, 4), 7, np.uint8)], axis=1)
+        msg = Image(height=2, width=4, encoding=enc, step=12, data=padded.tobytes())
+        out = cv.image_to_rgb(msg, use_cv_bridge=False).astype(int)
+        assert np.abs(out - want).max() <= 2, (enc, out.tolist(), want.tolist())
+    # 4:2:0 semi-planar: one (U, V) per 2x2 block; NV21 interleaves V first, NV12 U first.
+    Yb = np.array([[30, 90, 150, 220], [60, 120, 180, 235]], dtype=np.uint8)
+    u, v = np.array([100, 170], np.uint8), np.array([200, 90], np.uint8)
+    want = _bt601(Yb.astype(float), np.repeat(u, 2)[None].astype(float), np.repeat(v, 2)[None].astype(float))
+    for enc, uv in (("nv21", np.stack([v, u], -1)), ("nv12", np.stack([u, v], -1))):
+        data = np.concatenate([Yb.ravel(), uv.ravel()])
+        msg = Image(height=2, width=4, encoding=enc, step=4, data=data.tobytes())
+        out = cv.image_to_rgb(msg, use_cv_bridge=False).astype(int)
+        assert np.abs(out - want).max() <= 2, (enc, out.tolist(), want.tolist())
+    with pytest.raises(ValueError, match="odd"):
+        cv.image_to_rgb(Image(height=2, width=3, encoding="yuv422", step=6, data=bytes(12)), use_cv_bridge=False)
+
+
+@pytest.mark.skipif(not cv.HAVE_CV_BRIDGE, reason="cv_bridge (ROS 2) is not among the wheels here; the own "
+                    "conversion is used and tested instead")
+def test_cv_bridge_path_matches_the_own_conversion():
+    rgb = _pattern(6, 8)
+    for enc, arr in (("rgb8", rgb), ("bgr8", rgb[..., ::-1].copy()), ("mono8", rgb[..., 0].copy())):
+        msg = _image_msg(arr, enc, pad=0)
+        assert np.array_equal(cv.image_to_rgb(msg, use_cv_bridge=True), cv.image_to_rgb(msg, use_cv_bridge=False))
+
+
+def test_no_cv_bridge_is_a_clear_error():
+    if cv.HAVE_CV_BRIDGE:
+        pytest.skip("cv_bridge imports here")
+    with pytest.raises(ValueError, match="cv_bridge"):
+        cv.image_to_rgb(_image_msg(_pattern(), "rgb8"), use_cv_bridge=True)
+
+
+def test_rectified_input_uses_p_and_no_distortion():
+    m = _info_p(20, 16, [400.0, 0, 9.5, 0, 0, 410.0, 7.5, 0, 0, 0, 1, 0])
+    raw = cv.camera_model_from_info(m)
+    assert raw.distorted and raw.camera.fx == 500.0
+    rect = cv.camera_model_from_info(m, rectified=True)
+    c = rect.camera
+    assert (c.fx, c.fy, c.cx, c.cy, c.width, c.height) == (400.0, 410.0, 9.5, 7.5, 20, 16) and not rect.distorted
+    img = _pattern(16, 20)
+    assert rect.undistort(img) is img
+    with pytest.raises(ValueError, match="P="):
+        cv.camera_model_from_info(_info_p(20, 16, [0.0] * 12), rectified=True)
 
 
 def test_image_errors_name_the_value():
@@ -221,6 +330,20 @@ def test_odometry_and_pose_array():
     arr = cv.poses_to_pose_array(poses, 5, "map")
     assert len(arr.poses) == 2 and arr.header.frame_id == "map"
     assert np.allclose(cv.pose_msg_to_matrix(arr.poses[0]), T)
+
+
+def test_transform_round_trip():
+    s = math.sqrt(0.5)
+    T = cv.pose_msg_to_matrix(_pose((1.0, -2.0, 0.5), (0.0, 0.0, s, s)))
+    msg = cv.transform_to_msg(T, 7_000_000_123, "map", "odom")
+    assert (msg.header.frame_id, msg.child_frame_id) == ("map", "odom")
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (7, 123)
+    assert (msg.transform.translation.x, msg.transform.translation.y) == (1.0, -2.0)
+    assert np.allclose([msg.transform.rotation.z, msg.transform.rotation.w], [s, s])
+    assert np.allclose(cv.transform_msg_to_matrix(msg.transform), T)
+    msg.transform.rotation.w = 3.0
+    with pytest.raises(ValueError, match="norm"):
+        cv.transform_msg_to_matrix(msg.transform)
 
 
 def test_diagnostic_status():

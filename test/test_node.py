@@ -1,17 +1,25 @@
-"""Bag-replay tests of the real ``mcloc_node`` over real DDS (FastDDS, loopback only).
+"""The real ``mcloc_node`` (a managed node) over real DDS (FastDDS, loopback only).
 
-The node runs in a subprocess (``python -m mcloc_ros.node``) on a synthetic street: a small
-bag (160x120 frames, drifting odometry, one noisy prior) written with bagio is played into it
-with ``mcloc play``; a subscriber in this process records its output (also into an mcap bag
-with rosbags). Then inputs are published directly from here: a 2 m jump with
-``~/relocalize``, and bad inputs, each of which must leave the node alive and publishing.
+Three node processes (``python -m mcloc_ros.ros.node``), each driven as a robot stack would:
+
+* ``running``: a street mesh, ``autostart``; a small bag (160x120 frames, drifting odometry of
+  ``base_link``, one noisy prior) is played into it with ``mcloc play``; then inputs are
+  published from here: standing still (motion gate), a 2 m jump with ``~/relocalize`` called
+  concurrently, bad inputs, a stamp jump back (bag loop), an rviz-style 2-D initialpose.
+* ``test_lifecycle_...``: ``autostart: false``; configure / activate / deactivate / cleanup /
+  shutdown through ``~/change_state`` as a lifecycle manager does, RSS read from /proc, the
+  saved pose of the first node, compressed images, a network with NaN weights and a render
+  that fails, each reported on /diagnostics while the node stays up.
+* ``test_bad_parameters_...``: the parameters that used to crash the node.
 
 Refiner settings are tiny (a few steps, one beam, 120 px) so that a tracking frame takes 1-5 s
-on a shared 2-core CPU (the first, standalone, frame up to 15 s); the bag is played slowly
-(``RATE``) so that frames are not dropped while a refinement runs.
+on a shared 2-core CPU (a standalone frame up to 15 s); the bag is played slowly (``RATE``)
+so that frames are not dropped while a refinement runs.
 """
+import importlib.util
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -32,6 +40,8 @@ RATE = 0.02            # play speed: one frame every 1 / (FPS * RATE) = 10 s of 
 STEP_M = 0.2           # camera motion per frame (1 m/s at 5 Hz)
 DRIFT_M = 0.03         # odometry drift per frame (m, along the street) ...
 DRIFT_DEG = 0.3        # ... and in heading (deg)
+TOLERANCE_S = 0.5      # transform_tolerance of the street node
+ROOT = Path(__file__).resolve().parents[1]
 
 FAST = {
     "tracking.stages.0.steps": 2, "tracking.stages.1.steps": 3, "tracking.beams": 1,
@@ -69,30 +79,48 @@ def _walk(start: np.ndarray, n: int, step: float, offset: float = 0.0) -> np.nda
     return np.stack([make_pose(start[:3, :3], start[:3, 3] + (offset + step * i) * fwd) for i in range(n)])
 
 
+def _rz(deg: float) -> np.ndarray:
+    from mcloc_ros.geometry import rotvec_to_matrix
+
+    return rotvec_to_matrix(np.array([0.0, 0.0, math.radians(deg)]))
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    """Street mesh, camera, poses and images of the bag and of a 2 m jump, the bag itself."""
+    """Street mesh, the camera extrinsic, camera and base poses, images, the bag."""
     from mcloc_ros import scenes
     from mcloc_ros.bagio import BagFrame, PoseStamp, Sequence, write_sequence
-    from mcloc_ros.geometry import Camera, invert_pose, make_pose, rotvec_to_matrix
+    from mcloc_ros.geometry import Camera, invert_pose, make_pose, pose_errors, rotvec_to_matrix
     from mcloc_ros.render import Renderer
+    from mcloc_ros.tracker import cam_to_base
 
     d = tmp_path_factory.mktemp("node")
     scene = scenes.build_scene("street", seed=0)
     mesh = d / "street.glb"
     scene.export(mesh)
     start = scenes.sample_camera_poses("street", 1, np.random.default_rng(1))[0]
+    # base_link stands level on the ground (z = 0) under the camera, x along its view: the
+    # extrinsic base_from_cam holds the camera's height and its (small) pitch.
+    fwd = start[:3, 2].copy()
+    fwd[2] = 0.0
+    fwd /= np.linalg.norm(fwd)
+    base0 = make_pose(np.stack([fwd, np.cross([0.0, 0.0, 1.0], fwd), [0.0, 0.0, 1.0]], axis=1),
+                      [start[0, 3], start[1, 3], 0.0])
+    E = invert_pose(base0) @ start
     poses = _walk(start, N_FRAMES, STEP_M)
     jump = _walk(start, 4, STEP_M, offset=-2.0)          # 2 m behind the first frame
+    far = _walk(start, 8, STEP_M, offset=4.0)            # 4 m ahead: the 2-D initialpose
     cam = Camera(100.0, 100.0, 79.5, 59.5, 160, 120)
     with Renderer(scene) as r:
         rgb = r.render(invert_pose(poses), cam).rgb
         rgb_jump = r.render(invert_pose(jump), cam).rgb
-    t0 = 10_000_000_000
+        rgb_far = r.render(invert_pose(far), cam).rgb
+    iE = invert_pose(E)
+    t0 = 100_000_000_000
     stamps = [t0 + int(i * 1e9 / FPS) for i in range(N_FRAMES)]
-    # Odometry of the camera (identity extrinsic) at 4x the frame rate: the true motion of each
-    # quarter step with an error in the camera's own frame (forward along optical z, yaw about
-    # optical y), so that it drifts like wheel odometry.
+    # Odometry of base_link at 4x the frame rate: the true motion of each quarter step with an
+    # error in the camera's own frame (forward along optical z, yaw about optical y), so that it
+    # drifts like wheel odometry.
     err = make_pose(rotvec_to_matrix(np.array([0.0, math.radians(DRIFT_DEG) / 4, 0.0])), [0.0, 0.0, DRIFT_M / 4])
     odom, o = [], poses[0].copy()
     for k in range(4 * (N_FRAMES - 1) + 1):
@@ -103,53 +131,61 @@ def world(tmp_path_factory):
         if k > 0:
             o = o @ invert_pose(prev) @ Tk @ err
         prev = Tk
-        odom.append(PoseStamp(t0 + int(a * 1e9 / FPS), o.copy(), frame_id="odom"))
+        odom.append(PoseStamp(t0 + int(a * 1e9 / FPS), o @ iE, frame_id="odom", child_frame_id="base_link"))
     # One more odometry message 0.1 s after the last image keeps the player (and its DDS writer)
     # alive for a while after that image, so that the image is delivered before it exits.
-    odom.append(PoseStamp(odom[-1].stamp_ns + 100_000_000, o.copy(), frame_id="odom"))  # standing still
-    # A noisy retrieval-like prior on the first frame: 0.3 m and 3 deg off, with its covariance.
-    prior_T = make_pose(rotvec_to_matrix(np.array([0.0, 0.0, math.radians(3.0)])) @ poses[0][:3, :3],
-                        poses[0][:3, 3] + [0.2, -0.22, 0.0])
-    prior_cov = np.diag([0.3 ** 2, 0.3 ** 2, 0.05 ** 2] + [math.radians(5.0) ** 2] * 3)
+    odom.append(PoseStamp(odom[-1].stamp_ns + 100_000_000, odom[-1].world_from_cam.copy(), frame_id="odom",
+                          child_frame_id="base_link"))  # standing still
+    # A noisy retrieval-like prior of base_link on the first frame: 0.3 m and 3 deg off.
+    prior_cam = make_pose(_rz(3.0) @ poses[0][:3, :3], poses[0][:3, 3] + [0.2, -0.22, 0.0])
+    prior_T, prior_cov = cam_to_base(prior_cam, np.diag([0.3 ** 2, 0.3 ** 2, 0.05 ** 2] + [math.radians(5.0) ** 2] * 3), E)
     seq = Sequence(
         frames=[BagFrame(s, rgb[i], cam, poses[i]) for i, s in enumerate(stamps)],
         odom=odom,
-        priors=[PoseStamp(stamps[0], prior_T, prior_cov)],
+        priors=[PoseStamp(stamps[0], prior_T, prior_cov, child_frame_id="base_link")],
     )
     bag = write_sequence(d / "bag", seq)
-    # Dead-reckoning error of the odometry alone (aligned at the first frame), the baseline.
-    from mcloc_ros.geometry import pose_errors
-
-    odom_only = [float(pose_errors(odom[4 * i].world_from_cam, poses[i])[0]) for i in range(N_FRAMES)]
-    return {"dir": d, "mesh": mesh, "cam": cam, "poses": poses, "rgb": rgb, "jump": jump, "rgb_jump": rgb_jump,
-            "stamps": stamps, "bag": bag, "odom": odom, "odom_only_err": odom_only, "seq": seq}
+    odom_only = [float(pose_errors(odom[4 * i].world_from_cam @ E, poses[i])[0]) for i in range(N_FRAMES)]
+    return {"dir": d, "mesh": mesh, "cam": cam, "E": E, "poses": poses, "rgb": rgb, "jump": jump,
+            "rgb_jump": rgb_jump, "far": far, "rgb_far": rgb_far, "stamps": stamps, "bag": bag, "odom": odom,
+            "odom_only_err": odom_only, "seq": seq, "scene": scene}
 
 
 class NodeProcess:
-    """``python -m mcloc_ros.node`` in a subprocess with parameters from YAML files."""
+    """``python -m mcloc_ros.ros.node`` in a subprocess with parameters from YAML files."""
 
-    def __init__(self, tmp: Path, params: dict, env: dict, name: str, namespace: str = "") -> None:
+    def __init__(self, tmp: Path, params: dict, env: dict, name: str, namespace: str = "",
+                 args: tuple[str, ...] = ()) -> None:
         import yaml
 
         self.log_path = tmp / f"{name}.log"
         extra = tmp / f"{name}.yaml"
         extra.write_text(yaml.safe_dump({"/**/mcloc_node": {"ros__parameters": params}}))
-        cfg = Path(__file__).resolve().parents[1] / "config" / "mcloc.yaml"
-        cmd = [sys.executable, "-m", "mcloc_ros.node", "--ros-args", "--params-file", str(cfg),
-               "--params-file", str(extra), "-r", f"image:={namespace}/camera/image_raw",
-               "-r", f"camera_info:={namespace}/camera/camera_info"]
+        cmd = [sys.executable, "-m", "mcloc_ros.ros.node", "--ros-args", "--params-file",
+               str(ROOT / "config" / "mcloc.yaml"), "--params-file", str(extra),
+               "-r", f"image:={namespace}/camera/image_raw", "-r", f"camera_info:={namespace}/camera/camera_info",
+               "-r", f"image/compressed:={namespace}/camera/image_raw/compressed", *args]
         if namespace:
             cmd += ["-r", f"__ns:={namespace}"]
         self.log = open(self.log_path, "w")
-        self.proc = subprocess.Popen(cmd, env=env, stdout=self.log, stderr=subprocess.STDOUT,
-                                     cwd=str(Path(__file__).resolve().parents[1]))
+        self.proc = subprocess.Popen(cmd, env=env, stdout=self.log, stderr=subprocess.STDOUT, cwd=str(ROOT))
 
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def text(self) -> str:
+        if not self.log.closed:
+            self.log.flush()
+        return self.log_path.read_text()
+
     def tail(self, n: int = 40) -> str:
-        self.log.flush()
-        return "\n".join(self.log_path.read_text().splitlines()[-n:])
+        return "\n".join(self.text().splitlines()[-n:])
+
+    def rss_mb(self) -> float:
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+        raise AssertionError("no VmRSS")
 
     def stop(self, timeout: float = 60.0) -> int:
         if self.proc.poll() is None:
@@ -166,18 +202,18 @@ class NodeProcess:
 
 
 class Probe:
-    """A test-side node on its own context and executor thread: records the node's output,
-    publishes inputs, calls services."""
+    """A test-side node on its own context and executor thread: records the node's output
+    (with rviz's default reliable QoS), publishes inputs, calls services."""
 
     def __init__(self, record_path: Path | None = None, namespace: str = "") -> None:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-        from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+        from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped, TransformStamped
         from nav_msgs.msg import Odometry
-        from sensor_msgs.msg import CameraInfo, Image
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
         self.fqn = f"{namespace}{NODE}"
         NS = namespace
@@ -189,26 +225,33 @@ class Probe:
         self.particles: list = []
         self.diags: list = []
         self.debug: list = []
+        self.tf: list = []
+        self.status: list = []
         self.raw: list = []  # (topic, msgtype, recv ns, cdr bytes) for the mcap recording
         latched = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)  # rviz's default
         n = self.node
         n.create_subscription(PoseWithCovarianceStamped, f"{self.fqn}/pose", self._cb(self.poses), latched)
-        n.create_subscription(PoseArray, f"{self.fqn}/particles", self._cb(self.particles), QoSProfile(
-            depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        n.create_subscription(PoseArray, f"{self.fqn}/particles", self._cb(self.particles), reliable)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._cb(self.diags), 50)
-        n.create_subscription(Image, f"{self.fqn}/debug_image", self._cb(self.debug), QoSProfile(
-            depth=5, reliability=ReliabilityPolicy.BEST_EFFORT))
-        self.record = record_path is not None
-        if self.record:
+        n.create_subscription(Image, f"{self.fqn}/debug_image", self._cb(self.debug), reliable)
+        n.create_subscription(TransformStamped, f"{self.fqn}/map_to_odom", self._cb(self.tf), reliable)
+        n.create_subscription(DiagnosticStatus, f"{self.fqn}/relocalize_status", self._cb(self.status), latched)
+        if record_path is not None:
             for topic, cls, qos in ((f"{NODE}/pose", PoseWithCovarianceStamped, latched),
-                                    (f"{NODE}/particles", PoseArray, QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)),
+                                    (f"{NODE}/particles", PoseArray, reliable),
+                                    (f"{NODE}/map_to_odom", TransformStamped, reliable),
                                     ("/diagnostics", DiagnosticArray, 50)):
                 typename = cls.__module__.split(".")[0] + "/msg/" + cls.__name__
                 n.create_subscription(cls, topic, self._raw_cb(topic, typename), qos, raw=True)
         sensor = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
         self.pub_image = n.create_publisher(Image, f"{NS}/camera/image_raw", sensor)
+        self.pub_cimage = n.create_publisher(CompressedImage, f"{NS}/camera/image_raw/compressed", sensor)
         self.pub_info = n.create_publisher(CameraInfo, f"{NS}/camera/camera_info", sensor)
-        self.pub_prior = n.create_publisher(PoseWithCovarianceStamped, f"{NS}/prior_pose", 10)
+        # A retrieval node publishing best effort: the node's prior_pose subscription must match it.
+        self.pub_prior = n.create_publisher(PoseWithCovarianceStamped, f"{NS}/prior_pose",
+                                            QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.pub_init = n.create_publisher(PoseWithCovarianceStamped, f"{NS}/initialpose", 10)  # rviz: reliable
         self.pub_odom = n.create_publisher(Odometry, f"{NS}/odom", 50)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(n)
@@ -256,9 +299,40 @@ class Probe:
         fut = cli.call_async(request)
         t_end = time.monotonic() + timeout
         while not fut.done() and time.monotonic() < t_end:
-            time.sleep(0.05)
+            time.sleep(0.01)
         assert fut.done(), f"service {name} did not answer within {timeout} s"
         return fut.result()
+
+    def change_state(self, transition: str, timeout: float = 120.0) -> bool:
+        """Drive a lifecycle transition by label (configure, activate, ...) as a lifecycle manager does."""
+        from lifecycle_msgs.srv import ChangeState
+
+        req = ChangeState.Request()
+        req.transition.label = transition
+        return self.call(ChangeState, f"{self.fqn}/change_state", req, timeout).success
+
+    def get_state(self) -> str:
+        from lifecycle_msgs.srv import GetState
+
+        return self.call(GetState, f"{self.fqn}/get_state", GetState.Request(), 10.0).current_state.label
+
+    def set_param(self, name: str, value) -> object:
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+        return self.call(SetParameters, f"{self.fqn}/set_parameters", req, 10.0).results[0]
+
+    def get_params(self, names: list[str]) -> dict:
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+
+        values = self.call(GetParameters, f"{self.fqn}/get_parameters", GetParameters.Request(names=names), 10.0).values
+        return {n: (v.type, parameter_value_to_python(v)) for n, v in zip(names, values)}
+
+    def status_of(self, rid: int) -> list:
+        with self.lock:
+            return [s for s in self.status if {kv.key: kv.value for kv in s.values}.get("request_id") == str(rid)]
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=5.0)
@@ -275,17 +349,33 @@ def _count(d: dict, key: str) -> int:
 
 
 def _image_msg(rgb, stamp_ns, encoding="rgb8", frame="camera_optical_frame"):
-    from mcloc_ros.conversions import rgb_to_image
+    from mcloc_ros.ros.conversions import rgb_to_image
 
     msg = rgb_to_image(rgb, stamp_ns, frame)
     msg.encoding = encoding
     return msg
 
 
+def _png_msg(rgb, stamp_ns, frame="camera_optical_frame"):
+    import io
+
+    from PIL import Image as PILImage
+    from sensor_msgs.msg import CompressedImage
+
+    from mcloc_ros.ros.conversions import ns_to_stamp
+
+    buf = io.BytesIO()
+    PILImage.fromarray(rgb).save(buf, format="PNG", compress_level=1)
+    m = CompressedImage(format="rgb8; png compressed bgr8", data=buf.getvalue())
+    m.header.stamp = ns_to_stamp(stamp_ns)
+    m.header.frame_id = frame
+    return m
+
+
 def _info_msg(cam, stamp_ns):
     from sensor_msgs.msg import CameraInfo
 
-    from mcloc_ros.conversions import ns_to_stamp
+    from mcloc_ros.ros.conversions import ns_to_stamp
 
     m = CameraInfo(width=cam.width, height=cam.height, distortion_model="plumb_bob")
     m.header.stamp = ns_to_stamp(stamp_ns)
@@ -295,48 +385,83 @@ def _info_msg(cam, stamp_ns):
     return m
 
 
-def _prior_msg(T, cov, stamp_ns, frame="map"):
-    from mcloc_ros.conversions import pose_with_cov_to_msg
+def _pose_msg(T, cov, stamp_ns, frame="map"):
+    from mcloc_ros.ros.conversions import pose_with_cov_to_msg
 
     return pose_with_cov_to_msg(T, cov, stamp_ns, frame)
 
 
-def _odom_msg(T, stamp_ns):
+def _odom_msg(T, stamp_ns, child="base_link"):
     from nav_msgs.msg import Odometry
 
-    from mcloc_ros.conversions import matrix_to_pose_msg, ns_to_stamp
+    from mcloc_ros.ros.conversions import matrix_to_pose_msg, ns_to_stamp
 
     m = Odometry()
     m.header.stamp = ns_to_stamp(stamp_ns)
-    m.header.frame_id, m.child_frame_id = "odom", "camera_optical_frame"
+    m.header.frame_id, m.child_frame_id = "odom", child
     m.pose.pose = matrix_to_pose_msg(T)
     return m
 
 
 def _pose_of(msg):
-    from mcloc_ros.conversions import pose_msg_to_matrix, stamp_to_ns
+    from mcloc_ros.ros.conversions import pose_msg_to_matrix, stamp_to_ns
 
     return stamp_to_ns(msg.header.stamp), pose_msg_to_matrix(msg.pose.pose), np.asarray(msg.pose.covariance).reshape(6, 6)
 
 
-# ----------------------------------------------------------------------------- tests
+def _tf_of(msg):
+    from mcloc_ros.ros.conversions import stamp_to_ns, transform_msg_to_matrix
+
+    return stamp_to_ns(msg.header.stamp), transform_msg_to_matrix(msg.transform), msg.header.frame_id, msg.child_frame_id
+
+
+def _wait_pose(probe, stamp, node, timeout=60.0):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        with probe.lock:
+            mine = [_pose_of(m) for m in probe.poses if _pose_of(m)[0] == stamp]
+        if mine:
+            return mine[-1]
+        time.sleep(0.1)
+    raise AssertionError(f"no pose for stamp {stamp}: {probe.last_diag()}\n{node.tail()}")
+
+
+def _base(world, T_cam):
+    from mcloc_ros.geometry import invert_pose
+
+    return T_cam @ invert_pose(world["E"])
+
+
+def _extrinsic_param(E) -> list:
+    from mcloc_ros.geometry import pose_to_pq
+
+    p, q = pose_to_pq(E)
+    return [float(v) for v in (*p, *q)]
+
+
+# ----------------------------------------------------------------------------- the street node
 @pytest.fixture(scope="module")
 def running(world, ros_env):
-    """The node on the street mesh with fast settings, and the probe recording it."""
-    node = NodeProcess(world["dir"], {"mesh_path": str(world["mesh"]), "publish_debug_image": True, **FAST}, ros_env,
-                       "street")
+    """The node on the street mesh with fast settings and the real extrinsic, and the probe."""
+    params = {"mesh_path": str(world["mesh"]), "publish_debug_image": True, "autostart": True,
+              "base_from_cam": _extrinsic_param(world["E"]), "transform_tolerance": TOLERANCE_S,
+              "update_min_d": 0.1, "saved_pose_path": str(world["dir"] / "saved" / "pose.yaml"),
+              "save_pose_rate": 5.0, **FAST}
+    node = NodeProcess(world["dir"], params, ros_env, "street")
     probe = Probe(record_path=world["dir"] / "recorded")
     try:
-        probe.wait_diag(lambda d: d.get("localizer") == "ready", 120.0, "the localizer to be ready", node)
+        probe.wait_diag(lambda d: d.get("localizer") == "ready" and d.get("lifecycle state") == "active", 120.0,
+                        "the localizer to be ready", node)
         yield node, probe
     finally:
         probe.close()
         rc = node.stop()
         assert rc == 0, f"node exit code {rc}:\n{node.tail()}"
+        assert "Traceback" not in node.text(), node.text()
 
 
-def test_bag_replay_poses(world, running):
-    from mcloc_ros.geometry import pose_errors
+def test_bag_replay_poses_and_map_to_odom(world, running):
+    from mcloc_ros.geometry import invert_pose, pose_errors
     from mcloc_ros.tools import play
 
     node, probe = running
@@ -356,6 +481,7 @@ def test_bag_replay_poses(world, running):
     with probe.lock:
         got = [_pose_of(m) for m in probe.poses]
         frames = [m.header.frame_id for m in probe.poses]
+        tfs = [_tf_of(m) for m in probe.tf]
     stamps = world["stamps"]
     by_stamp = {s: i for i, s in enumerate(stamps)}
     # Every frame of this bag has a prior (the first one from /prior_pose, the others from odometry).
@@ -366,9 +492,13 @@ def test_bag_replay_poses(world, running):
     for _, T, cov in got:
         assert np.all(np.isfinite(T)) and np.all(np.isfinite(cov))
         assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > 0
-    errs = [pose_errors(T, world["poses"][by_stamp[s]]) for s, T, _ in got]
+    # ~/pose is of base_link (z up, x forward), not of the camera optical frame.
+    gt_base = {s: _base(world, world["poses"][i]) for s, i in by_stamp.items()}
+    errs = [pose_errors(T, gt_base[s]) for s, T, _ in got]
     t_err = np.array([e[0] for e in errs])
     r_err = np.array([e[1] for e in errs])
+    for _, T, _ in got:
+        assert T[:3, 2] @ [0.0, 0.0, 1.0] > 0.99 and abs(T[2, 3]) < 0.2  # level, on the ground
     # Bound: renders of this very mesh are the images, so the error comes from the search
     # alone; the tiny schedules end with a noise std of a few cm / 0.2 deg, and the converged
     # test of the tracking preset allows 0.1 m / 1 deg of motion of the best pose. The
@@ -376,19 +506,38 @@ def test_bag_replay_poses(world, running):
     assert float(np.median(t_err)) < 0.15, (t_err, r_err)
     assert float(np.median(r_err)) < 1.5, (t_err, r_err)
     assert float(np.median(t_err[-3:])) < world["odom_only_err"][-1], "no better than odometry alone"
+    # map->odom (AMCL): world_from_odom = world_from_base(t) odom_from_base(t)^-1, stamped t + tolerance.
+    odom = {o.stamp_ns: o.world_from_cam for o in world["odom"]}
+    tol_ns = int(TOLERANCE_S * 1e9)
+    tf_by_stamp = {s: (M, f, c) for s, M, f, c in tfs}
+    checked = 0
+    for (s, T, _), (te, re) in zip(got, errs):
+        assert s + tol_ns in tf_by_stamp, (s, sorted(tf_by_stamp))
+        M, f, c = tf_by_stamp[s + tol_ns]
+        assert (f, c) == ("map", "odom")
+        M_gt = gt_base[s] @ invert_pose(odom[s])
+        mt, mr = pose_errors(M, M_gt)
+        # The same rotation error; the translation error grows by the lever of odom's origin.
+        lever = float(np.linalg.norm(odom[s][:3, 3]))
+        assert abs(mr - re) < 0.05 and mt <= te + math.radians(re) * lever + 1e-3, (mt, mr, te, re, lever)
+        assert np.allclose(M @ odom[s], T, atol=1e-6)
+        checked += 1
+    assert checked == len(got)
+    assert all(s - tol_ns >= stamps[0] for s in tf_by_stamp)  # never stamped before the data
     with probe.lock:
-        assert probe.particles, "no ~/particles"
+        assert probe.particles, "no ~/particles on a reliable (rviz) subscription"
         assert len(probe.particles[-1].poses) >= 1
         dbg = probe.debug[-1] if probe.debug else None
-    # The debug image: the render at the estimate blended with the camera image.
+    # The debug image (reliable, depth 1): the render at the estimate blended with the camera image.
     assert dbg is not None and (dbg.width, dbg.height, dbg.encoding) == (160, 120, "rgb8")
-    from mcloc_ros.conversions import image_to_rgb, stamp_to_ns
+    from mcloc_ros.ros.conversions import image_to_rgb, stamp_to_ns
 
     blend = image_to_rgb(dbg).astype(float)
     cam_img = world["rgb"][by_stamp[stamp_to_ns(dbg.header.stamp)]].astype(float)
     assert np.abs(blend - cam_img).mean() < 20.0  # render at a good estimate ~ the image
     d = probe.last_diag()
     assert d["state"] == "tracking" and float(d["position std (m)"]) > 0, d
+    assert d["camera extrinsic"] == "parameter" and d["pose frame"] == "base_link in map"
     print(f"\nnode poses: {len(got)}/{N_FRAMES}, median {np.median(t_err):.3f} m / {np.median(r_err):.2f} deg, "
           f"dropped {d.get('frames dropped')}, last refinement {d.get('refinement time (s)')} s")
 
@@ -415,6 +564,7 @@ def test_recorded_mcap_lists_topics(world, running):
         topics = {c.topic: c.msgtype for c in r.connections}
         assert topics == {f"{NODE}/pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
                           f"{NODE}/particles": "geometry_msgs/msg/PoseArray",
+                          f"{NODE}/map_to_odom": "geometry_msgs/msg/TransformStamped",
                           "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"}
         pose_conn = [c for c in r.connections if c.topic == f"{NODE}/pose"]
         n = 0
@@ -425,31 +575,83 @@ def test_recorded_mcap_lists_topics(world, running):
         assert n >= math.ceil(0.9 * N_FRAMES)
 
 
-def test_relocalize_after_a_2m_jump(world, running):
+def test_saved_pose_is_the_last_pose(world, running):
+    import yaml
+
+    node, probe = running
+    path = world["dir"] / "saved" / "pose.yaml"
+    doc = yaml.safe_load(path.read_text())
+    with probe.lock:
+        s, T, cov = _pose_of(probe.poses[-1])
+    assert doc["frame_id"] == "map" and doc["child_frame_id"] == "base_link"
+    assert doc["stamp_ns"] == s and np.allclose(doc["position"], T[:3, 3], atol=1e-6)
+    assert np.allclose(np.asarray(doc["covariance"]).reshape(6, 6), cov)
+    assert not list(path.parent.glob("*.tmp")), "a temporary file was left behind"
+
+
+def test_motion_gate_standing_still(world, running):
+    """Robot standing still: no refinement (AMCL's update_min_d), the propagated pose is published."""
+    node, probe = running
+    cam, stamps, odom_last = world["cam"], world["stamps"], world["odom"][-1].world_from_cam
+    d0 = probe.last_diag()
+    with probe.lock:
+        _, T_last, cov_last = _pose_of(probe.poses[-1])
+    new = [stamps[-1] + 300_000_000, stamps[-1] + 500_000_000]
+    for s in new:
+        probe.pub_odom.publish(_odom_msg(odom_last, s))
+        time.sleep(0.1)
+        probe.pub_info.publish(_info_msg(cam, s))
+        probe.pub_image.publish(_image_msg(world["rgb"][-1], s))
+        s_, T, cov = _wait_pose(probe, s, node)
+        assert np.allclose(T, T_last, atol=1e-6) and np.allclose(cov, cov_last)
+    d = probe.wait_diag(lambda d: _count(d, "frames propagated") >= _count(d0, "frames propagated") + 2, 10.0,
+                        "propagated frames", node)
+    assert _count(d, "frames processed") == _count(d0, "frames processed"), "refined while standing still"
+    assert d["state"] == "tracking"
+
+
+def test_relocalize_answers_at_once(world, running):
+    """~/relocalize never blocks: concurrent calls answer within a second with request ids, and
+    each outcome arrives on ~/relocalize_status; parameters answer meanwhile."""
     from rcl_interfaces.srv import GetParameters
     from std_srvs.srv import Trigger
 
     from mcloc_ros.geometry import invert_pose, make_pose, pose_errors
+    from mcloc_ros.tracker import cam_to_base
 
     node, probe = running
     cam, jump, rgb = world["cam"], world["jump"], world["rgb_jump"]
     s0 = world["stamps"][-1] + 1_000_000_000
     stamps = [s0 + int(i * 1e9 / FPS) for i in range(len(jump))]
     # The camera jumped 2 m; odometry did not see it (it continues from its last value), the
-    # prior does: 0.15 m off the new pose.
+    # prior (best effort, from a retrieval node) does: 0.15 m off the new pose.
     odom_last = world["odom"][-1].world_from_cam
-    prior = make_pose(jump[0][:3, :3], jump[0][:3, 3] + [0.1, 0.11, 0.0])
-    cov = np.diag([0.2 ** 2, 0.2 ** 2, 0.03 ** 2] + [math.radians(3.0) ** 2] * 3)
-    result = {}
+    prior_c = make_pose(jump[0][:3, :3], jump[0][:3, 3] + [0.1, 0.11, 0.0])
+    prior, cov = cam_to_base(prior_c, np.diag([0.2 ** 2, 0.2 ** 2, 0.03 ** 2] + [math.radians(3.0) ** 2] * 3), world["E"])
+    answers, times = [], []
 
     def call():
-        result["resp"] = probe.call(Trigger, f"{NODE}/relocalize", Trigger.Request(), 240.0)
+        t = time.monotonic()
+        r = probe.call(Trigger, f"{NODE}/relocalize", Trigger.Request(), 10.0)
+        times.append(time.monotonic() - t)
+        answers.append(r)
 
-    th = threading.Thread(target=call)
-    th.start()
-    time.sleep(1.0)
+    threads = [threading.Thread(target=call) for _ in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=20.0)
+    assert len(answers) == 4 and all(a.success for a in answers), [a.message for a in answers]
+    assert max(times) < 1.0, times
+    rids = sorted(int(a.message.split()[1]) for a in answers)
+    assert len(set(rids)) == 4, [a.message for a in answers]
+    for rid in rids:
+        t_end = time.monotonic() + 5.0
+        while not probe.status_of(rid) and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert probe.status_of(rid), f"no 'queued' status for request {rid}"
     probe.pub_odom.publish(_odom_msg(odom_last, stamps[0]))
-    probe.pub_prior.publish(_prior_msg(prior, cov, stamps[0]))
+    probe.pub_prior.publish(_pose_msg(prior, cov, stamps[0]))
     time.sleep(0.3)
     probe.pub_info.publish(_info_msg(cam, stamps[0]))
     probe.pub_image.publish(_image_msg(rgb[0], stamps[0]))
@@ -457,44 +659,28 @@ def test_relocalize_after_a_2m_jump(world, running):
     probe.wait_diag(lambda d: d["state"] == "relocalizing", 30.0, "the relocalization to start", node)
     t = time.monotonic()
     r = probe.call(GetParameters, f"{NODE}/get_parameters", GetParameters.Request(names=["global_frame_id"]), 10.0)
-    latency = time.monotonic() - t
-    assert r.values[0].string_value == "map" and latency < 2.0, latency
-    th.join(timeout=250.0)
-    resp = result["resp"]
-    assert resp.success, resp.message
-    assert "position" in resp.message and "score" in resp.message
-    # The pose published for that frame is at the new place.
-    t_end = time.monotonic() + 10.0
-    while time.monotonic() < t_end:
-        with probe.lock:
-            mine = [_pose_of(m) for m in probe.poses if _pose_of(m)[0] == stamps[0]]
-        if mine:
-            break
-        time.sleep(0.2)
-    assert mine, node.tail()
-    te, re = pose_errors(mine[0][1], jump[0])
+    assert r.values[0].string_value == "map" and time.monotonic() - t < 1.0
+    _, T, _ = _wait_pose(probe, stamps[0], node, timeout=120.0)
+    te, re = pose_errors(T, _base(world, jump[0]))
     assert te < 0.25 and re < 2.5, (te, re)
+    for rid in rids:  # every request gets the outcome of that frame
+        t_end = time.monotonic() + 5.0
+        while len(probe.status_of(rid)) < 2 and time.monotonic() < t_end:
+            time.sleep(0.05)
+        st = probe.status_of(rid)[-1]
+        kv = {k.key: k.value for k in st.values}
+        assert kv["status"] == "published" and "prior_pose" in st.message, (st.message, kv)
+        assert int(kv["stamp"].split(".")[0]) == stamps[0] // 1_000_000_000 and "position" in kv
     # And tracking goes on from there (odometry now moves with the camera again).
     for i in (1, 2):
-        probe.pub_odom.publish(_odom_msg(odom_last @ invert_pose(jump[0]) @ jump[i], stamps[i]))
+        probe.pub_odom.publish(_odom_msg(odom_last @ invert_pose(_base(world, jump[0])) @ _base(world, jump[i]), stamps[i]))
         time.sleep(0.1)
         probe.pub_info.publish(_info_msg(cam, stamps[i]))
         probe.pub_image.publish(_image_msg(rgb[i], stamps[i]))
         _wait_pose(probe, stamps[i], node)
-    with probe.lock:
-        last = [_pose_of(m) for m in probe.poses if _pose_of(m)[0] == stamps[2]][0]
-    te, re = pose_errors(last[1], jump[2])
+    _, T, _ = _wait_pose(probe, stamps[2], node)
+    te, re = pose_errors(T, _base(world, jump[2]))
     assert te < 0.25 and re < 2.5, (te, re)
-
-
-def _wait_pose(probe, stamp, node, timeout=60.0):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        with probe.lock:
-            if any(_pose_of(m)[0] == stamp for m in probe.poses):
-                return
-        time.sleep(0.2)
-    raise AssertionError(f"no pose for stamp {stamp}: {probe.last_diag()}\n{node.tail()}")
 
 
 def test_bad_inputs_leave_the_node_publishing(world, running):
@@ -503,6 +689,7 @@ def test_bad_inputs_leave_the_node_publishing(world, running):
     node, probe = running
     cam, jump, rgb = world["cam"], world["jump"], world["rgb_jump"]
     base = world["stamps"][-1] + 3_000_000_000
+    last_done = world["stamps"][-1] + 1_000_000_000 + int(2e9 / FPS)  # the last frame of the previous test
     probe.pub_info.publish(_info_msg(cam, base))
     time.sleep(0.3)
     d0 = probe.last_diag()
@@ -510,7 +697,7 @@ def test_bad_inputs_leave_the_node_publishing(world, running):
     def bump(key, before):
         return lambda d: _count(d, key) > _count(before, key)
 
-    # 1. unknown encoding
+    # 1. unknown encoding (depth)
     probe.pub_image.publish(_image_msg(rgb[3], base, encoding="16UC1"))
     d = probe.wait_diag(bump("skipped: image encoding", d0), 20.0, "the encoding skip", node)
     assert "16UC1" in d["last reason"]
@@ -520,24 +707,31 @@ def test_bad_inputs_leave_the_node_publishing(world, running):
     d = probe.wait_diag(bump("skipped: image size mismatch", d0), 20.0, "the size-mismatch skip", node)
     assert "80x60" in d["last reason"]
     # 3. NaN quaternion prior, 4. prior in the wrong frame
-    nan_prior = _prior_msg(jump[3], np.eye(6) * 0.01, base + 2)
+    nan_prior = _pose_msg(jump[3], np.eye(6) * 0.01, base + 2)
     nan_prior.pose.pose.orientation.x = float("nan")
     probe.pub_prior.publish(nan_prior)
     d = probe.wait_diag(lambda d: _count(d, "rejected: prior_pose") >= _count(d0, "rejected: prior_pose") + 1, 20.0,
                         "the NaN prior rejection", node)
     assert "nan" in d["last reason"]
-    probe.pub_prior.publish(_prior_msg(jump[3], np.eye(6) * 0.01, base + 3, frame="odom"))
+    probe.pub_prior.publish(_pose_msg(jump[3], np.eye(6) * 0.01, base + 3, frame="odom"))
     d = probe.wait_diag(lambda d: _count(d, "rejected: prior_pose") >= _count(d0, "rejected: prior_pose") + 2, 20.0,
                         "the wrong-frame prior rejection", node)
     assert "wrong frame" in d["last reason"] and "'odom'" in d["last reason"]
-    # 5. a stamp older than the last processed frame
-    probe.pub_image.publish(_image_msg(rgb[3], world["stamps"][0]))
+    # 5. a stamp a little older than the last processed frame: out of order, skipped (no reset)
+    probe.pub_image.publish(_image_msg(rgb[3], last_done - 100_000_000))
     d = probe.wait_diag(bump("skipped: stamp went backwards", d0), 20.0, "the backwards-stamp skip", node)
+    assert _count(d, "time jumps") == _count(d0, "time jumps")
+    # 6. odometry in another frame than odom_frame_id
+    bad_odom = _odom_msg(np.eye(4), base)
+    bad_odom.header.frame_id = "odom_wheels"
+    probe.pub_odom.publish(bad_odom)
+    d = probe.wait_diag(bump("rejected: odom", d0), 20.0, "the odometry frame rejection", node)
+    assert "odom_wheels" in d["last reason"]
     assert node.alive()
     # A good frame after all that is localized and published.
     s_good = base + 400_000_000
     odom_last = world["odom"][-1].world_from_cam
-    probe.pub_odom.publish(_odom_msg(odom_last @ invert_pose(jump[0]) @ jump[3], s_good))
+    probe.pub_odom.publish(_odom_msg(odom_last @ invert_pose(_base(world, jump[0])) @ _base(world, jump[3]), s_good))
     time.sleep(0.1)
     probe.pub_image.publish(_image_msg(rgb[3], s_good))
     _wait_pose(probe, s_good, node)
@@ -545,99 +739,321 @@ def test_bad_inputs_leave_the_node_publishing(world, running):
     assert d["_level"] in (b"\x00", b"\x01")
 
 
-def test_unreadable_mesh_and_parameters(world, ros_env, tmp_path):
-    """A node whose mesh cannot be read starts, reports ERROR, refuses to localize, answers,
-    and its parameters are exactly those of config/mcloc.yaml."""
-    import yaml
-    from rcl_interfaces.srv import GetParameters, ListParameters
+def test_clock_jump_back_resets(world, running):
+    """A bag loop / simulation reset: stamps jump back by 60 s. The node resets instead of
+    skipping every later frame as 'stamp went backwards'."""
+    node, probe = running
+    cam = world["cam"]
+    d0 = probe.last_diag()
+    s = world["stamps"][0] - 50_000_000_000 + 100_000_000
+    probe.pub_odom.publish(_odom_msg(np.eye(4), s))
+    time.sleep(0.2)
+    probe.pub_info.publish(_info_msg(cam, s))
+    probe.pub_image.publish(_image_msg(world["rgb"][0], s))
+    d = probe.wait_diag(lambda d: _count(d, "skipped: no prior") > _count(d0, "skipped: no prior"), 20.0,
+                        "the frame after the jump", node)
+    assert _count(d, "time jumps") == _count(d0, "time jumps") + 1 and "time jumped back" in node.text()
+    assert _count(d, "skipped: stamp went backwards") == _count(d0, "skipped: stamp went backwards")
+    assert d["state"] == "waiting for input"
+
+
+def test_2d_initialpose_relocalizes_to_the_6dof_pose(world, running):
+    """rviz's "2D Pose Estimate": x, y, yaw (z, roll, pitch variance zero), stamped when the
+    user clicked. The node moves it by odometry to the frame, takes height, roll and pitch from
+    the extrinsic (the track was reset), searches the yaw and refines to the right 6-DoF pose."""
+    from mcloc_ros.geometry import invert_pose, make_pose, pose_errors
+
+    node, probe = running
+    cam, far, rgb = world["cam"], world["far"], world["rgb_far"]
+    base_gt = [_base(world, T) for T in far]
+    M_true = make_pose(_rz(30.0), [1.0, -2.0, 0.0])       # map_from_odom of this run
+    t_click = world["stamps"][0] - 50_000_000_000 + 500_000_000
+    t_frame = t_click + 400_000_000                        # two frames (0.4 m) later
+    for k, s in enumerate((t_click, t_click + 200_000_000, t_frame)):  # far[1], far[2], far[3]
+        probe.pub_odom.publish(_odom_msg(invert_pose(M_true) @ base_gt[1 + k], s))
+    # The click: 0.3 m off and 12 deg off in heading, at z = 0 and level, rviz's covariance.
+    clicked = make_pose(_rz(12.0) @ base_gt[1][:3, :3], base_gt[1][:3, 3] + [0.25, -0.17, 0.0])
+    clicked[:3, :3] = _rz(math.degrees(math.atan2(clicked[1, 0], clicked[0, 0])))  # only the yaw survives rviz
+    clicked[2, 3] = 0.0
+    cov = np.zeros((6, 6))
+    cov[0, 0] = cov[1, 1] = 0.25
+    cov[5, 5] = 0.06853891945200942
+    time.sleep(0.3)
+    probe.pub_init.publish(_pose_msg(clicked, cov, t_click))
+    time.sleep(0.5)
+    probe.pub_info.publish(_info_msg(cam, t_frame))
+    probe.pub_image.publish(_image_msg(rgb[3], t_frame))
+    _, T, Cov = _wait_pose(probe, t_frame, node, timeout=120.0)
+    te, re = pose_errors(T, base_gt[3])
+    tc, rc = pose_errors(T @ world["E"], far[3])            # the camera's 6-DoF pose
+    assert te < 0.25 and re < 2.5 and tc < 0.25 and rc < 2.5, (te, re, tc, rc)
+    assert abs(T[2, 3]) < 0.1
+    with probe.lock:
+        st = [m for m in probe.status if "initialpose (2-D)" in m.message]
+        done = [m for m in probe.status if "yaw search" in m.message]
+    assert st and done, [m.message for m in probe.status][-3:]
+    assert "moved by odometry over 0.400 s" in done[-1].message and "extrinsic" in done[-1].message
+    with probe.lock:
+        M = [_tf_of(m) for m in probe.tf if _tf_of(m)[0] == t_frame + int(TOLERANCE_S * 1e9)]
+    assert M and pose_errors(M[-1][1], M_true)[1] < 2.5
+
+
+@pytest.mark.skipif(importlib.util.find_spec("tf2_ros") is None,
+                    reason="tf2_ros is not among the wheels here: the camera extrinsic comes from base_from_cam and "
+                           "map->odom is checked on ~/map_to_odom")
+def test_extrinsic_and_map_to_odom_through_tf(world, ros_env, tmp_path):
+    import tf2_ros
+    from rclpy.time import Time
+
+    from mcloc_ros.ros.conversions import transform_to_msg
+
+    node = NodeProcess(tmp_path, {"mesh_path": str(world["mesh"]), "autostart": True,
+                                  "base_from_cam": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], **FAST}, ros_env, "tf")
+    probe = Probe()
+    try:
+        static = tf2_ros.StaticTransformBroadcaster(probe.node)
+        static.sendTransform(transform_to_msg(world["E"], 0, "base_link", "camera_optical_frame"))
+        buf = tf2_ros.Buffer()
+        tf2_ros.TransformListener(buf, probe.node)
+        probe.wait_diag(lambda d: d.get("lifecycle state") == "active", 120.0, "activation", node)
+        s = world["stamps"][0]
+        probe.pub_odom.publish(_odom_msg(world["odom"][0].world_from_cam, s))
+        p0 = world["seq"].priors[0]
+        probe.pub_prior.publish(_pose_msg(p0.world_from_cam, p0.covariance, p0.stamp_ns))
+        probe.pub_info.publish(_info_msg(world["cam"], s))
+        probe.pub_image.publish(_image_msg(world["rgb"][0], s))
+        d = probe.wait_diag(lambda d: d.get("camera extrinsic") == "tf", 60.0, "the TF extrinsic", node)
+        assert d["camera extrinsic"] == "tf"
+        _wait_pose(probe, s, node, timeout=120.0)
+        assert buf.can_transform("map", "odom", Time())
+    finally:
+        probe.close()
+        node.stop()
+
+
+# ----------------------------------------------------------------------------- lifecycle, faults
+def _nan_checkpoint(path: Path) -> Path:
+    """The bundled EfficientNet-Lite0 weights with NaN in the stem: a network that returns NaN."""
+    import torch
+
+    from mcloc_ros.features import efficientnet_lite0_checkpoint_path
+
+    state = torch.load(efficientnet_lite0_checkpoint_path(), map_location="cpu", weights_only=True)
+    state["_conv_stem.weight"] = torch.full_like(state["_conv_stem.weight"], float("nan"))
+    torch.save(state, path)
+    return path
+
+
+def test_lifecycle_faults_and_saved_pose(world, running, ros_env, tmp_path):
+    """Driven through ~/change_state like a lifecycle manager: nothing is published while
+    inactive, a NaN network and a failing render are reported on /diagnostics with the node
+    staying up, cleanup frees the memory, the saved pose of the street node is used at start,
+    shutdown exits."""
+    from mcloc_ros.geometry import invert_pose, make_pose, pose_errors, pose_from_pq
     from std_srvs.srv import Trigger
 
-    from rclpy.parameter import parameter_value_to_python
+    import yaml
+
+    street, street_probe = running
+    saved = tmp_path / "saved.yaml"
+    shutil.copy(world["dir"] / "saved" / "pose.yaml", saved)
+    doc = yaml.safe_load(saved.read_text())
+    T_saved = pose_from_pq(np.asarray(doc["position"]), np.asarray(doc["orientation_xyzw"]))
+    # The robot was pushed 0.1 m and turned 2 deg while the node was off; that is where the camera is.
+    truth = make_pose(_rz(2.0) @ T_saved[:3, :3], T_saved[:3, 3] + [0.07, -0.07, 0.0])
+    from mcloc_ros.render import Renderer
+
+    cam = world["cam"]
+    with Renderer(world["scene"]) as r:
+        img = r.render(invert_pose(truth @ world["E"])[None], cam).rgb[0]
+    ns = "/lc"
+    params = {"mesh_path": str(world["mesh"]), "autostart": False, "image_transport": "compressed",
+              "checkpoint": str(_nan_checkpoint(tmp_path / "nan.pth")), "initialize_at_saved_pose": True,
+              "saved_pose_path": str(saved), "save_pose_rate": 0.0, "base_from_cam": _extrinsic_param(world["E"]),
+              "update_min_d": 0.0, "update_min_a": 0.0, **FAST}
+    node = NodeProcess(tmp_path, params, ros_env, "lifecycle", namespace=ns)
+    probe = Probe(namespace=ns)
+    try:
+        probe.wait_diag(lambda d: d.get("lifecycle state") == "unconfigured", 60.0, "the unconfigured node", node)
+        assert probe.get_state() == "unconfigured"
+        r = probe.call(Trigger, f"{probe.fqn}/relocalize", Trigger.Request(), 5.0)
+        assert not r.success and "unconfigured" in r.message
+        rss0 = node.rss_mb()
+        assert probe.change_state("configure")
+        assert probe.get_state() == "inactive"
+        rss1 = node.rss_mb()
+        # Configure-time parameters cannot change while configured.
+        res = probe.set_param("checkpoint", "")
+        assert not res.successful and "configure" in res.reason
+        # Inactive: frames are ignored, nothing is published.
+        s = [world["stamps"][0] + k * 200_000_000 for k in range(8)]
+        probe.pub_info.publish(_info_msg(cam, s[0]))
+        time.sleep(0.3)
+        for k in range(2):
+            probe.pub_cimage.publish(_png_msg(img, s[k]))
+            time.sleep(0.3)
+        probe.wait_diag(lambda d: _count(d, "frames ignored while inactive") >= 2, 20.0, "ignored frames", node)
+        # Active, with the NaN network: the saved pose is tried on the next frame and fails, reported.
+        assert probe.change_state("activate")
+        assert probe.get_state() == "active"
+        probe.pub_cimage.publish(_png_msg(img, s[2]))
+        d = probe.wait_diag(lambda d: _count(d, "frames failed") >= 1, 120.0, "the NaN failure", node)
+        assert d["_level"] in (b"\x01", b"\x02") and ("nan" in d["_message"].lower() or "finite" in d["_message"]), d
+        assert "saved pose" in d.get("saved pose", "") and node.alive()
+        with probe.lock:
+            assert not probe.poses and not probe.tf and not probe.particles
+        # Deactivate and clean up: memory goes back.
+        assert probe.change_state("deactivate")
+        assert probe.change_state("cleanup")
+        assert probe.get_state() == "unconfigured"
+        time.sleep(1.0)
+        rss2 = node.rss_mb()
+        print(f"\nRSS: unconfigured {rss0:.0f} MB, configured {rss1:.0f} MB, after cleanup {rss2:.0f} MB")
+        assert rss1 - rss0 > 30, (rss0, rss1)
+        assert rss2 < rss1 - 0.5 * (rss1 - rss0), (rss0, rss1, rss2)
+        # The bundled weights again (settable while unconfigured), configure and activate: the
+        # saved pose is used at this start and the node relocalizes around it.
+        assert probe.set_param("checkpoint", "").successful
+        assert probe.change_state("configure") and probe.change_state("activate")
+        probe.pub_info.publish(_info_msg(cam, s[3]))
+        time.sleep(0.3)
+        probe.pub_cimage.publish(_png_msg(img, s[3]))
+        _, T, _ = _wait_pose(probe, s[3], node, timeout=120.0)
+        te, re = pose_errors(T, truth)
+        assert te < 0.25 and re < 2.5, (te, re)
+        # A render that fails (a 9000x30 image needs a 36000 px wide render at 120 px short side,
+        # beyond any GL framebuffer): reported, the renderer is rebuilt, the node goes on.
+        from mcloc_ros.geometry import Camera
+
+        wide = Camera(100.0, 100.0, 4499.5, 14.5, 9000, 30)
+        d0 = probe.last_diag()
+        probe.pub_info.publish(_info_msg(wide, s[4]))
+        time.sleep(0.3)
+        probe.pub_prior.publish(_pose_msg(truth, np.diag([0.01] * 3 + [1e-3] * 3), s[4]))
+        time.sleep(0.2)
+        probe.pub_cimage.publish(_png_msg(np.zeros((30, 9000, 3), np.uint8), s[4]))
+        d = probe.wait_diag(lambda d: _count(d, "renderer rebuilds") >= 1, 120.0, "the render failure", node)
+        assert "RendererError" in d["last error"] and _count(d, "frames failed") > _count(d0, "frames failed"), d
+        probe.pub_info.publish(_info_msg(cam, s[5]))
+        time.sleep(0.3)
+        probe.pub_prior.publish(_pose_msg(truth, np.diag([0.01] * 3 + [1e-3] * 3), s[5]))
+        time.sleep(0.2)
+        probe.pub_cimage.publish(_png_msg(img, s[5]))
+        _, T, _ = _wait_pose(probe, s[5], node, timeout=120.0)
+        assert pose_errors(T, truth)[0] < 0.25
+        # Shutdown: the node finalizes and its process exits.
+        assert probe.change_state("shutdown")
+        node.proc.wait(30.0)
+        assert node.proc.returncode == 0, node.tail()
+        assert "Traceback" not in node.text(), node.text()
+    finally:
+        probe.close()
+        node.stop()
+
+
+# ----------------------------------------------------------------------------- parameters
+def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
+    """The values that used to crash the node: tracking_preset:=foo, integers for floats
+    (prior_tolerance_s:=1, an integer YAML list for base_from_cam), image_transport:=theora,
+    a missing mesh. Each is named in the log and on /diagnostics, configure fails, the node
+    stays up; fixed over set_parameters it configures. No traceback at any point."""
+    import yaml
+
+    from rcl_interfaces.msg import ParameterType
+    from rcl_interfaces.srv import ListParameters
+    from std_srvs.srv import Trigger
 
     missing = tmp_path / "no_such_mesh.glb"
-    ns = "/nomesh"  # beside the street node of the other tests, on its own topics
-    node = NodeProcess(tmp_path, {"mesh_path": str(missing), "image_transport": "compressed"}, ros_env, "nomesh",
-                       namespace=ns)
+    ns = "/bad"
+    node = NodeProcess(tmp_path, {"mesh_path": str(missing), "autostart": True, "base_from_cam": [0, 0, 1, 0, 0, 0, 1]},
+                       ros_env, "bad", namespace=ns,
+                       args=("-p", "tracking_preset:=foo", "-p", "prior_tolerance_s:=1", "-p", "image_transport:=theora"))
     probe = Probe(namespace=ns)
-    NODE = probe.fqn
+    NODE_ = probe.fqn
     try:
-        d = probe.wait_diag(lambda d: "mesh unreadable" in d.get("_message", ""), 60.0, "the mesh error", node)
-        assert d["_level"] == b"\x02" and str(missing) in d["_message"]
-        cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "mcloc.yaml").read_text())
-        want = cfg["/**/mcloc_node"]["ros__parameters"]
-        names = probe.call(ListParameters, f"{NODE}/list_parameters", ListParameters.Request(), 20.0).result.names
-        assert set(names) == set(want), (sorted(set(names) - set(want)), sorted(set(want) - set(names)))
-        values = probe.call(GetParameters, f"{NODE}/get_parameters", GetParameters.Request(names=list(names)), 20.0).values
-        got = dict(zip(names, (parameter_value_to_python(v) for v in values)))
-        for k, v in want.items():
-            if k in ("mesh_path", "image_transport"):
-                continue
-            g = list(got[k]) if isinstance(got[k], (list, tuple)) or hasattr(got[k], "tolist") else got[k]
-            assert g == v, (k, g, v)
-        # Frames are skipped with that reason; the service answers at once with it.
-        cam = world["cam"]
-        probe.pub_info.publish(_info_msg(cam, world["stamps"][0]))
-        time.sleep(0.3)
-        # image_transport compressed: a PNG on image/compressed is decoded, checked against
-        # camera_info, then skipped for the mesh.
-        import io
-
-        from PIL import Image as PILImage
-        from sensor_msgs.msg import CompressedImage
-
-        from mcloc_ros.conversions import ns_to_stamp
-
-        pub_c = probe.node.create_publisher(CompressedImage, f"{ns}/image/compressed", 5)
-        buf = io.BytesIO()
-        PILImage.fromarray(world["rgb"][0]).save(buf, format="PNG")
-        cmsg = CompressedImage(format="rgb8; png compressed bgr8", data=buf.getvalue())
-        cmsg.header.stamp = ns_to_stamp(world["stamps"][0])
-        time.sleep(0.5)
-        pub_c.publish(cmsg)
-        d = probe.wait_diag(lambda d: _count(d, "skipped: mesh unreadable") >= 1, 20.0, "the mesh skip", node)
-        assert _count(d, "frames received") == 1
-        resp = probe.call(Trigger, f"{NODE}/relocalize", Trigger.Request(), 10.0)
-        assert not resp.success and "mesh unreadable" in resp.message
-        # initialpose is checked against global_frame_id.
-        from geometry_msgs.msg import PoseWithCovarianceStamped
-
-        pub_init = probe.node.create_publisher(PoseWithCovarianceStamped, f"{ns}/initialpose", 10)
-        time.sleep(0.5)
-        pub_init.publish(_prior_msg(world["poses"][0], np.eye(6) * 0.01, world["stamps"][0], frame="base_link"))
-        d = probe.wait_diag(lambda d: _count(d, "rejected: initialpose") >= 1, 20.0, "the initialpose rejection", node)
-        assert "'base_link'" in d["last reason"]
-        # Refiner keys can be changed at run time and are validated; the others are read-only.
-        from rcl_interfaces.msg import Parameter as ParamMsg, ParameterType, ParameterValue
-        from rcl_interfaces.srv import SetParameters
-
-        def set_param(name, **value):
-            req = SetParameters.Request(parameters=[ParamMsg(name=name, value=ParameterValue(**value))])
-            return probe.call(SetParameters, f"{NODE}/set_parameters", req, 10.0).results[0]
-
-        assert set_param("tracking.stages.0.steps", type=ParameterType.PARAMETER_INTEGER, integer_value=5).successful
-        bad = set_param("tracking.stages.0.level", type=ParameterType.PARAMETER_STRING, string_value="bogus")
+        d = probe.wait_diag(lambda d: "tracking_preset" in d.get("_message", ""), 60.0, "the parameter errors", node)
+        assert d["_level"] == b"\x02" and "'foo'" in d["_message"] and "'theora'" in d["_message"], d
+        assert probe.get_state() == "unconfigured" and node.alive()
+        got = probe.get_params(["prior_tolerance_s", "base_from_cam"])
+        assert got["prior_tolerance_s"] == (ParameterType.PARAMETER_DOUBLE, 1.0)
+        assert got["base_from_cam"][0] == ParameterType.PARAMETER_DOUBLE_ARRAY
+        assert list(got["base_from_cam"][1]) == [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        r = probe.call(Trigger, f"{NODE_}/relocalize", Trigger.Request(), 5.0)
+        assert not r.success and "theora" in r.message
+        # Bad values are rejected with their name; good ones are taken while unconfigured.
+        bad = probe.set_param("image_transport", "h264")
+        assert not bad.successful and "image_transport" in bad.reason and "h264" in bad.reason
+        bad = probe.set_param("transform_tolerance", "soon")
+        assert not bad.successful and "transform_tolerance" in bad.reason
+        assert probe.set_param("image_transport", "raw").successful
+        assert probe.set_param("tracking_preset", "refine").successful
+        assert not probe.change_state("configure")           # the mesh is still missing
+        d = probe.wait_diag(lambda d: "mesh unreadable" in d.get("_message", ""), 20.0, "the mesh error", node)
+        assert str(missing) in d["_message"]
+        assert probe.set_param("mesh_path", str(world["mesh"])).successful
+        assert probe.change_state("configure") and probe.change_state("activate")
+        assert probe.get_state() == "active"
+        # The refine preset's keys replaced the tracking preset's (one stage instead of two).
+        names = probe.call(ListParameters, f"{NODE_}/list_parameters", ListParameters.Request(), 20.0).result.names
+        assert "tracking.stages.0.level" in names and "tracking.stages.1.level" not in names
+        # Run time: refiner keys are validated; configure-time parameters are refused while active.
+        assert probe.set_param("tracking.stages.0.steps", 4).successful
+        bad = probe.set_param("tracking.stages.0.level", "bogus")
         assert not bad.successful and "bogus" in bad.reason
-        assert not set_param("global_frame_id", type=ParameterType.PARAMETER_STRING, string_value="odom").successful
+        bad = probe.set_param("global_frame_id", "odom")
+        assert not bad.successful and "configure" in bad.reason
+        assert probe.set_param("update_min_d", 1).successful   # an integer for a float, at run time too
+        assert probe.get_params(["update_min_d"])["update_min_d"] == (ParameterType.PARAMETER_DOUBLE, 1.0)
+        r = probe.call(Trigger, f"{NODE_}/relocalize", Trigger.Request(), 5.0)
+        assert r.success and r.message.startswith("request 1 queued"), r.message
         assert node.alive()
-        with probe.lock:
-            assert not probe.poses
     finally:
         probe.close()
         rc = node.stop()
-    assert rc == 0, node.tail()
+    text = node.text()
+    assert rc == 0, text
+    assert "Traceback" not in text and "Exception" not in text, text
+    assert "parameter 'tracking_preset': 'foo'" in text and "parameter 'image_transport': 'theora'" in text
+
+
+def test_parameters_are_those_of_config_yaml(world, ros_env, tmp_path):
+    """Every declared parameter, with its default, is in config/mcloc.yaml and vice versa."""
+    import yaml
+
+    from rcl_interfaces.srv import ListParameters
+
+    ns = "/cfg"
+    node = NodeProcess(tmp_path, {"autostart": False}, ros_env, "cfg", namespace=ns)
+    probe = Probe(namespace=ns)
+    try:
+        probe.wait_diag(lambda d: d.get("lifecycle state") == "unconfigured", 60.0, "the node", node)
+        want = yaml.safe_load((ROOT / "config" / "mcloc.yaml").read_text())["/**/mcloc_node"]["ros__parameters"]
+        names = probe.call(ListParameters, f"{probe.fqn}/list_parameters", ListParameters.Request(), 20.0).result.names
+        assert set(names) == set(want), (sorted(set(names) - set(want)), sorted(set(want) - set(names)))
+        got = probe.get_params(list(names))
+        for k, v in want.items():
+            g = got[k][1]
+            g = list(g) if isinstance(g, (list, tuple)) or hasattr(g, "tolist") else g
+            assert g == v, (k, g, v)
+    finally:
+        probe.close()
+        assert node.stop() == 0
 
 
 def test_launch_file_compiles():
-    path = Path(__file__).resolve().parents[1] / "launch" / "mcloc.launch.py"
+    path = ROOT / "launch" / "mcloc.launch.py"
     code = compile(path.read_text(), str(path), "exec")
     assert "generate_launch_description" in code.co_names
+    text = path.read_text()
+    for arg in ("autostart", "log_level", "use_respawn", "namespace", "params_file", "use_sim_time"):
+        assert f'DeclareLaunchArgument("{arg}"' in text, arg
 
 
 def test_launch_file():
     launch_ros = pytest.importorskip("launch_ros", reason="launch_ros is not installable from the wheels here")
     import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "launch" / "mcloc.launch.py"
+    path = ROOT / "launch" / "mcloc.launch.py"
     spec = importlib.util.spec_from_file_location("mcloc_launch", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -1,0 +1,10 @@
+"""The ROS 2 side of mcloc_ros: the managed node ``mcloc_node`` and what adapts ROS to the core.
+
+    node         MclocNode (rclpy lifecycle node), main() (console script ``mcloc_node``)
+    parameters   every parameter: declaration specs, validation, config/mcloc.yaml
+    conversions  ROS messages <-> arrays (images, camera models, poses, transforms)
+    frames       TF (tf2_ros when it imports): camera extrinsic lookup, map->odom broadcast
+
+These modules import rclpy and the message packages at the top; the core (``mcloc_ros.*``
+outside this package) never does. Import the submodules directly.
+"""
