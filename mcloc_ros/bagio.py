@@ -451,16 +451,38 @@ def write_poses(
 
 # ----------------------------------------------------------------------------- reading
 
-def _open_reader(path: Path) -> Any:
-    from rosbags.rosbag2 import Reader
+def _corrupt_errors() -> tuple[type[BaseException], ...]:
+    """What rosbags, sqlite3 and the decompressors raise on a truncated or corrupt bag."""
+    import sqlite3
+    import struct
+
     from rosbags.rosbag2.errors import ReaderError
 
+    return (ReaderError, sqlite3.DatabaseError, struct.error, OverflowError, EOFError, IndexError, KeyError,
+            ValueError, TypeError, OSError, MemoryError, UnicodeDecodeError)
+
+
+def _open_reader(path: Path) -> Any:
+    from rosbags.rosbag2 import Reader
+
+    if not path.exists():
+        raise BagError(f"cannot open bag '{path}': no such file or folder")
     try:
         reader = Reader(path)
         reader.open()
-    except (FileNotFoundError, ReaderError) as err:
-        raise BagError(f"cannot open bag '{path}': {err}") from err
+    except _corrupt_errors() as err:
+        raise BagError(f"cannot open bag '{path}' (missing, truncated or corrupt?): {type(err).__name__}: "
+                       f"{err}") from err
     return reader
+
+
+def _deserialize(ts: Any, data: bytes, msgtype: str, where: str) -> Any:
+    """CDR bytes -> message; BagError naming the place of a message that does not decode."""
+    try:
+        return ts.deserialize_cdr(data, msgtype)
+    except _corrupt_errors() as err:
+        raise BagError(f"{where}: a {msgtype} message ({len(data)} bytes) does not decode, the bag is corrupt: "
+                       f"{type(err).__name__}: {err}") from err
 
 
 def bag_topics(path: str | Path) -> dict[str, TopicSummary]:
@@ -495,10 +517,24 @@ def iter_raw(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[
                 raise BagError(f"bag '{path}' has no topic {sorted(missing)[0]!r}; it has "
                                f"{', '.join(sorted(c.topic for c in conns))}")
             conns = [c for c in conns if c.topic in wanted]
-        for conn, t, data in reader.messages(connections=conns):
+        it = reader.messages(connections=conns)
+        n = 0
+        errors = _corrupt_errors()
+        while True:
+            try:
+                conn, t, data = next(it)
+            except StopIteration:
+                break
+            except errors as err:  # the reader's own failure, not the consumer's
+                raise BagError(f"bag '{path}' is truncated or corrupt: reading failed after {n} messages: "
+                               f"{type(err).__name__}: {err}") from err
+            n += 1
             yield RawMessage(conn.topic, conn.msgtype, int(t), bytes(data))
     finally:
-        reader.close()
+        try:
+            reader.close()
+        except _corrupt_errors():
+            pass
 
 
 def decode_image(msg: Any, msgtype: str, where: str = "image") -> np.ndarray:
@@ -539,7 +575,7 @@ def _camera_from_info(msg: Any) -> Camera:
 def _poses_from(ts: Any, items: list[tuple[str, str, bytes]], where: str) -> list[PoseStamp]:
     out = []
     for topic, msgtype, data in items:
-        msg = ts.deserialize_cdr(data, msgtype)
+        msg = _deserialize(ts, data, msgtype, f"{where}: topic {topic!r}")
         try:
             if msgtype == POSE_T:
                 out.append(PoseStamp(_stamp_ns(msg.header), _pose_from_msg(msg.pose), None, msg.header.frame_id))
@@ -601,7 +637,7 @@ def read_sequence(
     for _, msgtype, data in by_topic.get(camera_info_topic, []):
         if msgtype != CAMERA_INFO_T:
             raise BagError(f"bag '{path}': topic {camera_info_topic!r} has type {msgtype}, expected {CAMERA_INFO_T}")
-        msg = ts.deserialize_cdr(data, msgtype)
+        msg = _deserialize(ts, data, msgtype, f"bag '{path}' topic {camera_info_topic!r}")
         try:
             infos.append((_stamp_ns(msg.header), _camera_from_info(msg)))
         except ValueError as err:
@@ -616,7 +652,7 @@ def read_sequence(
     )
     gt_by_stamp = {p.stamp_ns: p.world_from_cam for p in seq.ground_truth}
     for _, msgtype, data in by_topic.get(image_topic, []) if image_topic else []:
-        msg = ts.deserialize_cdr(data, msgtype)
+        msg = _deserialize(ts, data, msgtype, f"bag '{path}' topic {image_topic!r}")
         stamp = _stamp_ns(msg.header)
         if not infos:
             raise BagError(f"bag '{path}' has images on {image_topic!r} but no CameraInfo on {camera_info_topic!r}")

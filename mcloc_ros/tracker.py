@@ -862,7 +862,8 @@ class Tracker:
             self.stats.failed_reasons[_reason_key(reason)] += 1
             self.stats.last_reason = reason
             self._state = TrackerState.LOST
-            return FrameOutcome(stamp_ns, "failed", reason, self.state, preset, source, res, T, cov, secs, rids, err)
+            e = err.with_traceback(None) if err is not None else None  # no frames (and arrays) kept alive
+            return FrameOutcome(stamp_ns, "failed", reason, self.state, preset, source, res, T, cov, secs, rids, e)
 
         if err is not None:
             return fail(f"refiner error: {type(err).__name__}: {err}")

@@ -844,7 +844,27 @@ def _nan_checkpoint(path: Path) -> Path:
     return path
 
 
-def test_lifecycle_faults_and_saved_pose(world, running, ros_env, tmp_path):
+@pytest.fixture(scope="module")
+def saved_pose(world, running):
+    """The street node's saved pose file (one frame is localized first when no test did it)."""
+    path = world["dir"] / "saved" / "pose.yaml"
+    if not path.exists():
+        node, probe = running
+        s, p0 = world["stamps"][0], world["seq"].priors[0]
+        probe.pub_odom.publish(_odom_msg(world["odom"][0].world_from_cam, s))
+        probe.pub_prior.publish(_pose_msg(p0.world_from_cam, p0.covariance, s))
+        time.sleep(0.3)
+        probe.pub_info.publish(_info_msg(world["cam"], s))
+        probe.pub_image.publish(_image_msg(world["rgb"][0], s))
+        _wait_pose(probe, s, node, timeout=120.0)
+        t_end = time.monotonic() + 10.0
+        while not path.exists() and time.monotonic() < t_end:
+            time.sleep(0.1)
+    assert path.exists()
+    return path
+
+
+def test_lifecycle_faults_and_saved_pose(world, running, saved_pose, ros_env, tmp_path):
     """Driven through ~/change_state like a lifecycle manager: nothing is published while
     inactive, a NaN network and a failing render are reported on /diagnostics with the node
     staying up, cleanup frees the memory, the saved pose of the street node is used at start,
@@ -856,7 +876,7 @@ def test_lifecycle_faults_and_saved_pose(world, running, ros_env, tmp_path):
 
     street, street_probe = running
     saved = tmp_path / "saved.yaml"
-    shutil.copy(world["dir"] / "saved" / "pose.yaml", saved)
+    shutil.copy(saved_pose, saved)
     doc = yaml.safe_load(saved.read_text())
     T_saved = pose_from_pq(np.asarray(doc["position"]), np.asarray(doc["orientation_xyzw"]))
     # The robot was pushed 0.1 m and turned 2 deg while the node was off; that is where the camera is.
@@ -902,15 +922,9 @@ def test_lifecycle_faults_and_saved_pose(world, running, ros_env, tmp_path):
         assert "saved pose" in d.get("saved pose", "") and node.alive()
         with probe.lock:
             assert not probe.poses and not probe.tf and not probe.particles
-        # Deactivate and clean up: memory goes back.
         assert probe.change_state("deactivate")
         assert probe.change_state("cleanup")
         assert probe.get_state() == "unconfigured"
-        time.sleep(1.0)
-        rss2 = node.rss_mb()
-        print(f"\nRSS: unconfigured {rss0:.0f} MB, configured {rss1:.0f} MB, after cleanup {rss2:.0f} MB")
-        assert rss1 - rss0 > 30, (rss0, rss1)
-        assert rss2 < rss1 - 0.5 * (rss1 - rss0), (rss0, rss1, rss2)
         # The bundled weights again (settable while unconfigured), configure and activate: the
         # saved pose is used at this start and the node relocalizes around it.
         assert probe.set_param("checkpoint", "").successful
@@ -934,6 +948,7 @@ def test_lifecycle_faults_and_saved_pose(world, running, ros_env, tmp_path):
         probe.pub_cimage.publish(_png_msg(np.zeros((30, 9000, 3), np.uint8), s[4]))
         d = probe.wait_diag(lambda d: _count(d, "renderer rebuilds") >= 1, 120.0, "the render failure", node)
         assert "RendererError" in d["last error"] and _count(d, "frames failed") > _count(d0, "frames failed"), d
+        assert d["lifecycle state"] == "active" and d["_level"] == b"\x02"
         probe.pub_info.publish(_info_msg(cam, s[5]))
         time.sleep(0.3)
         probe.pub_prior.publish(_pose_msg(truth, np.diag([0.01] * 3 + [1e-3] * 3), s[5]))
@@ -941,7 +956,30 @@ def test_lifecycle_faults_and_saved_pose(world, running, ros_env, tmp_path):
         probe.pub_cimage.publish(_png_msg(img, s[5]))
         _, T, _ = _wait_pose(probe, s[5], node, timeout=120.0)
         assert pose_errors(T, truth)[0] < 0.25
-        # Shutdown: the node finalizes and its process exits.
+        assert probe.change_state("deactivate") and probe.change_state("cleanup")
+        time.sleep(1.0)
+        rss2 = node.rss_mb()
+        # One more cycle doing the same work as a robot restart would: memory goes up with
+        # configure and back down with cleanup. (The first cycle also mapped Mesa's EGL /
+        # llvmpipe code and torch's kernels, which no process unloads: hence a warm cycle.)
+        assert probe.change_state("configure")
+        rss3 = node.rss_mb()
+        assert probe.change_state("activate")
+        probe.pub_info.publish(_info_msg(cam, s[6]))
+        time.sleep(0.3)
+        probe.pub_cimage.publish(_png_msg(img, s[6]))
+        _wait_pose(probe, s[6], node, timeout=120.0)
+        rss4 = node.rss_mb()
+        assert probe.change_state("deactivate") and probe.change_state("cleanup")
+        time.sleep(1.0)
+        rss5 = node.rss_mb()
+        print(f"\nRSS (MB): unconfigured {rss0:.0f}, configured {rss1:.0f}; after two cycles, cleaned up "
+              f"{rss2:.0f}, configured {rss3:.0f}, after a frame {rss4:.0f}, cleaned up {rss5:.0f}")
+        # Six such cycles of one in-process node (an experiment on this loaded machine) stayed within
+        # 506-520 MB after cleanup, no trend; allow 30 MB of allocator noise.
+        assert rss3 - rss2 > 30, (rss2, rss3)
+        assert rss5 < rss4 - 0.6 * (rss4 - rss2) and rss5 < rss2 + 30, (rss2, rss3, rss4, rss5)
+        # Shutdown (from unconfigured): the node finalizes and its process exits.
         assert probe.change_state("shutdown")
         node.proc.wait(30.0)
         assert node.proc.returncode == 0, node.tail()

@@ -101,3 +101,26 @@ def test_refine_bag_errors(bag, tmp_path, capsys):
     assert cli_main(["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(bag["bag"]), "--out",
                      str(tmp_path / "o"), "--set", "tracking.bogus=1"]) == 2
     assert "bogus" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage"])
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_refine_bag_truncated_or_corrupt_bag(bag, tmp_path, capsys, storage, damage):
+    """A bag cut short (a copy that stopped half way) or with its first records overwritten
+    gives one clear error line naming the bag, never a traceback. (Damage inside a message's
+    payload cannot be seen: neither format checks the data it reads.)"""
+    from mcloc_ros.bagio import read_sequence, write_sequence
+
+    seq = read_sequence(bag["bag"])
+    path = write_sequence(tmp_path / storage, seq, storage=storage)
+    data_file = next(f for f in path.iterdir() if f.name != "metadata.yaml")
+    raw = bytearray(data_file.read_bytes())
+    if damage == "truncated":
+        raw = raw[: len(raw) // 2]
+    else:
+        raw[8:4008] = b"\xab" * 4000
+    data_file.write_bytes(bytes(raw))
+    rc = cli_main(["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(path), "--out", str(tmp_path / "o")])
+    out = capsys.readouterr()
+    assert rc == 2 and "Traceback" not in out.err
+    assert str(path) in out.out and ("truncated or corrupt" in out.out or "corrupt" in out.out), out.out

@@ -145,9 +145,10 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._rates = {k: _Rate() for k in ("image", "camera_info", "prior_pose", "odom")}
         self._dropped = 0
         self._ignored_inactive = 0
-        self._newest_image_ns: int | None = None
+        self._settled_ns: int | None = None     # newest image stamp that will give no new estimate
         self._map_to_odom: tuple[np.ndarray, int] | None = None   # (world_from_odom, stamp it is for)
-        self._tf_sent_ns: int | None = None
+        self._tf_sent: collections.deque = collections.deque(maxlen=256)   # stamps sent (no repeats)
+        self._tf_resent_ns: int | None = None
         self._last_latency_s = math.nan
         self._worker_errors = 0
         self._last_error = ""
@@ -343,7 +344,8 @@ class MclocNode(LifecycleNodeMixin, Node):
         self.tracker = Tracker(None, prm.tracker_conf(p, self._base_from_cam), confs)
         self.tracker.on_reset = lambda why: self.get_logger().warning(f"tracker reset: {why}")
         self._camera, self._camera_error = None, ""
-        self._map_to_odom = self._tf_sent_ns = self._newest_image_ns = None
+        self._map_to_odom = self._tf_resent_ns = self._settled_ns = None
+        self._tf_sent.clear()
         self._last_pose = self._last_outcome = None
         self._start_pose_applied = False
         self._warn_extrinsic()
@@ -453,6 +455,7 @@ class MclocNode(LifecycleNodeMixin, Node):
             self._slot = None
         self.tracker = None
         self._camera = None
+        self._last_outcome = None  # holds the last result (particles) and exception
         gc.collect()
         _malloc_trim()
 
@@ -615,19 +618,23 @@ class MclocNode(LifecycleNodeMixin, Node):
         if not self._active:
             self._ignored_inactive += 1
             return
-        try:
-            s = cv.stamp_to_ns(msg.header.stamp)
-            self._newest_image_ns = s if self._newest_image_ns is None else max(s, self._newest_image_ns)
-        except (AttributeError, ValueError):
-            pass
         with self._cond:
             now = time.monotonic()
             if self._slot is not None:
                 self._dropped += 1
+                self._settle(self._slot[0])
             else:
                 self._slot_seen = now
             self._slot = (msg, now)
             self._cond.notify_all()
+
+    def _settle(self, msg: Any) -> None:
+        """An image that will give no (new) estimate: map->odom may be re-sent for its stamp."""
+        try:
+            s = cv.stamp_to_ns(msg.header.stamp)
+        except (AttributeError, ValueError):
+            return
+        self._settled_ns = s if self._settled_ns is None else max(s, self._settled_ns)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._rates["camera_info"].tick()
@@ -696,7 +703,9 @@ class MclocNode(LifecycleNodeMixin, Node):
             of = self._p["odom_frame_id"]
             if frame.lstrip("/") != of:
                 raise ValueError(f"odometry in frame {frame!r}, expected odom_frame_id {of!r}")
-            tr.add_odom(stamp, self._odom_of_base(T, child.lstrip("/")))
+            T = self._odom_of_base(T, child.lstrip("/"))
+            if T is not None:
+                tr.add_odom(stamp, T)
         except InputError as err:
             self.get_logger().warning(f"odometry rejected: {err}", throttle_duration_sec=5.0)
         except ValueError as err:
@@ -706,12 +715,14 @@ class MclocNode(LifecycleNodeMixin, Node):
         cam = self._camera
         return self._p.get("camera_frame_id") or (cam.frame_id if cam is not None else "")
 
-    def _odom_of_base(self, odom_from_child: np.ndarray, child: str) -> np.ndarray:
+    def _odom_of_base(self, odom_from_child: np.ndarray, child: str) -> np.ndarray | None:
         """odom_from_base from an odometry pose of its child frame: the base itself, the camera
         (through the extrinsic), another frame through TF, else taken as the base (warned)."""
         base = self._p["base_frame_id"]
         if not child or child == base:
             return odom_from_child
+        if not self._camera_frame():
+            return None  # which frame the camera is is known with the first camera_info; until then, wait
         if child == self._camera_frame():
             return odom_from_child @ invert_pose(self._base_from_cam)
         if self._tf_ok():
@@ -799,7 +810,7 @@ class MclocNode(LifecycleNodeMixin, Node):
             t = self.tracker
             if t is not None:
                 t.localizer = None
-            loc.close()
+            _close_quietly(loc, self.get_logger())
 
     def _take_and_handle(self) -> bool:
         """Wait input_settle_s after the slot filled, then take the newest frame and handle it."""
@@ -819,6 +830,8 @@ class MclocNode(LifecycleNodeMixin, Node):
             self._worker_errors += 1
             self._last_error = f"{type(err).__name__}: {err}"
             self.get_logger().error(f"frame failed: {self._last_error}")
+        finally:
+            self._settle(msg)
         return True
 
     def _build_localizer(self, mesh_path: str):
@@ -842,7 +855,7 @@ class MclocNode(LifecycleNodeMixin, Node):
             self._map_error = f"mesh_path '{path}' not loaded ({err}); still using '{self._map_path}'"
             self.get_logger().error(self._map_error)
             return loc
-        loc.close()
+        _close_quietly(loc, self.get_logger())
         tr = self.tracker
         if tr is not None:
             tr.localizer = new
@@ -920,8 +933,8 @@ class MclocNode(LifecycleNodeMixin, Node):
             self.get_logger().error(self._map_error)
             return
         tr.localizer = new
-        old.close()
         self._renderer_rebuilds += 1
+        _close_quietly(old, self.get_logger())
         self.get_logger().warning(f"renderer rebuilt after: {type(err).__name__}: {err}")
 
     def _publish(self, o: FrameOutcome, msg: Any, rgb: np.ndarray, cam: Any) -> None:
@@ -954,11 +967,12 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._save_pose()
 
     def _send_map_to_odom(self, image_stamp_ns: int) -> None:
-        """map->odom stamped image stamp + transform_tolerance (AMCL), on ~/map_to_odom and TF."""
+        """map->odom stamped image stamp + transform_tolerance (AMCL), on ~/map_to_odom and TF;
+        never twice for one stamp (tf2 drops repeated stamps)."""
         m = self._map_to_odom
-        if m is None or not self._active or (self._tf_sent_ns is not None and image_stamp_ns <= self._tf_sent_ns):
+        if m is None or not self._active or image_stamp_ns in self._tf_sent:
             return
-        self._tf_sent_ns = image_stamp_ns
+        self._tf_sent.append(image_stamp_ns)
         stamp = image_stamp_ns + int(round(float(self._p["transform_tolerance"]) * 1e9))
         msg = cv.transform_to_msg(m[0], stamp, self._p["global_frame_id"], self._p["odom_frame_id"])
         pub = self._pubs.get("map_to_odom")
@@ -968,9 +982,11 @@ class MclocNode(LifecycleNodeMixin, Node):
             self._tf.send(msg)
 
     def _resend_map_to_odom(self) -> None:
-        """Timer: re-send the last map->odom for the newest image (keeps TF alive between refinements)."""
-        n = self._newest_image_ns
-        if n is not None:
+        """Timer: re-send the last map->odom for the newest settled image (one that was dropped or
+        handled, so its own estimate can no longer come): keeps TF alive between refinements."""
+        n = self._settled_ns
+        if n is not None and (self._tf_resent_ns is None or n > self._tf_resent_ns):
+            self._tf_resent_ns = n
             self._send_map_to_odom(n)
 
     # ================================================================== diagnostics
@@ -1053,6 +1069,14 @@ class MclocNode(LifecycleNodeMixin, Node):
             self._diag_pub.publish(arr)
         except Exception as err:  # noqa: BLE001 - diagnostics never take the node down
             self.get_logger().error(f"diagnostics failed: {type(err).__name__}: {err}", throttle_duration_sec=10.0)
+
+
+def _close_quietly(loc: Any, logger: Any) -> None:
+    """Close a localizer whose GL context may be broken (a failed render): never raises."""
+    try:
+        loc.close()
+    except Exception as err:  # noqa: BLE001 - the old context is gone either way
+        logger.warning(f"closing the old renderer: {type(err).__name__}: {err}")
 
 
 class _LoadError(RuntimeError):
