@@ -1097,3 +1097,15 @@ def test_launch_file():
     spec.loader.exec_module(mod)
     ld = mod.generate_launch_description()
     assert ld.entities and launch_ros is not None
+
+
+def test_the_core_never_imports_rclpy():
+    """The ROS side lives in mcloc_ros.ros; everything else works without rclpy."""
+    code = ("import sys\n"
+            "import mcloc_ros, mcloc_ros.geometry, mcloc_ros.tracker, mcloc_ros.bagio, mcloc_ros.refiner, "
+            "mcloc_ros.render, mcloc_ros.presets, mcloc_ros.cli, mcloc_ros.tools.refine_bag\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'sensor_msgs', 'geometry_msgs') "
+            "or m.startswith('mcloc_ros.ros'))\n"
+            "assert not bad, bad\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=str(ROOT), timeout=120)
+    assert r.returncode == 0, r.stderr

@@ -199,3 +199,19 @@ def test_ctrl_c_stops_cleanly(small_bag: tuple[Path, bagio.Sequence]) -> None:
             proc.kill()
     assert proc.returncode == 130, err
     assert "interrupted:" in out and "Traceback" not in err
+
+
+def test_truncated_bag_is_a_clear_error(small_bag: tuple[Path, bagio.Sequence], tmp_path: Path, capsys) -> None:
+    import argparse
+    import shutil
+
+    path, _ = small_bag
+    broken = tmp_path / "broken"
+    shutil.copytree(path, broken)
+    data = next(f for f in broken.iterdir() if f.name != "metadata.yaml")
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    p = argparse.ArgumentParser()
+    play.add_arguments(p)
+    assert play.run(p.parse_args([str(broken), "--wait-for-subscribers", "0"])) == 2
+    err = capsys.readouterr().err
+    assert str(broken) in err and "truncated or corrupt" in err, err

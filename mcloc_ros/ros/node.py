@@ -421,8 +421,9 @@ class MclocNode(LifecycleNodeMixin, Node):
                                                 callback_group=MutuallyExclusiveCallbackGroup()))
         self._tf = Tf(self)
 
-    def _teardown(self) -> None:
-        """Stop the worker, destroy what configure made, free memory (idempotent)."""
+    def _teardown(self, join_timeout_s: float = 300.0) -> None:
+        """Stop the worker (after the refinement it is in), destroy what configure made, free
+        memory (idempotent)."""
         self._active = False
         self._configured = False
         self._stop.set()
@@ -430,7 +431,9 @@ class MclocNode(LifecycleNodeMixin, Node):
             self._cond.notify_all()
         w = self._worker
         if w is not None and w.is_alive() and w is not threading.current_thread():
-            w.join(timeout=120.0)
+            w.join(timeout=join_timeout_s)
+            if w.is_alive():
+                self.get_logger().warning(f"the worker is still in a refinement after {join_timeout_s:g} s; not waiting")
         self._worker = None
         for e in self._entities:
             try:
@@ -506,7 +509,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         try:
             if self._configured:
                 self._save_pose(force=True)
-            self._teardown()
+            self._teardown(join_timeout_s=5.0)  # the process exits: a refinement is not waited for
         except Exception as err:  # noqa: BLE001 - destruction never raises
             print(f"mcloc_node: while stopping: {type(err).__name__}: {err}", file=sys.stderr)
         super().destroy_node()
@@ -903,6 +906,8 @@ class MclocNode(LifecycleNodeMixin, Node):
             return
         self._extrinsic(msg.header.frame_id)
         o = tr.process_frame(stamp, rgb, cam.camera)
+        if self._stop.is_set() or not self.context.ok():
+            return  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
         self._last_outcome = o
         if o.error is not None:
             self._last_error = f"{type(o.error).__name__}: {o.error}"
