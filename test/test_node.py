@@ -1003,7 +1003,7 @@ def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
 
     missing = tmp_path / "no_such_mesh.glb"
     ns = "/bad"
-    node = NodeProcess(tmp_path, {"mesh_path": str(missing), "autostart": True, "base_from_cam": [0, 0, 1, 0, 0, 0, 1]},
+    node = NodeProcess(tmp_path, {"mesh_path": str(missing), "autostart": True, "base_from_cam": [0, 0, 0, 0, 0, 0, 1]},
                        ros_env, "bad", namespace=ns,
                        args=("-p", "tracking_preset:=foo", "-p", "prior_tolerance_s:=1", "-p", "image_transport:=theora"))
     probe = Probe(namespace=ns)
@@ -1015,7 +1015,7 @@ def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
         got = probe.get_params(["prior_tolerance_s", "base_from_cam"])
         assert got["prior_tolerance_s"] == (ParameterType.PARAMETER_DOUBLE, 1.0)
         assert got["base_from_cam"][0] == ParameterType.PARAMETER_DOUBLE_ARRAY
-        assert list(got["base_from_cam"][1]) == [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        assert list(got["base_from_cam"][1]) == [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
         r = probe.call(Trigger, f"{NODE_}/relocalize", Trigger.Request(), 5.0)
         assert not r.success and "theora" in r.message
         # Bad values are rejected with their name; good ones are taken while unconfigured.
@@ -1052,27 +1052,71 @@ def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
     assert rc == 0, text
     assert "Traceback" not in text and "Exception" not in text, text
     assert "parameter 'tracking_preset': 'foo'" in text and "parameter 'image_transport': 'theora'" in text
+    # The identity extrinsic with a base frame: warned (the pose would be the optical frame).
+    assert "base_from_cam is the identity" in text
 
 
-def test_parameters_are_those_of_config_yaml(world, ros_env, tmp_path):
-    """Every declared parameter, with its default, is in config/mcloc.yaml and vice versa."""
+def test_defaults_initial_pose_parameters_and_map_reload(world, ros_env, tmp_path):
+    """Every declared parameter is in config/mcloc.yaml with its default. With the default
+    extrinsic the pose is z up (not the optical frame); set_initial_pose relocalizes at
+    activation; mesh_path reloads the map at run time and a bad one is refused or reported."""
     import yaml
 
     from rcl_interfaces.srv import ListParameters
 
+    from mcloc_ros.geometry import invert_pose, pose_errors
+    from mcloc_ros.ros.parameters import DEFAULT_BASE_FROM_CAM, parse_extrinsic
+
+    cam_T = world["poses"][0]
+    B = parse_extrinsic(DEFAULT_BASE_FROM_CAM)
+    base_T = cam_T @ invert_pose(B)          # the base is at the camera, level, x along the view
+    yaw = math.atan2(base_T[1, 0], base_T[0, 0])
+    changed = {"mesh_path": str(world["mesh"]), "autostart": True, "set_initial_pose": True,
+               "initial_pose.x": float(base_T[0, 3]) + 0.2, "initial_pose.y": float(base_T[1, 3]) - 0.15,
+               "initial_pose.z": float(base_T[2, 3]) + 0.05, "initial_pose.yaw": yaw + math.radians(8.0),
+               "saved_pose_path": str(tmp_path / "pose.yaml"), **FAST}
     ns = "/cfg"
-    node = NodeProcess(tmp_path, {"autostart": False}, ros_env, "cfg", namespace=ns)
+    node = NodeProcess(tmp_path, changed, ros_env, "cfg", namespace=ns)
     probe = Probe(namespace=ns)
     try:
-        probe.wait_diag(lambda d: d.get("lifecycle state") == "unconfigured", 60.0, "the node", node)
+        probe.wait_diag(lambda d: d.get("lifecycle state") == "active", 120.0, "the active node", node)
         want = yaml.safe_load((ROOT / "config" / "mcloc.yaml").read_text())["/**/mcloc_node"]["ros__parameters"]
         names = probe.call(ListParameters, f"{probe.fqn}/list_parameters", ListParameters.Request(), 20.0).result.names
         assert set(names) == set(want), (sorted(set(names) - set(want)), sorted(set(want) - set(names)))
         got = probe.get_params(list(names))
         for k, v in want.items():
+            if k in changed:
+                continue
             g = got[k][1]
             g = list(g) if isinstance(g, (list, tuple)) or hasattr(g, "tolist") else g
             assert g == v, (k, g, v)
+        # set_initial_pose: the first frame relocalizes around initial_pose.{x, y, z, yaw}.
+        s = world["stamps"][0]
+        probe.pub_info.publish(_info_msg(world["cam"], s))
+        time.sleep(0.3)
+        probe.pub_image.publish(_image_msg(world["rgb"][0], s))
+        _, T, _ = _wait_pose(probe, s, node, timeout=120.0)
+        te, re = pose_errors(T, base_T)
+        assert te < 0.25 and re < 2.5, (te, re)
+        assert T[:3, 2] @ [0.0, 0.0, 1.0] > 0.99, "the default extrinsic must give a z-up base pose"
+        with probe.lock:
+            assert any("initial_pose parameters" in m.message for m in probe.status)
+        # mesh_path at run time: a missing file is refused, a new one is loaded, a broken one is
+        # reported while the old map stays in use.
+        bad = probe.set_param("mesh_path", str(tmp_path / "nope.glb"))
+        assert not bad.successful and "nope.glb" in bad.reason
+        other = tmp_path / "street_copy.glb"
+        shutil.copy(world["mesh"], other)
+        d0 = probe.last_diag()
+        assert probe.set_param("mesh_path", str(other)).successful
+        d = probe.wait_diag(lambda d: d.get("mesh_path") == str(other), 60.0, "the new map", node)
+        assert _count(d, "resets") == _count(d0, "resets") + 1 and d["localizer"] == "ready"
+        broken = tmp_path / "broken.glb"
+        broken.write_bytes(b"glTF not really")
+        assert probe.set_param("mesh_path", str(broken)).successful
+        d = probe.wait_diag(lambda d: "not loaded" in d.get("_message", ""), 60.0, "the broken map", node)
+        assert str(broken) in d["_message"] and d["mesh_path"] == str(other) and d["_level"] == b"\x02"
+        assert node.alive()
     finally:
         probe.close()
         assert node.stop() == 0
