@@ -718,39 +718,39 @@ class Tracker:
 
     def _yaw_sweep(self, image: np.ndarray, camera: Camera, world_from_base: np.ndarray, cov: np.ndarray,
                    conf: Any) -> tuple[np.ndarray, np.ndarray, str]:
-        """Score a fan of yaws about the up axis (through the base origin) at the standalone
-        conf's first stage and return the best base pose, its covariance (yaw std one step)
-        and a note. One render per yaw (a refinement of one zero-noise step)."""
-        from .presets import RefinerConf, StageConf, get_preset
+        """Score a fan of yaws about the up axis (through the base origin) at the level and
+        resolution of the standalone conf's first stage, in one batch of renders, and return
+        the best base pose, its covariance (yaw std one step) and a note. Needs a localizer
+        with a ``refiner`` (renderer, extractor); without one the pose is returned as it is."""
+        from .presets import get_preset
+        from .refiner import feature_distance, resize_image
 
         c = self.conf
         u = _up(c.up_axis)
-        B = c.base_from_cam_matrix()
-        base_conf = get_preset(conf) if isinstance(conf, str) else conf
-        st = base_conf.stages[0]
-        probe = RefinerConf(stages=(StageConf(steps=1, level=st.level, short_side_px=st.short_side_px, trans_std_m=0.0,
-                                              vert_std_m=0.0, rot_max_deg=0.0, kept_per_beam=1, new_per_kept=1),),
-                            beams=1, cov_window_steps=1, converge_window_steps=1)
+        ref = getattr(self.localizer, "refiner", None)
+        if ref is None or not hasattr(ref, "renderer") or not hasattr(ref, "extractor"):
+            return world_from_base, cov, "no yaw search (the localizer has no renderer to score with)"
+        st = (get_preset(conf) if isinstance(conf, str) else conf).stages[0]
         step = math.radians(c.yaw_search_step_deg)
         half = min(math.pi, max(step, c.yaw_search_sigmas * math.sqrt(float(u @ cov[3:, 3:] @ u))))
         n = int(half // step)
-        best = (math.inf, 0.0)
-        for k in range(-n, n + 1):
-            d = k * step
-            Tk = make_pose(rotation_about(u, d) @ world_from_base[:3, :3], world_from_base[:3, 3])
-            res = self.localizer.refine(image, camera, Tk @ B, probe, seed=0, prior_cov=None, up=c.up_axis)
-            if math.isfinite(float(res.initial_score)) and float(res.initial_score) < best[0]:
-                best = (float(res.initial_score), d)
-        if not math.isfinite(best[0]):
-            raise FloatingPointError(f"yaw search: no finite score over {2 * n + 1} yaws")
-        T = make_pose(rotation_about(u, best[1]) @ world_from_base[:3, :3], world_from_base[:3, 3])
+        yaws = np.arange(-n, n + 1) * step
+        B = c.base_from_cam_matrix()
+        bases = np.stack([make_pose(rotation_about(u, d) @ world_from_base[:3, :3], world_from_base[:3, 3]) for d in yaws])
+        cam = camera.with_short_side(st.short_side_px)
+        query = ref.extractor.extract(resize_image(image, cam.width, cam.height)[None], st.level)[0]
+        renders = ref.renderer.render(invert_pose(bases @ B), cam)
+        scores = feature_distance(query, ref.extractor.extract(renders.rgb, st.level)).cpu().numpy()
+        if not np.any(np.isfinite(scores)):
+            raise FloatingPointError(f"yaw search: no finite score over {len(yaws)} yaws")
+        k = int(np.nanargmin(scores))
         cov = cov.copy()
         P = np.eye(3) - np.outer(u, u)
         cov[3:, 3:] = P @ cov[3:, 3:] @ P + step ** 2 * np.outer(u, u)
         cov[3:, :3] = 0.0
         cov[:3, 3:] = 0.0
-        note = f"yaw search: {math.degrees(best[1]):+.0f} deg best of {2 * n + 1} in +-{math.degrees(n * step):.0f}"
-        return T, cov, note
+        note = f"yaw search: {math.degrees(yaws[k]):+.0f} deg best of {len(yaws)} in +-{math.degrees(n * step):.0f}"
+        return bases[k], cov, note
 
     # ------------------------------------------------------------------ frames
     def _skip(self, stamp_ns: int, reason: str, rids: tuple[int, ...] = ()) -> FrameOutcome:

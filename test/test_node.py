@@ -744,7 +744,11 @@ def test_clock_jump_back_resets(world, running):
     skipping every later frame as 'stamp went backwards'."""
     node, probe = running
     cam = world["cam"]
+    # The newest odometry so far (also when this test runs alone) ...
+    probe.pub_odom.publish(_odom_msg(np.eye(4), world["stamps"][-1] + 10_000_000_000))
+    time.sleep(0.3)
     d0 = probe.last_diag()
+    # ... and then the bag starts again, 60 s earlier.
     s = world["stamps"][0] - 50_000_000_000 + 100_000_000
     probe.pub_odom.publish(_odom_msg(np.eye(4), s))
     time.sleep(0.2)
@@ -788,9 +792,14 @@ def test_2d_initialpose_relocalizes_to_the_6dof_pose(world, running):
     tc, rc = pose_errors(T @ world["E"], far[3])            # the camera's 6-DoF pose
     assert te < 0.25 and re < 2.5 and tc < 0.25 and rc < 2.5, (te, re, tc, rc)
     assert abs(T[2, 3]) < 0.1
-    with probe.lock:
-        st = [m for m in probe.status if "initialpose (2-D)" in m.message]
-        done = [m for m in probe.status if "yaw search" in m.message]
+    t_end = time.monotonic() + 10.0  # the request's outcome follows the pose
+    while time.monotonic() < t_end:
+        with probe.lock:
+            st = [m for m in probe.status if "initialpose (2-D)" in m.message]
+            done = [m for m in probe.status if "yaw search" in m.message]
+        if st and done:
+            break
+        time.sleep(0.1)
     assert st and done, [m.message for m in probe.status][-3:]
     assert "moved by odometry over 0.400 s" in done[-1].message and "extrinsic" in done[-1].message
     with probe.lock:
