@@ -306,6 +306,9 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
     node.destroy_node()
     ctx.try_shutdown()
     log.close()
+    import shutil
+
+    shutil.rmtree(work, ignore_errors=True)
     text = (out / "node.log").read_text()
     summary = _summary(minutes_rows, service_times, status_in, crashed, rc, "Traceback" in text, diags)
     (out / "soak.json").write_text(json.dumps({"minutes": minutes_rows, "summary": summary,

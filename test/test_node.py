@@ -1126,6 +1126,22 @@ def test_defaults_initial_pose_parameters_and_map_reload(world, ros_env, tmp_pat
         d = probe.wait_diag(lambda d: "not loaded" in d.get("_message", ""), 60.0, "the broken map", node)
         assert str(broken) in d["_message"] and d["mesh_path"] == str(other) and d["_level"] == b"\x02"
         assert node.alive()
+        # Ctrl-C in the middle of a refinement: the node exits at once and cleanly.
+        from std_srvs.srv import Trigger
+
+        assert probe.call(Trigger, f"{probe.fqn}/relocalize", Trigger.Request(), 5.0).success
+        s2 = s + 200_000_000  # (the new map reset the track: a prior to run around)
+        probe.pub_prior.publish(_pose_msg(base_T, np.diag([0.04] * 3 + [1e-3] * 3), s2))
+        time.sleep(0.2)
+        probe.pub_image.publish(_image_msg(world["rgb"][1], s2))
+        probe.wait_diag(lambda d: d["state"] == "relocalizing" and _count(d, "frames received") >= 2, 30.0,
+                        "a refinement to run", node)
+        time.sleep(1.0)
+        t = time.monotonic()
+        assert node.stop(timeout=30.0) == 0
+        assert time.monotonic() - t < 20.0
+        text = node.text()
+        assert "Traceback" not in text and "terminate called" not in text, text
     finally:
         probe.close()
         assert node.stop() == 0

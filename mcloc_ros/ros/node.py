@@ -433,7 +433,11 @@ class MclocNode(LifecycleNodeMixin, Node):
         if w is not None and w.is_alive() and w is not threading.current_thread():
             w.join(timeout=join_timeout_s)
             if w.is_alive():
-                self.get_logger().warning(f"the worker is still in a refinement after {join_timeout_s:g} s; not waiting")
+                msg = f"the worker is still in a refinement after {join_timeout_s:g} s; not waiting"
+                if self.context.ok():
+                    self.get_logger().warning(msg)
+                else:  # after Ctrl-C the log's rosout publisher is gone
+                    print(f"[mcloc_node] {msg}", file=sys.stderr)
         self._worker = None
         for e in self._entities:
             try:
@@ -1117,9 +1121,16 @@ def main(args: list[str] | None = None) -> int:
     finally:
         if executor is not None:
             executor.shutdown(timeout_sec=5.0)
+        worker = node._worker if node is not None else None
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        if worker is not None and worker.is_alive():
+            # A refinement cannot be interrupted, and native threads (torch, GL) still running
+            # at interpreter exit abort the process: leave at once (the pose was saved).
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
     return 0
 
 
