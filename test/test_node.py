@@ -44,15 +44,12 @@ TOLERANCE_S = 0.5      # transform_tolerance of the street node
 ROOT = Path(__file__).resolve().parents[1]
 
 FAST = {
-    "tracking.stages.0.steps": 2, "tracking.stages.1.steps": 3, "tracking.beams": 1,
-    "tracking.stages.0.kept_per_beam": 1, "tracking.stages.0.new_per_kept": 6,
-    "tracking.stages.1.new_per_kept": 6, "tracking.stages.1.short_side_px": 120,
+    "tracking.stages.0.steps": 3, "tracking.stages.1.steps": 3, "tracking.beams": 1,
+    "tracking.stages.0.candidates_per_beam": 6, "tracking.stages.1.candidates_per_beam": 6,
+    "tracking.stages.1.short_side_px": 120,
     "standalone.stages.0.steps": 5, "standalone.stages.1.steps": 3, "standalone.stages.2.steps": 3,
-    "standalone.beams": 1, "standalone.stages.0.restart_every": 0,
-    "standalone.stages.0.new_per_kept": 6, "standalone.stages.1.new_per_kept": 6,
-    "standalone.stages.2.new_per_kept": 6, "standalone.stages.2.short_side_px": 120,
-    # With 5 to 11 steps in all, judge convergence on the last 2 steps (the presets use 5 of 16+).
-    "tracking.converge_window_steps": 2, "standalone.converge_window_steps": 2,
+    "standalone.beams": 1, "standalone.stages.0.candidates_per_beam": 6, "standalone.stages.1.candidates_per_beam": 6,
+    "standalone.stages.2.candidates_per_beam": 6, "standalone.stages.2.short_side_px": 120,
 }
 
 
@@ -1040,9 +1037,12 @@ def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
         assert probe.set_param("mesh_path", str(world["mesh"])).successful
         assert probe.change_state("configure") and probe.change_state("activate")
         assert probe.get_state() == "active"
-        # The refine preset's keys replaced the tracking preset's (one stage instead of two).
+        # The refine preset's keys replaced the tracking preset's.
+        from mcloc_ros.presets import get_preset
+
         names = probe.call(ListParameters, f"{NODE_}/list_parameters", ListParameters.Request(), 20.0).result.names
-        assert "tracking.stages.0.level" in names and "tracking.stages.1.level" not in names
+        assert {n for n in names if n.startswith("tracking.")} == {f"tracking.{k}" for k in get_preset("refine").to_flat()}
+        assert get_preset("refine").to_flat() != get_preset("tracking").to_flat()
         # Run time: refiner keys are validated; configure-time parameters are refused while active.
         assert probe.set_param("tracking.stages.0.steps", 4).successful
         bad = probe.set_param("tracking.stages.0.level", "bogus")

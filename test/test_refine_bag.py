@@ -10,10 +10,9 @@ from mcloc_ros.cli import main as cli_main
 N = 4
 TINY = [
     "tracking.stages.0.steps=2", "tracking.stages.1.steps=3", "tracking.beams=1",
-    "tracking.stages.0.kept_per_beam=1", "tracking.stages.1.short_side_px=120",
-    "tracking.converge_window_steps=2",
+    "tracking.stages.0.candidates_per_beam=6", "tracking.stages.1.short_side_px=120",
     "standalone.stages.0.steps=5", "standalone.stages.1.steps=3", "standalone.stages.2.steps=3",
-    "standalone.beams=1", "standalone.stages.2.short_side_px=120", "standalone.converge_window_steps=2",
+    "standalone.beams=1", "standalone.stages.2.short_side_px=120",
 ]
 
 
