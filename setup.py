@@ -46,6 +46,8 @@ setup(
             "ros-kilted-nav-msgs",
             "ros-kilted-diagnostic-msgs",
             "ros-kilted-rmw-fastrtps-cpp",
+            "ros-kilted-lifecycle-msgs",
+            "ros-kilted-rosgraph-msgs",
         ],
         "mesh": ["open3d-cpu>=0.18"],
         "test": ["pytest>=7"],
@@ -59,7 +61,7 @@ setup(
     entry_points={
         "console_scripts": [
             "mcloc = mcloc_ros.cli:main",
-            "mcloc_node = mcloc_ros.node:main",
+            "mcloc_node = mcloc_ros.ros.node:main",
         ],
     },
 )
