@@ -172,10 +172,10 @@ PRESETS: dict[str, RefinerConf] = {
     # features first for a wide basin, then mid, then fine at twice the working resolution.
     "standalone": RefinerConf(
         stages=(
-            StageConf(steps=20, level="coarse", short_side_px=120, candidates_per_beam=12, widen_factor=1.0,
+            StageConf(steps=20, level="coarse", extra_levels="mid", short_side_px=120, candidates_per_beam=12,
                       min_steps=5, stop_spread_px=1.5),
-            StageConf(steps=15, level="mid", short_side_px=120, candidates_per_beam=12, widen_factor=2.0,
-                      start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
+            StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
+                      widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
         ),
@@ -184,8 +184,8 @@ PRESETS: dict[str, RefinerConf] = {
     # Prior from odometry between consecutive frames: centimetres to decimetres.
     "tracking": RefinerConf(
         stages=(
-            StageConf(steps=8, level="mid", short_side_px=120, candidates_per_beam=12, min_steps=3,
-                      stop_spread_px=0.75),
+            StageConf(steps=8, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
+                      min_steps=3, stop_spread_px=0.75),
             StageConf(steps=8, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       min_steps=3, stop_spread_px=0.75),
         ),
@@ -194,8 +194,8 @@ PRESETS: dict[str, RefinerConf] = {
     # Post-processing of an accurate pose (e.g. from a structure-based localizer).
     "refine": RefinerConf(
         stages=(
-            StageConf(steps=6, level="mid", short_side_px=120, candidates_per_beam=12, min_steps=3,
-                      stop_spread_px=0.75),
+            StageConf(steps=6, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
+                      min_steps=3, stop_spread_px=0.75),
             StageConf(steps=6, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       min_steps=3, stop_spread_px=0.75),
         ),
