@@ -86,7 +86,6 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
     from mcloc_ros.geometry import Camera, invert_pose, make_pose, pose_errors, pose_to_pq
     from mcloc_ros.render import Renderer
     from mcloc_ros.ros import conversions as cv
-    from mcloc_ros.tracker import cam_to_base
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

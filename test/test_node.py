@@ -1001,7 +1001,6 @@ def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
     (prior_tolerance_s:=1, an integer YAML list for base_from_cam), image_transport:=theora,
     a missing mesh. Each is named in the log and on /diagnostics, configure fails, the node
     stays up; fixed over set_parameters it configures. No traceback at any point."""
-    import yaml
 
     from rcl_interfaces.msg import ParameterType
     from rcl_interfaces.srv import ListParameters

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..geometry import invert_pose, offset_poses, pose_errors, rotvec_to_matrix, up_vector
 from ..metrics import THRESHOLDS, summarize_errors, summarize_set
-from ..presets import RefinerConf, get_preset
+from ..presets import RefinerConf, StageConf, get_preset
 from ..queries import load_image
 from ..refiner import Refiner, feature_distance, resize_image
 from ..tools.make_queries import prior_covariance
@@ -123,33 +123,13 @@ class PhotometricExtractor:
         return torch.cat([torch.cos(a), torch.sin(a)], dim=1)
 
 
-def _fields(obj) -> set[str]:
-    import dataclasses
-
-    return {f.name for f in dataclasses.fields(obj)}
-
-
-def _stage_candidates(conf: RefinerConf, i: int, n: int) -> dict[str, Any]:
-    """Flat keys giving stage i ``n`` candidates per beam and step (one elite per beam), in
-    whichever form the presets have: ``candidates_per_beam`` or ``kept_per_beam`` x
-    ``new_per_kept``."""
-    names = _fields(conf.stages[i])
-    if "candidates_per_beam" in names:
-        return {f"stages.{i}.candidates_per_beam": max(4, int(n))}
-    return {f"stages.{i}.kept_per_beam": 1, f"stages.{i}.new_per_kept": int(n)}
-
-
 def _cap(conf: RefinerConf, short_side_px: int, steps_scale: float) -> RefinerConf:
     upd: dict[str, Any] = {}
     for i, st in enumerate(conf.stages):
-        names = _fields(st)
         steps = max(1, int(round(st.steps * steps_scale)))
         upd[f"stages.{i}.short_side_px"] = min(st.short_side_px, short_side_px)
         upd[f"stages.{i}.steps"] = steps
-        if "min_steps" in names:
-            upd[f"stages.{i}.min_steps"] = min(st.min_steps, steps)
-        if getattr(st, "restart_every", 0):
-            upd[f"stages.{i}.restart_every"] = max(1, int(round(st.restart_every * steps_scale)))
+        upd[f"stages.{i}.min_steps"] = min(st.min_steps, steps)
     return conf.replace_flat(upd)
 
 
@@ -160,21 +140,15 @@ def scaled_preset(name: str, bc: BenchConf) -> RefinerConf:
 
 def bench_schedule(bc: BenchConf, beams: int | None = None) -> RefinerConf:
     """The convergence / ablation schedule: the standalone preset's three stages (coarse,
-    mid, fine) with ``bc.conv_steps`` steps, one elite per beam, ``conv_new_per_kept`` new
-    candidates each, at ``bc.short_side_px``."""
+    mid, fine) with ``bc.conv_steps`` steps and ``conv_new_per_kept`` candidates per beam and
+    step, at ``bc.short_side_px``."""
     base = get_preset("standalone")
     upd: dict[str, Any] = {"beams": int(beams or bc.conv_beams)}
-    if "pool_every" in _fields(base):
-        upd["pool_every"] = max(2, sum(bc.conv_steps) // 3)
     for i, n in enumerate(bc.conv_steps):
         upd[f"stages.{i}.steps"] = int(n)
         upd[f"stages.{i}.short_side_px"] = bc.short_side_px
-        upd.update(_stage_candidates(base, i, bc.conv_new_per_kept))
-        names = _fields(base.stages[i])
-        if "restart_every" in names:
-            upd[f"stages.{i}.restart_every"] = 0
-        if "min_steps" in names:
-            upd[f"stages.{i}.min_steps"] = min(base.stages[i].min_steps, int(n))
+        upd[f"stages.{i}.candidates_per_beam"] = max(4, int(bc.conv_new_per_kept))
+        upd[f"stages.{i}.min_steps"] = min(base.stages[i].min_steps, int(n))
     return base.replace_flat(upd)
 
 
@@ -342,13 +316,15 @@ def run_cost(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Calla
     score / rest; one 2-step mid-level stage per measurement."""
     q = scene.queries[0]
     img = load_image(q.image, q.camera)
-    base = get_preset("refine")
     steps = 2
 
+    def one_stage(n_steps: int, candidates: int, short: int) -> RefinerConf:
+        return RefinerConf(stages=(StageConf(steps=n_steps, level="mid", short_side_px=short,
+                                             candidates_per_beam=max(4, int(candidates)), min_steps=n_steps),),
+                           beams=1)
+
     def measure(new: int, short: int) -> dict:
-        conf = base.replace_flat({"beams": 1, "stages.0.steps": steps, **_stage_candidates(base, 0, new),
-                                  "stages.0.short_side_px": short, "stages.0.level": "mid",
-                                  **({"stages.0.min_steps": steps} if "min_steps" in _fields(base.stages[0]) else {})})
+        conf = one_stage(steps, new, short)
         acc = {k: 0.0 for k in ("render", "features", "score", "other", "total")}
         n = 0
         for rep in range(bc.cost_repeats):
@@ -362,10 +338,7 @@ def run_cost(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress: Calla
 
     # Warm-up at every resolution (first calls pay for allocations and lazy initialisation).
     for s in bc.res_list:
-        refiner.refine(img, q.camera, scene.initial[0], base.replace_flat(
-            {"beams": 1, "stages.0.steps": 1, **_stage_candidates(base, 0, 2),
-             "stages.0.short_side_px": s, "stages.0.level": "mid",
-             **({"stages.0.min_steps": 1} if "min_steps" in _fields(base.stages[0]) else {})}), seed=0, up=scene.up)
+        refiner.refine(img, q.camera, scene.initial[0], one_stage(1, 4, s), seed=0, up=scene.up)
     cand = {str(c): measure(c, bc.short_side_px) for c in bc.cand_list}
     res = {}
     for s in bc.res_list:

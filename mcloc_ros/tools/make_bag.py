@@ -150,7 +150,7 @@ def camera_path(
     cov = np.cov((h2 - mean).T) if len(h2) > 2 else np.eye(2)
     evals, evecs = np.linalg.eigh(cov)
     major, minor = evecs[:, 1], evecs[:, 0]
-    sd_major, sd_minor = np.sqrt(max(evals[1], 1e-6)), np.sqrt(max(evals[0], 1e-6))
+    sd_minor = np.sqrt(max(evals[0], 1e-6))
     length = speed_mps * duration_s
     yaw_amp, yaw_period = np.deg2rad(6.0), 7.0
     yaw_phase = rng.uniform(0, 2 * np.pi)
