@@ -96,10 +96,11 @@ class RefinerConf:
     sigma_max: float = 3.0            # largest noise, in units of the start uncertainty
     step_damping: float = 0.5         # damping of the noise's success-rule adaptation (smaller: faster)
     pivot_search: bool = True         # centre steps turn the camera to keep the scene's centre in view
-    cov_window_steps: int = 15        # the last N steps' candidates of the last stage fit the score landscape
-    cov_temperature: float = 1.0      # covariance = temperature * fit noise * inverse curvature (calibrated)
-    cov_floor_trans_m: float = 0.01   # std floor added to the covariance (the map's own accuracy)
-    cov_floor_rot_deg: float = 0.2
+    restart_lost_beams: bool = False  # at stage ends, restart beams far worse than the winner from its pose
+    cov_image_sigma_deg: float = 0.25  # image-space accuracy of a match on a real mesh (angle): the covariance
+    map_accuracy_m: float = 0.01      # the map's own accuracy: a floor on the position std (and its turn at the scene's depth)
+    cov_floor_rot_deg: float = 0.05   # floor on the rotation std
+    min_coverage: float = 0.2         # converged needs the map to cover this share of the image at the result
     converge_spread_px: float = 2.0   # converged needs the winning beam's noise below this at the last stage (px)
     max_score: float = 4.0            # converged also needs score <= this (4 = any score passes)
 
@@ -113,13 +114,13 @@ class RefinerConf:
         if self.beams < 1:
             raise ConfError(f"beams: must be >= 1, got {self.beams!r}")
         for name in ("default_trans_std_m", "default_vert_std_m", "default_rot_std_deg", "min_prior_trans_std_m",
-                     "min_prior_rot_std_deg", "sigma_max", "step_damping", "cov_floor_trans_m", "cov_floor_rot_deg",
-                     "cov_temperature", "converge_spread_px"):
+                     "min_prior_rot_std_deg", "sigma_max", "step_damping", "cov_image_sigma_deg", "map_accuracy_m",
+                     "cov_floor_rot_deg", "converge_spread_px"):
             v = getattr(self, name)
             if not (v > 0 and v < 1e6):
                 raise ConfError(f"{name}: must be a finite value > 0, got {v!r}")
-        if self.cov_window_steps < 1:
-            raise ConfError(f"cov_window_steps: must be >= 1, got {self.cov_window_steps!r}")
+        if not 0.0 <= self.min_coverage < 1.0:
+            raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 
     @property
     def total_steps(self) -> int:

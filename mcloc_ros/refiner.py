@@ -22,7 +22,7 @@ from .geometry import (Camera, invert_pose, pose_residuals, up_vector, validate_
                        validate_pose)
 from .presets import RefinerConf, get_preset
 from .search import ESBeam
-from .uncertainty import fit_quadratic, landscape_covariance
+from .uncertainty import image_motion_information, image_noise_covariance
 
 __all__ = ["RefineError", "RefineResult", "Refiner", "Localizer", "feature_distance", "resize_image",
            "search_space"]
@@ -256,13 +256,18 @@ class Refiner:
             stages.append({"level": st.level, "short_side_px": st.short_side_px, "steps": step + 1,
                            "spread_px": [round(v, 3) for v in spreads],
                            "best_scores": [round(b.best_score, 5) for b in beams]})
-            if si < last:
+            if si < last and conf.restart_lost_beams:
                 stages[-1]["restarted"] = _restart_lost_beams(beams, cs)
 
         cam = camera.with_short_side(conf.stages[-1].short_side_px)
         self.last_trace = {"window": window, "scale": scale, "best": [b.best_pose for b in beams],
                            "best_scores": [b.best_score for b in beams], "depth_m": depth_m, "focal_px": cam.fx}
-        judged = _judge(conf, beams, window[-conf.cov_window_steps:], scale, cam, depth_m)
+        w = int(np.argmin([b.best_score for b in beams]))
+        t0 = time.perf_counter()
+        out = self.renderer.render(invert_pose(beams[w].best_pose[None]), cam, depth=True)
+        self._t["render"] += time.perf_counter() - t0
+        info, coverage = image_motion_information(beams[w].best_pose, out.depth[0], out.mask[0], cam.K)
+        judged = _judge(conf, beams, cs, scale, cam, depth_m, info, coverage)
         self._t["total"] = time.perf_counter() - t_start
         self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
         judged["diagnostics"].update({"stages": stages, "scene_depth_m": depth_m})
@@ -290,50 +295,51 @@ def _restart_lost_beams(beams: list[ESBeam], last_scores: np.ndarray) -> list[in
     return lost
 
 
-def _judge(conf: RefinerConf, beams: list[ESBeam], window, scale: np.ndarray, cam: Camera,
-           depth_m: float) -> dict[str, Any]:
-    """Winner, covariance, converged, reason and quality from the beams and the last stage's
-    candidates (``window``: per step (B, lam, 4, 4) poses and (B, lam) scores)."""
+def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scale: np.ndarray, cam: Camera,
+           depth_m: float, info: np.ndarray, coverage: float) -> dict[str, Any]:
+    """Winner, covariance, converged, reason and quality from the beams at the end of the
+    last stage. ``last_scores``: (B, lam) the last step's candidate scores; ``info``: (6, 6)
+    image-motion information at the winner (``uncertainty.image_motion_information``) with
+    the share ``coverage`` of the image that shows surface."""
     w = int(np.argmin([b.best_score for b in beams]))
     win = beams[w]
     best = win.best_pose.copy()
-    floor = np.diag([conf.cov_floor_trans_m ** 2] * 3 + [np.deg2rad(conf.cov_floor_rot_deg) ** 2] * 3)
-    start_cov = np.outer(scale, scale)  # the start uncertainty's variances (diagonal cap)
-    diag: dict[str, Any] = {"winner": w}
-    poses = np.concatenate([p[w] for p, *_ in window]) if window else np.zeros((0, 4, 4))
-    scores = np.concatenate([s[w] for _, s, *_ in window]) if window else np.zeros(0)
-    fit = fit_quadratic(pose_residuals(poses, best[None]), scores, np.sqrt(np.diag(win.sampling_cov())) + 1e-12)
+    diag: dict[str, Any] = {"winner": w, "coverage": coverage}
     reasons = []
-    if fit is None:
-        cov = floor + np.diag(np.diag(start_cov))
-        reasons.append("too few samples to fit the score landscape")
-    else:
-        cov = landscape_covariance(fit, conf.cov_temperature, np.diag(np.diag(start_cov))) + floor
-        diag["fit"] = {"sigma_res": fit.sigma_res, "pd": fit.pd, "n": fit.n,
-                       "curvature_eig": [float(v) for v in np.linalg.eigvalsh(fit.H)],
-                       "r_min": [float(v) for v in fit.r_min]}
-        if not fit.pd:
-            reasons.append("the score landscape does not curve up in every direction")
+    # The map's own accuracy: a floor on position, and the turn it makes at the scene's depth.
+    rot_floor = max(np.deg2rad(conf.cov_floor_rot_deg), float(np.arctan(conf.map_accuracy_m / max(depth_m, 1e-3))))
+    floor = np.diag([conf.map_accuracy_m ** 2] * 3 + [rot_floor ** 2] * 3)
+    sigma_px = float(np.tan(np.deg2rad(conf.cov_image_sigma_deg)) * cam.fx)
+    cov = image_noise_covariance(info, sigma_px, np.diag(scale ** 2)) + floor
+    if coverage < conf.min_coverage:
+        reasons.append(f"the map covers {100 * coverage:.0f} % of the image at the result "
+                       f"(< {100 * conf.min_coverage:.0f} %)")
     spread = win.spread_px(cam.fx, depth_m)
     diag["spread_px"] = spread
     if spread > conf.converge_spread_px:
         reasons.append(f"still searching: noise {spread:.2f} px > {conf.converge_spread_px} px")
-    # The other beams: agreement is evidence; a comparable minimum elsewhere is ambiguity.
+    # How much the score changes between poses the winner's noise cannot tell apart.
+    tol = float(np.median(last_scores[w]) - win.best_score)
+    diag["score_tolerance"] = tol
+    # The other beams: one that ended inside the winner's ellipsoid agrees (and its offset is
+    # evidence of the spread); one that ended outside it with a score within the tolerance is
+    # a minimum as good as the winner's elsewhere: the result is ambiguous.
     cov_inv = np.linalg.inv(cov)
-    agree, others = 1, []
-    noise = fit.sigma_res if fit is not None else 0.0
+    agree, spread_beams, others = 1, np.zeros((6, 6)), []
     for i, b in enumerate(beams):
         if i == w:
             continue
         r = pose_residuals(b.best_pose, best)
         d2 = float(r @ cov_inv @ r)
-        ds = b.best_score - win.best_score
+        ds = float(b.best_score - win.best_score)
         others.append({"d2": d2, "dscore": ds})
         if d2 <= _CHI2_6DOF_99:
             agree += 1
-        elif ds <= 2.0 * noise:
-            reasons.append(f"beam {i} found a comparable minimum {np.linalg.norm(r[:3]):.3f} m / "
-                           f"{np.rad2deg(np.linalg.norm(r[3:])):.2f} deg away (score +{ds:.4f})")
+            spread_beams += np.outer(r, r)
+        elif ds <= tol:
+            reasons.append(f"beam {i} found a minimum as good {np.linalg.norm(r[:3]):.3f} m / "
+                           f"{np.rad2deg(np.linalg.norm(r[3:])):.2f} deg away (score +{ds:.4f} <= {tol:.4f})")
+    cov = cov + spread_beams / len(beams)
     diag["beams"] = others
     score = win.best_score
     if score > conf.max_score:

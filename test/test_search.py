@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
-from mcloc_ros.geometry import apply_residuals, look_at, pose_errors, pose_residuals
+from mcloc_ros.geometry import (apply_pivot_residuals, apply_residuals, invert_pose, look_at, pose_errors,
+                                pose_residuals)
 from mcloc_ros.search import ESBeam
-from mcloc_ros.uncertainty import fit_quadratic, landscape_covariance
+from mcloc_ros.uncertainty import image_motion_information, image_noise_covariance
 
 TRUTH = look_at(np.array([1.0, 2.0, 1.5]), np.array([4.0, 1.0, 1.2]))
 SCALE = np.array([0.3, 0.3, 0.05, np.deg2rad(8.0), np.deg2rad(8.0), np.deg2rad(8.0)])
@@ -61,6 +62,33 @@ def test_tell_needs_the_last_ask():
         beam.set_population(1)
 
 
+def test_pivot_step_keeps_the_pivot_in_the_image_centre():
+    pivot = TRUTH[:3, 3] + 3.0 * TRUTH[:3, 2]
+    r = np.array([[0.4, -0.3, 0.1, 0, 0, 0], [0.0, 0.5, 0.0, 0, 0, 0]])
+    for T in apply_pivot_residuals(TRUTH, r, 3.0):
+        xc = invert_pose(T) @ np.r_[pivot, 1.0]
+        np.testing.assert_allclose(xc[:2] / xc[2], 0.0, atol=1e-9)
+    # the centre moves by the residual; the rotation part is applied after the turn
+    moved = apply_pivot_residuals(TRUTH, r, 3.0)
+    np.testing.assert_allclose(moved[:, :3, 3], TRUTH[:3, 3] + r[:, :3])
+    turned = apply_pivot_residuals(TRUTH, np.array([0, 0, 0, 0, 0, 0.2]), 3.0)
+    np.testing.assert_allclose(turned, apply_residuals(TRUTH, np.array([0, 0, 0, 0, 0, 0.2])), atol=1e-12)
+
+
+def test_pattern_moves_repeat_the_last_improving_step():
+    H = np.eye(6) * 10.0
+    far = apply_residuals(TRUTH, np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    beam = ESBeam(far, SCALE, np.eye(6), 0.3, 12, np.random.default_rng(2))
+    beam.move_to(far, float(_bowl(far[None], H)[0]))
+    c = beam.ask()
+    beam.tell(c, _bowl(c, H))
+    last = pose_residuals(beam.best_pose[None], far[None])[0]
+    c = beam.ask()
+    steps = pose_residuals(c[-3:], beam.best_pose[None])
+    for k, m in enumerate((1.0, 2.0, 4.0)):
+        np.testing.assert_allclose(steps[k], m * last, atol=1e-6)
+
+
 def test_spread_px_follows_rotation_and_depth():
     beam = ESBeam(TRUTH, np.array([0.1, 0.1, 0.1, 0.01, 0.01, 0.01]), np.eye(6), 1.0, 8, np.random.default_rng(0))
     # 0.01 rad at f = 300 px: 3 px; 0.1 m at 5 m: 0.02 rad, 6 px.
@@ -69,31 +97,44 @@ def test_spread_px_follows_rotation_and_depth():
     assert beam.spread_px(300.0, 5.0) == pytest.approx(18.0)
 
 
-def test_quadratic_fit_recovers_curvature_and_minimum():
-    rng = np.random.default_rng(3)
-    A = rng.normal(size=(6, 6))
-    H = A @ A.T + 6 * np.eye(6)
-    H = H / np.outer(SCALE, SCALE) * 1e-3  # score units per m^2 / rad^2
-    r_min = 0.1 * SCALE * rng.normal(size=6)
-    r = SCALE * rng.normal(size=(300, 6))
-    d = r - r_min
-    s = 0.7 + 0.5 * np.einsum("ni,ij,nj->n", d, H, d) + rng.normal(0, 1e-5, 300)
-    fit = fit_quadratic(r, s, SCALE)
-    assert fit.pd
-    np.testing.assert_allclose(fit.H, H, rtol=0.05, atol=1e-3 * np.abs(H).max())
-    np.testing.assert_allclose(fit.r_min, r_min, atol=0.02 * SCALE.max())
-    assert fit.sigma_res < 3e-5
-    cov = landscape_covariance(fit, 2.0, np.diag(SCALE ** 2) * 100)
-    np.testing.assert_allclose(cov, 2.0 * fit.sigma_res * np.linalg.inv(fit.H), rtol=1e-6)
-    assert fit_quadratic(r[:20], s[:20], SCALE) is None
+def _project(world_from_cam, K, X):
+    Xc = (X - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]
+    return np.stack([K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2], K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]], 1)
 
 
-def test_landscape_covariance_caps_flat_directions():
-    r = SCALE * np.random.default_rng(4).normal(size=(200, 6))
-    s = 1.0 + 0.5 * 100.0 * (r[:, 0] / SCALE[0]) ** 2 - 0.5 * (r[:, 1] / SCALE[1]) ** 2  # curves down in y
-    fit = fit_quadratic(r, s, SCALE)
-    assert not fit.pd
+def test_image_motion_information_predicts_the_pixel_motion_of_a_pose_offset():
+    # A tilted plane 2-4 m in front of the camera; depth rendered analytically.
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    h, w = 120, 160
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    z = 2.0 + 2.0 * u / w
+    mask = np.ones((h, w), bool)
+    mask[:, :40] = False  # a hole: a quarter of the image shows nothing
+    z[~mask] = 0
+    M, coverage = image_motion_information(TRUTH, z, mask, K, stride=2)
+    assert coverage == pytest.approx(0.75)
+    vs, us = np.nonzero(mask[::2, ::2])
+    us, vs = us * 2.0, vs * 2.0
+    zz = z[::2, ::2][mask[::2, ::2]]
+    Xc = np.stack([(us - K[0, 2]) / K[0, 0] * zz, (vs - K[1, 2]) / K[1, 1] * zz, zz], 1)
+    X = Xc @ TRUTH[:3, :3].T + TRUTH[:3, 3]
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        r = rng.normal(size=6) * np.array([0.01, 0.01, 0.01, 0.002, 0.002, 0.002])
+        moved = _project(apply_residuals(TRUTH, r), K, X) - _project(TRUTH, K, X)
+        rms_all = np.sqrt(np.sum(moved ** 2) / (mask[::2, ::2].size))  # holes move nothing
+        assert np.sqrt(r @ M @ r) == pytest.approx(rms_all, rel=0.02)
+    # sigma px of image noise -> covariance whose principal directions each move the image by sigma
+    cov = image_noise_covariance(M, 1.5, np.eye(6))
+    ev, V = np.linalg.eigh(cov)
+    for k in range(6):
+        r = V[:, k] * np.sqrt(ev[k])
+        assert np.sqrt(r @ M @ r) == pytest.approx(1.5, rel=1e-6)
+
+
+def test_image_noise_covariance_caps_what_the_view_does_not_constrain():
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    M, coverage = image_motion_information(TRUTH, np.zeros((120, 160)), np.zeros((120, 160), bool), K)
+    assert coverage == 0.0 and np.all(M == 0)
     cap = np.diag(SCALE ** 2)
-    cov = landscape_covariance(fit, 1.0, cap)
-    assert np.all(np.linalg.eigvalsh(cov) > 0)
-    assert cov[1, 1] == pytest.approx(cap[1, 1], rel=0.05)
+    np.testing.assert_allclose(image_noise_covariance(M, 1.0, cap), cap, atol=1e-12)
