@@ -563,10 +563,11 @@ class FeatureExtractor:
         for level in levels:
             self._check_level(level)
         images = self._as_tensor(images)
-        s = max(self.stride(level) for level in levels)
+        deepest = max(levels, key=self.stride)
+        s = self.stride(deepest)
         if images.shape[1] < s or images.shape[2] < s:
             raise FeatureError(f"images of {images.shape[2]}x{images.shape[1]} px are smaller than "
-                               f"the stride {s} of levels {levels}")
+                               f"the {deepest!r} stride {s}")
         multi = getattr(self._net, "forward_levels", None)
         out: dict[str, torch.Tensor] = {}
         with torch.inference_mode():

@@ -122,6 +122,10 @@ class PhotometricExtractor:
         a = g * (np.pi / 2)
         return torch.cat([torch.cos(a), torch.sin(a)], dim=1)
 
+    def extract_levels(self, images, levels: tuple[str, ...]):
+        """Level -> features, like FeatureExtractor.extract_levels."""
+        return {lv: self.extract(images, lv) for lv in dict.fromkeys(levels)}
+
 
 def _cap(conf: RefinerConf, short_side_px: int, steps_scale: float) -> RefinerConf:
     upd: dict[str, Any] = {}
