@@ -95,6 +95,8 @@ class RefinerConf:
     min_prior_rot_std_deg: float = 0.5   # floor of a prior covariance's rotation std
     sigma_max: float = 3.0            # largest noise, in units of the start uncertainty
     step_damping: float = 0.5         # damping of the noise's success-rule adaptation (smaller: faster)
+    search_gate_chi2: float = 0.0     # candidates beyond this Mahalanobis distance^2 from the start under the
+                                      # start uncertainty are not scored (0: no gate; 22.46: 99.9 % of 6 dof)
     pivot_search: bool = True         # centre steps turn the camera to keep the scene's centre in view
     restart_lost_beams: bool = False  # at stage ends, restart beams far worse than the winner from its pose
     cov_image_sigma_deg: float = 0.25  # image-space accuracy of a match on a real mesh (angle): the covariance
@@ -119,6 +121,8 @@ class RefinerConf:
             v = getattr(self, name)
             if not (v > 0 and v < 1e6):
                 raise ConfError(f"{name}: must be a finite value > 0, got {v!r}")
+        if not 0.0 <= self.search_gate_chi2 < 1e6:
+            raise ConfError(f"search_gate_chi2: must be a finite value >= 0, got {self.search_gate_chi2!r}")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 

@@ -202,6 +202,7 @@ class Refiner:
         T0 = _check_inputs(image, camera, world_from_cam_init, prior_cov)
         up_v = up_vector(up) if isinstance(up, str) else np.asarray(up, dtype=float)
         scale, corr = search_space(conf, prior_cov, up_v)
+        gate_inv = np.linalg.inv(corr * np.outer(scale, scale))
         rng = np.random.default_rng(seed)
         self._t = dict.fromkeys(TIMING_KEYS, 0.0)
         self._n = 0
@@ -218,6 +219,7 @@ class Refiner:
         window: list[tuple[np.ndarray, np.ndarray]] = []  # per step: (B, lam, 4, 4) poses, (B, lam) scores
         initial_score = float("nan")
         steps_run = 0
+        gated = 0  # candidates outside the prior gate (not rendered)
 
         for si, st in enumerate(conf.stages):
             cam = camera.with_short_side(st.short_side_px)
@@ -243,7 +245,15 @@ class Refiner:
                 centres = np.stack([b.best_pose for b in beams])
                 covs = np.stack([b.sampling_cov() for b in beams])
                 cands = np.stack([b.ask() for b in beams])  # (B, lam, 4, 4)
-                cs = self._score(cands.reshape(-1, 4, 4), cam, query).reshape(len(beams), -1)
+                flat = cands.reshape(-1, 4, 4)
+                # The prior gate: a candidate outside the start uncertainty's region is not a
+                # pose the prior allows; it is not rendered and never wins.
+                inside = _inside_gate(flat, T0, gate_inv, conf.search_gate_chi2)
+                cs = np.full(len(flat), np.inf)
+                gated += int(len(flat) - inside.sum())
+                if inside.any():
+                    cs[inside] = self._score(flat[inside], cam, query)
+                cs = cs.reshape(len(beams), -1)
                 for b, c, sc in zip(beams, cands, cs):
                     b.tell(c, sc)
                 steps_run += 1
@@ -270,7 +280,7 @@ class Refiner:
         judged = _judge(conf, beams, cs, scale, cam, depth_m, info, coverage)
         self._t["total"] = time.perf_counter() - t_start
         self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
-        judged["diagnostics"].update({"stages": stages, "scene_depth_m": depth_m})
+        judged["diagnostics"].update({"stages": stages, "scene_depth_m": depth_m, "gated": gated})
         return RefineResult(
             world_from_cam=judged["pose"], covariance=judged["cov"], score=judged["score"],
             initial_score=initial_score, converged=judged["converged"], steps=steps_run, n_candidates=self._n,
@@ -293,6 +303,15 @@ def _restart_lost_beams(beams: list[ESBeam], last_scores: np.ndarray) -> list[in
         b.move_to(win.best_pose, win.best_score)
         b.C, b.sigma = win.C.copy(), win.sigma
     return lost
+
+
+def _inside_gate(poses: np.ndarray, T0: np.ndarray, cov_inv: np.ndarray, chi2: float) -> np.ndarray:
+    """(N,) bool: the poses whose residuals about ``T0`` have a Mahalanobis distance squared
+    under the start uncertainty (inverse ``cov_inv``) of at most ``chi2`` (0: no gate)."""
+    if chi2 <= 0:
+        return np.ones(len(poses), dtype=bool)
+    r = pose_residuals(poses, T0)
+    return np.einsum("ni,ij,nj->n", r, cov_inv, r) <= chi2
 
 
 def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scale: np.ndarray, cam: Camera,
@@ -319,7 +338,8 @@ def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scal
     if spread > conf.converge_spread_px:
         reasons.append(f"still searching: noise {spread:.2f} px > {conf.converge_spread_px} px")
     # How much the score changes between poses the winner's noise cannot tell apart.
-    tol = float(np.median(last_scores[w]) - win.best_score)
+    finite = last_scores[w][np.isfinite(last_scores[w])]
+    tol = float(np.median(finite) - win.best_score) if len(finite) else 0.0
     diag["score_tolerance"] = tol
     # The other beams: one that ended inside the winner's ellipsoid agrees (and its offset is
     # evidence of the spread); one that ended outside it with a score within the tolerance is
