@@ -138,3 +138,18 @@ def test_image_noise_covariance_caps_what_the_view_does_not_constrain():
     assert coverage == 0.0 and np.all(M == 0)
     cap = np.diag(SCALE ** 2)
     np.testing.assert_allclose(image_noise_covariance(M, 1.0, cap), cap, atol=1e-12)
+
+
+def test_prior_gate_keeps_the_poses_the_start_uncertainty_allows():
+    from mcloc_ros.refiner import _inside_gate
+
+    T0 = np.eye(4)
+    cov = np.diag([0.5 ** 2, 0.5 ** 2, 0.1 ** 2] + [np.deg2rad(15.0) ** 2] * 3)
+    inv = np.linalg.inv(cov)
+    r = np.array([[0.3, 0.0, 0.0, 0.0, 0.0, 0.0],             # 0.6 sigma: inside
+                  [0.0, 0.0, 0.5, 0.0, 0.0, 0.0],             # 5 sigma vertically: d2 25 > 22.46
+                  [0.0, 0.0, 0.0, 0.0, np.deg2rad(60.0), 0.0],  # 4 sigma in rotation: d2 16: inside
+                  [0.0, 0.0, 0.0, 0.0, np.deg2rad(75.0), 0.0]])  # 5 sigma: outside
+    poses = apply_residuals(T0, r)
+    np.testing.assert_array_equal(_inside_gate(poses, T0, inv, 22.46), [True, False, True, False])
+    assert _inside_gate(poses, T0, inv, 0.0).all()  # 0: no gate
