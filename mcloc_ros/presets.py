@@ -186,25 +186,29 @@ PRESETS: dict[str, RefinerConf] = {
         ),
         beams=3,
     ),
-    # Prior from odometry between consecutive frames: centimetres to decimetres.
+    # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
+    # the search was still descending when its budget ended (synthetic room from 0.1 m / 2 deg:
+    # none of 5 converged); the early stop ends a stage as soon as it has settled.
     "tracking": RefinerConf(
         stages=(
-            StageConf(steps=8, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
+            StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
                       min_steps=3, stop_spread_px=0.75),
-            StageConf(steps=8, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
+            StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       min_steps=3, stop_spread_px=0.75),
         ),
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     ),
-    # Post-processing of an accurate pose (e.g. from a structure-based localizer).
+    # Post-processing of a good pose (a structure-based localizer, a tracked pose): up to about
+    # 0.1 m / 5 deg off. At 6 + 6 steps and 2.5 deg none of 8 TUM queries from 0.1 m / 5 deg
+    # converged (the noise was still growing).
     "refine": RefinerConf(
         stages=(
-            StageConf(steps=6, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
+            StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
                       min_steps=3, stop_spread_px=0.75),
-            StageConf(steps=6, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
+            StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       min_steps=3, stop_spread_px=0.75),
         ),
-        beams=1, default_trans_std_m=0.05, default_vert_std_m=0.02, default_rot_std_deg=2.5,
+        beams=1, default_trans_std_m=0.1, default_vert_std_m=0.05, default_rot_std_deg=5.0,
     ),
 }
 

@@ -20,7 +20,7 @@ def room(tmp_path_factory):
 def test_refine_writes_the_documented_results_file(room, tmp_path):
     out = tmp_path / "results.json"
     args = ["refine", "--mesh", str(room / "mesh.glb"), "--queries", str(room / "queries.json"), "--out", str(out),
-            "--preset", "refine", "--set", "stages.0.steps=3"]
+            "--preset", "refine", "--set", "stages.0.steps=3", "--set", "stages.1.steps=3"]
     assert cli.main(args) == 0
     data = json.loads(out.read_text())
     assert data["preset"] == "refine" and data["config"]["stages.0.steps"] == 3
@@ -35,7 +35,7 @@ def test_refine_writes_the_documented_results_file(room, tmp_path):
         C = np.array(r["covariance"]).reshape(6, 6)
         np.testing.assert_allclose(C, C.T)
         assert np.linalg.eigvalsh(C).min() > 0
-        assert isinstance(r["converged"], bool) and r["steps"] == 3 and r["seconds"] > 0
+        assert isinstance(r["converged"], bool) and r["steps"] == 6 and r["seconds"] > 0  # 3 + 3: min_steps is 3
         assert set(r["timings"]) == {"render", "features", "score", "other", "total"}
         t, rot = pose_errors(refined, q.gt_world_from_cam)
         assert r["errors"]["trans_m"] == pytest.approx(float(t))
@@ -76,9 +76,17 @@ def test_demo_runs_and_improves(tmp_path):
     s = demo.main(tmp_path / "demo", kind="room", n_queries=1, preset="tracking", init_trans_m=0.1,
                   init_rot_deg=2.0)
     assert s["median_trans_before_m"] == pytest.approx(0.1)
-    assert s["median_trans_after_m"] < s["median_trans_before_m"]
     assert (tmp_path / "demo" / "results.json").is_file()
-    # an earlier demo's folder is replaced; any other folder is left alone
+    assert s["median_trans_after_m"] < s["median_trans_before_m"]
+
+
+def test_demo_replaces_only_its_own_folder(tmp_path):
+    from mcloc_ros.tools import demo
+
+    s = demo.main(tmp_path / "demo", kind="room", n_queries=1, preset="refine", init_trans_m=0.1,
+                  init_rot_deg=2.0)
+    assert s["median_trans_before_m"] == pytest.approx(0.1) and (tmp_path / "demo" / "results.json").is_file()
+    # a folder that is not an earlier demo's is left alone
     other = tmp_path / "precious"
     other.mkdir()
     (other / "keep.txt").write_text("x")

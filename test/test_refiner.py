@@ -78,7 +78,7 @@ def test_result_is_typed_deterministic_and_spd(street, localizer):
     # elitism: within the last stage (one level), the best score never gets worse
     last = a.history[-3:]
     assert all(x >= y for x, y in zip(last, last[1:]))
-    assert a.score == min(a.diagnostics["stages"][-1]["best_scores"])
+    assert a.score == pytest.approx(min(a.diagnostics["stages"][-1]["best_scores"]), abs=1e-5)  # rounded there
     assert 0.0 < a.quality <= 1.0
     c = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=4)
     assert not np.array_equal(c.world_from_cam, a.world_from_cam)
