@@ -8,11 +8,14 @@ import pytest
 from mcloc_ros.cli import main as cli_main
 
 N = 4
+# One beam, the last stage at 120 px and 8 candidates a step; the step budgets stay the
+# presets' own (the early stop ends a stage once the search has settled, and a result counts
+# as converged only then).
 TINY = [
-    "tracking.stages.0.steps=2", "tracking.stages.1.steps=3", "tracking.beams=1",
-    "tracking.stages.0.candidates_per_beam=6", "tracking.stages.1.short_side_px=120",
-    "standalone.stages.0.steps=5", "standalone.stages.1.steps=3", "standalone.stages.2.steps=3",
-    "standalone.beams=1", "standalone.stages.2.short_side_px=120",
+    "tracking.beams=1", "tracking.stages.0.candidates_per_beam=8", "tracking.stages.1.candidates_per_beam=8",
+    "tracking.stages.1.short_side_px=120",
+    "standalone.beams=1", "standalone.stages.0.candidates_per_beam=8", "standalone.stages.1.candidates_per_beam=8",
+    "standalone.stages.2.candidates_per_beam=8", "standalone.stages.2.short_side_px=120",
 ]
 
 

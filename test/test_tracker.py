@@ -133,11 +133,14 @@ def test_build_refiner_confs_roles():
 
 
 # ----------------------------------------------------------------------------- with the real refiner
+# Fewer candidates and beams and the last stages at 120 px; the step budgets stay the presets'
+# own (a stage ends early once its search has settled, and only a settled search converges).
 FAST = {
-    "standalone.stages.0.steps": 6, "standalone.stages.1.steps": 4, "standalone.stages.2.steps": 4,
     "standalone.beams": 2, "standalone.stages.2.short_side_px": 120,
-    "tracking.stages.0.steps": 4, "tracking.stages.1.steps": 4, "tracking.beams": 1,
-    "tracking.stages.1.short_side_px": 120,
+    "standalone.stages.0.candidates_per_beam": 8, "standalone.stages.1.candidates_per_beam": 8,
+    "standalone.stages.2.candidates_per_beam": 8,
+    "tracking.beams": 1, "tracking.stages.1.short_side_px": 120,
+    "tracking.stages.0.candidates_per_beam": 8, "tracking.stages.1.candidates_per_beam": 8,
 }
 
 
