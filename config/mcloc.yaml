@@ -93,6 +93,7 @@
     tracking.cov_floor_rot_deg: 0.05  # refiner setting cov_floor_rot_deg of the tracking preset (tracking)
     tracking.min_coverage: 0.2  # refiner setting min_coverage of the tracking preset (tracking)
     tracking.converge_spread_px: 2.0  # refiner setting converge_spread_px of the tracking preset (tracking)
+    tracking.max_prior_chi2: 22.46  # refiner setting max_prior_chi2 of the tracking preset (tracking)
     tracking.max_score: 4.0  # refiner setting max_score of the tracking preset (tracking)
     standalone.stages.0.steps: 20  # refiner setting stages.0.steps of the standalone preset (standalone)
     standalone.stages.0.level: "coarse"  # refiner setting stages.0.level of the standalone preset (standalone)
@@ -137,4 +138,5 @@
     standalone.cov_floor_rot_deg: 0.05  # refiner setting cov_floor_rot_deg of the standalone preset (standalone)
     standalone.min_coverage: 0.2  # refiner setting min_coverage of the standalone preset (standalone)
     standalone.converge_spread_px: 2.0  # refiner setting converge_spread_px of the standalone preset (standalone)
+    standalone.max_prior_chi2: 22.46  # refiner setting max_prior_chi2 of the standalone preset (standalone)
     standalone.max_score: 4.0  # refiner setting max_score of the standalone preset (standalone)

@@ -104,6 +104,8 @@ class RefinerConf:
     cov_floor_rot_deg: float = 0.05   # floor on the rotation std
     min_coverage: float = 0.2         # converged needs the map to cover this share of the image at the result
     converge_spread_px: float = 2.0   # converged needs the winning beam's noise below this at the last stage (px)
+    max_prior_chi2: float = 22.46     # converged needs the result within this Mahalanobis distance^2 of the start
+                                      # under the start uncertainty (22.46: 99.9 % of 6 dof; 0: no check)
     max_score: float = 4.0            # converged also needs score <= this (4 = any score passes)
 
     def __post_init__(self) -> None:
@@ -121,8 +123,10 @@ class RefinerConf:
             v = getattr(self, name)
             if not (v > 0 and v < 1e6):
                 raise ConfError(f"{name}: must be a finite value > 0, got {v!r}")
-        if not 0.0 <= self.search_gate_chi2 < 1e6:
-            raise ConfError(f"search_gate_chi2: must be a finite value >= 0, got {self.search_gate_chi2!r}")
+        for name in ("search_gate_chi2", "max_prior_chi2"):
+            v = getattr(self, name)
+            if not 0.0 <= v < 1e6:
+                raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 

@@ -278,6 +278,15 @@ class Refiner:
         self._t["render"] += time.perf_counter() - t0
         info, coverage = image_motion_information(beams[w].best_pose, out.depth[0], out.mask[0], cam.K)
         judged = _judge(conf, beams, cs, scale, cam, depth_m, info, coverage)
+        # A result the start uncertainty does not allow is a run-away, not a refinement.
+        r0 = pose_residuals(judged["pose"], T0)
+        prior_d2 = float(r0 @ gate_inv @ r0)
+        judged["diagnostics"]["prior_d2"] = prior_d2
+        if conf.max_prior_chi2 > 0 and prior_d2 > conf.max_prior_chi2:
+            judged["converged"] = False
+            judged["reason"] = "; ".join(v for v in (judged["reason"], (
+                f"the result lies outside the start uncertainty: Mahalanobis distance^2 {prior_d2:.1f} > "
+                f"{conf.max_prior_chi2}")) if v)
         self._t["total"] = time.perf_counter() - t_start
         self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
         judged["diagnostics"].update({"stages": stages, "scene_depth_m": depth_m, "gated": gated})

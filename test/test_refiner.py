@@ -84,6 +84,20 @@ def test_result_is_typed_deterministic_and_spd(street, localizer):
     assert not np.array_equal(c.world_from_cam, a.world_from_cam)
 
 
+def test_result_outside_the_start_uncertainty_is_not_converged(street, localizer):
+    _, queries = street
+    q = queries[0]
+    image = load_image(q.image, q.camera)
+    conf = _quick(get_preset("standalone"))
+    a = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
+    d2 = a.diagnostics["prior_d2"]
+    assert d2 > 0 and "outside the start uncertainty" not in a.reason
+    # The same search, judged with a bound below the distance it moved: not converged, and why.
+    b = localizer.refine(image, q.camera, q.world_from_cam, conf.replace_flat({"max_prior_chi2": 0.5 * d2}), seed=3)
+    np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
+    assert not b.converged and f"Mahalanobis distance^2 {d2:.1f} > {0.5 * d2}" in b.reason
+
+
 def test_true_pose_scores_best_and_refine_preset_stays(street, localizer):
     _, queries = street
     q = queries[1]
