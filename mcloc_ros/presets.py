@@ -88,7 +88,6 @@ class RefinerConf:
 
     stages: tuple[StageConf, ...] = field(default_factory=lambda: (StageConf(),))
     beams: int = 3                    # independent beams (multi-hypothesis)
-    scatter_candidates: int = 0       # draws from the start uncertainty scored first; the beams start at the best
     default_trans_std_m: float = 0.5  # start uncertainty without a prior covariance (per horizontal axis)
     default_vert_std_m: float = 0.1   # ... along the up axis
     default_rot_std_deg: float = 15.0  # ... per rotation axis
@@ -118,8 +117,6 @@ class RefinerConf:
             s.validate(f"stages.{i}")
         if self.beams < 1:
             raise ConfError(f"beams: must be >= 1, got {self.beams!r}")
-        if self.scatter_candidates < 0:
-            raise ConfError(f"scatter_candidates: must be >= 0, got {self.scatter_candidates!r}")
         for name in ("default_trans_std_m", "default_vert_std_m", "default_rot_std_deg", "min_prior_trans_std_m",
                      "min_prior_rot_std_deg", "sigma_max", "step_damping", "cov_image_sigma_deg", "map_accuracy_m",
                      "cov_floor_rot_deg", "converge_spread_px"):
@@ -182,9 +179,6 @@ def _as_bool(key: str, value: Any) -> bool:
 PRESETS: dict[str, RefinerConf] = {
     # Prior from image retrieval: decimetres to a metre, up to tens of degrees off. Deep
     # features first for a wide basin, then mid, then fine at twice the working resolution.
-    # The beams start at the best distinct ones of 48 draws from the start uncertainty (on 7 TUM
-    # queries from 0.3 m / 10 deg, 5 of them failures: 2 -> 4 within 5 cm / 5 deg, converged
-    # failures 3 -> 0; two run-aways went farther, flagged).
     "standalone": RefinerConf(
         stages=(
             StageConf(steps=20, level="coarse", extra_levels="mid", short_side_px=120, candidates_per_beam=12,
@@ -194,7 +188,7 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
         ),
-        beams=3, scatter_candidates=48,
+        beams=3,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
     # the search was still descending when its budget ended (synthetic room from 0.1 m / 2 deg:

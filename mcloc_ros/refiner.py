@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import (Camera, apply_pivot_residuals, apply_residuals, invert_pose, pose_residuals, up_vector,
-                       validate_covariance, validate_pose)
+from .geometry import (Camera, invert_pose, pose_residuals, up_vector, validate_covariance,
+                       validate_pose)
 from .presets import RefinerConf, get_preset
 from .search import ESBeam
 from .uncertainty import image_motion_information, image_noise_covariance
@@ -169,31 +169,6 @@ class Refiner:
         self._n += len(world_from_cam)
         return scores
 
-    def _scatter(self, T0: np.ndarray, s0: float, beam: ESBeam, conf: RefinerConf, cam: Camera,
-                 query: dict) -> tuple[list[np.ndarray], list[float]]:
-        """Where the beams start: the best of ``conf.scatter_candidates`` draws from the start
-        uncertainty (and the start itself), each beam at its own one: the next best that lies
-        at least one standard deviation (search units) from the starts chosen before it, while
-        there is one."""
-        y = beam.rng.standard_normal((conf.scatter_candidates, 6)) @ np.linalg.cholesky(beam.C).T
-        y = np.concatenate([np.zeros((1, 6)), y])
-        r = y * beam.scale
-        poses = apply_pivot_residuals(T0, r, beam.pivot_depth_m) if beam.pivot_depth_m else apply_residuals(T0, r)
-        sc = np.concatenate([[s0], self._score(poses[1:], cam, query)])
-        order = np.argsort(sc, kind="stable")
-        chosen: list[int] = []
-        for k in order:
-            if all(np.linalg.norm(y[k] - y[j]) >= 1.0 for j in chosen):
-                chosen.append(int(k))
-            if len(chosen) == conf.beams:
-                break
-        for k in order:  # fewer distinct ones than beams: the best of the rest
-            if len(chosen) == conf.beams:
-                break
-            if k not in chosen:
-                chosen.append(int(k))
-        return [poses[k] for k in chosen], [float(sc[k]) for k in chosen]
-
     def _scene_depth(self, world_from_cam: np.ndarray, cam: Camera) -> float:
         """Median depth (m) of the mesh seen from ``world_from_cam``: turns pose noise into
         pixels for the stop rule. Half the mesh's extent where nothing is seen."""
@@ -257,14 +232,8 @@ class Refiner:
             s = self._score(np.stack(poses), cam, query)
             if si == last:
                 initial_score = float(s[-1])
-            if si:
-                starts, start_scores = [b.best_pose for b in beams], [float(v) for v in s[:len(beams)]]
-            elif conf.scatter_candidates > 0:
-                starts, start_scores = self._scatter(T0, float(s[0]), beams[0], conf, cam, query)
-            else:
-                starts, start_scores = [T0] * len(beams), [float(s[0])] * len(beams)
-            for b, T, sc in zip(beams, starts, start_scores):
-                b.move_to(T, sc)
+            for i, b in enumerate(beams):
+                b.move_to(b.best_pose if si else T0, float(s[i] if si else s[0]))
                 b.reset_paths()
                 b.set_population(st.candidates_per_beam)
                 if si:

@@ -62,12 +62,11 @@ def test_result_is_typed_deterministic_and_spd(street, localizer):
     assert a.score == b.score and a.n_candidates == b.n_candidates
     stages = a.diagnostics["stages"]
     assert [s["steps"] for s in stages] == [4, 3, 3] and a.steps == 10
-    # per step: beams x candidates; plus the scattered starts, the re-scoring at stage starts
-    # (the initial pose first, then every beam's best, and the initial pose again at the last
-    # stage's level); candidates outside the prior gate are counted, not rendered
+    # per step: beams x candidates; plus the re-scoring at stage starts (the initial pose first,
+    # then every beam's best, and the initial pose again at the last stage's level)
     B, lam = conf.beams, conf.stages[0].candidates_per_beam
-    assert conf.scatter_candidates == 48
-    assert a.n_candidates + a.diagnostics["gated"] == 1 + 48 + 10 * B * lam + B + (B + 1)
+    # (candidates outside the prior gate are counted, not rendered)
+    assert a.n_candidates + a.diagnostics["gated"] == 1 + 10 * B * lam + B + (B + 1)
     C = a.covariance
     assert C.shape == (6, 6) and np.all(np.isfinite(C))
     np.testing.assert_allclose(C, C.T)
