@@ -33,14 +33,14 @@ def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -
     total, count = 0.0, 0
     for st in conf.stages:
         cam = camera.with_short_side(st.short_side_px)
-        n = conf.beams * st.kept_per_beam * st.new_per_kept
+        n = conf.beams * st.candidates_per_beam
         poses = invert_pose(np.broadcast_to(pose, (n, 4, 4)).copy())
-        r.extractor.extract(resize_image(image, cam.width, cam.height)[None], st.level)  # warm-up
+        r.extractor.extract_levels(resize_image(image, cam.width, cam.height)[None], st.levels)  # warm-up
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
             out = r.renderer.render(poses, cam)
-            r.extractor.extract(out.rgb, st.level)
+            r.extractor.extract_levels(out.rgb, st.levels)
             times.append((time.perf_counter() - t0) / n)
         total += float(np.median(times)) * n * st.steps
         count += n * st.steps
@@ -64,7 +64,7 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
         t0, r0 = pose_errors(q.world_from_cam, gt)
         t1, r1 = pose_errors(res.world_from_cam, gt)
         rows.append({"t0": float(t0), "r0": float(r0), "t1": float(t1), "r1": float(r1),
-                     "converged": res.converged, "candidates": res.n_candidates, **res.timings})
+                     "converged": res.converged, "candidates": res.n_candidates, "steps": res.steps, **res.timings})
     q0 = queries[0]
     iso = isolated_cost(loc, load_image(q0.image, q0.camera), q0.camera, q0.gt_world_from_cam, conf)
     loc.close()
@@ -81,6 +81,7 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
         "converged": float(np.mean([r["converged"] for r in rows])),
         "median_seconds_per_query": float(np.median([r["total"] for r in rows])),
         "candidates_per_query": n_cand / len(rows),
+        "median_steps_per_query": float(np.median([r["steps"] for r in rows])),
         "per_candidate_ms": {k: 1e3 * v for k, v in per_cand.items()},
         "isolated_render_plus_features_ms": 1e3 * iso,
         "ratio_to_isolated": per_cand["total"] / iso,
@@ -96,7 +97,7 @@ def print_report(r: dict) -> None:
     print(f"recall (0.25 m, 2 deg) / (0.5 m, 5 deg): before {r['recall_before'][0]:.2f} / {r['recall_before'][1]:.2f}"
           f", after {r['recall_after'][0]:.2f} / {r['recall_after'][1]:.2f}; converged {r['converged']:.2f}")
     print(f"time per query (median): {r['median_seconds_per_query']:.1f} s, "
-          f"{r['candidates_per_query']:.0f} candidates per query")
+          f"{r['candidates_per_query']:.0f} candidates and {r['median_steps_per_query']:.0f} steps per query (median)")
     print(f"per candidate: render {pc['render']:.2f} ms, features {pc['features']:.2f} ms, score {pc['score']:.3f} ms,"
           f" other {pc['other']:.2f} ms, total {pc['total']:.2f} ms")
     print(f"isolated render + feature pass per candidate: {r['isolated_render_plus_features_ms']:.2f} ms; "
