@@ -120,8 +120,8 @@ def search_space(conf: RefinerConf, prior_cov: np.ndarray | None, up: np.ndarray
     floor = np.array([conf.min_prior_trans_std_m] * 3 + [np.deg2rad(conf.min_prior_rot_std_deg)] * 3)
     std = np.sqrt(np.maximum(np.diag(C), 0.0))
     scale = np.maximum(std, floor)
-    corr = C / np.outer(np.maximum(std, 1e-300), np.maximum(std, 1e-300))
-    corr = np.where(np.outer(std > 0, std > 0), corr, 0.0)
+    d = np.where(std > 0, std, 1.0)  # components without variance: no correlation
+    corr = np.where(np.outer(std > 0, std > 0), C / np.outer(d, d), 0.0)
     np.fill_diagonal(corr, 1.0)
     # Keep it positive definite (a prior with perfectly correlated components).
     w, V = np.linalg.eigh(0.5 * (corr + corr.T))
