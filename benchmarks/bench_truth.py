@@ -11,6 +11,13 @@ evidence for "score wrong" vs "search wrong").
 
     python benchmarks/bench_truth.py --set sun3d:MESH.ply:q/queries_nocov.json [--set ...]
         [--preset standalone] [--set-key stages.0.steps=10] [--n 10] [--json out.json] [--diagnose]
+        [--plot sigma.png]
+    python benchmarks/bench_truth.py --replot a.json b.json --plot sigma.png
+
+``--plot`` draws each result's error against the 2-sigma its covariance reports along the
+error's direction (one column per set; crosses: flagged not converged). Files of runs before
+the rows carried their covariance give the square root of the covariance block's trace
+instead, and the title says so.
 """
 from __future__ import annotations
 
@@ -23,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mcloc_ros.geometry import pose_errors
-from mcloc_ros.metrics import CHI2_6DOF_95, mahalanobis_sq
+from mcloc_ros.metrics import CHI2_6DOF_95, mahalanobis_sq, reported_sigma
 from mcloc_ros.presets import get_preset
 from mcloc_ros.queries import load_image, load_queries
 from mcloc_ros.refiner import Localizer
@@ -91,6 +98,8 @@ def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag
                "std_t_m": float(np.sqrt(np.trace(res.covariance[:3, :3]))),
                "std_r_deg": float(np.rad2deg(np.sqrt(np.trace(res.covariance[3:, 3:])))),
                "score": res.score, "initial_score": res.initial_score, "seconds": secs,
+               "covariance": res.covariance.ravel().tolist(), "found": res.world_from_cam.ravel().tolist(),
+               "gt": gt.ravel().tolist(),
                "extra": {k: v for k, v in res.to_json().items() if k in ("quality", "diagnostics")}}
         if do_diag:
             row["diag"] = diagnose(loc, image, q.camera, res.world_from_cam, gt, conf)
@@ -106,10 +115,40 @@ def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag
     return rows
 
 
+def sigma_groups(sets: dict) -> tuple[dict, bool]:
+    """Set name -> the lists of ``analysis.plots.plot_sigma_scatter``, and whether every row
+    had its covariance (else the trace-based std stands in for the sigma along the error)."""
+    groups, exact = {}, True
+    for name, s in sets.items():
+        rows = s["rows"]
+        conv = [bool(r["converged"]) for r in rows]
+        if rows and all("covariance" in r for r in rows):
+            g = reported_sigma(np.array([r["found"] for r in rows]).reshape(-1, 4, 4),
+                               np.array([r["gt"] for r in rows]).reshape(-1, 4, 4),
+                               np.array([r["covariance"] for r in rows]).reshape(-1, 6, 6))
+        else:
+            exact = False
+            g = {"trans_err_m": [r["t1"] for r in rows], "trans_sigma_along_m": [r["std_t_m"] for r in rows],
+                 "rot_err_deg": [r["r1"] for r in rows], "rot_sigma_along_deg": [r["std_r_deg"] for r in rows]}
+        groups[name] = {**g, "converged": conv}
+    return groups, exact
+
+
+def plot(sets: dict, path: Path, title: str) -> None:
+    from mcloc_ros.analysis.plots import plot_sigma_scatter
+
+    groups, exact = sigma_groups(sets)
+    plot_sigma_scatter(groups, path, title if exact else title + " (sigma: sqrt of the block's trace)")
+    print(f"wrote {path}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--set", dest="sets", action="append", required=True,
+    p.add_argument("--set", dest="sets", action="append", default=[],
                    help="NAME:MESH:QUERIES_JSON (repeatable)")
+    p.add_argument("--replot", nargs="+", type=Path, default=None,
+                   help="no runs: draw --plot from these --json files")
+    p.add_argument("--plot", type=Path, default=None, help="error vs reported 2-sigma per set (PNG)")
     p.add_argument("--preset", default="standalone")
     p.add_argument("--set-key", action="append", default=[], help="refiner override KEY=VALUE (repeatable)")
     p.add_argument("--n", type=int, default=None, help="first N queries of each set")
@@ -120,6 +159,15 @@ def main() -> None:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--traces", type=Path, default=None, help="save each query's last-stage samples (npz) here")
     args = p.parse_args()
+    if args.replot:
+        if not args.plot:
+            p.error("--replot needs --plot")
+        docs = [json.loads(f.read_text()) for f in args.replot]
+        sets = {f"{name} ({d['preset']})": v for d in docs for name, v in d["sets"].items()}
+        plot(sets, args.plot, "bench_truth")
+        return
+    if not args.sets:
+        p.error("--set is required (or --replot)")
     conf = get_preset(args.preset)
     if args.set_key:
         conf = conf.replace_flat(dict(kv.split("=", 1) for kv in args.set_key))
@@ -149,6 +197,8 @@ def main() -> None:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1))
+    if args.plot:
+        plot(report["sets"], args.plot, f"bench_truth, preset {args.preset}")
 
 
 if __name__ == "__main__":
