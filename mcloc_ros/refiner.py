@@ -279,8 +279,7 @@ class Refiner:
         info, coverage = image_motion_information(beams[w].best_pose, out.depth[0], out.mask[0], cam.K)
         judged = _judge(conf, beams, cs, scale, cam, depth_m, info, coverage)
         # A result the start uncertainty does not allow is a run-away, not a refinement.
-        r0 = pose_residuals(judged["pose"], T0)
-        prior_d2 = float(r0 @ gate_inv @ r0)
+        prior_d2 = float(_prior_d2(judged["pose"][None], T0, gate_inv)[0])
         judged["diagnostics"]["prior_d2"] = prior_d2
         if conf.max_prior_chi2 > 0 and prior_d2 > conf.max_prior_chi2:
             judged["converged"] = False
@@ -314,13 +313,18 @@ def _restart_lost_beams(beams: list[ESBeam], last_scores: np.ndarray) -> list[in
     return lost
 
 
+def _prior_d2(poses: np.ndarray, T0: np.ndarray, cov_inv: np.ndarray) -> np.ndarray:
+    """(N,) Mahalanobis distances squared of the poses' residuals about ``T0`` under the start
+    uncertainty (inverse ``cov_inv``)."""
+    r = pose_residuals(poses, T0)
+    return np.einsum("ni,ij,nj->n", r, cov_inv, r)
+
+
 def _inside_gate(poses: np.ndarray, T0: np.ndarray, cov_inv: np.ndarray, chi2: float) -> np.ndarray:
-    """(N,) bool: the poses whose residuals about ``T0`` have a Mahalanobis distance squared
-    under the start uncertainty (inverse ``cov_inv``) of at most ``chi2`` (0: no gate)."""
+    """(N,) bool: the poses within ``chi2`` of the start (:func:`_prior_d2`; 0: no gate)."""
     if chi2 <= 0:
         return np.ones(len(poses), dtype=bool)
-    r = pose_residuals(poses, T0)
-    return np.einsum("ni,ij,nj->n", r, cov_inv, r) <= chi2
+    return _prior_d2(poses, T0, cov_inv) <= chi2
 
 
 def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scale: np.ndarray, cam: Camera,

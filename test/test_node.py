@@ -12,7 +12,7 @@ Three node processes (``python -m mcloc_ros.ros.node``), each driven as a robot 
   that fails, each reported on /diagnostics while the node stays up.
 * ``test_bad_parameters_...``: the parameters that used to crash the node.
 
-Refiner settings are small (one beam, 8 candidates a step, 120 px) so that a tracking frame takes 1-5 s
+Refiner settings are small (one beam, 8 candidates a step, 120 px) so that a tracking frame takes a few s
 on a shared 2-core CPU (a standalone frame up to 15 s); the bag is played slowly (``RATE``)
 so that frames are not dropped while a refinement runs.
 """
