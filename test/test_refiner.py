@@ -51,12 +51,17 @@ def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):
     assert np.median(after[:, 1]) < 1.5
 
 
-def test_result_is_typed_deterministic_and_spd(street, localizer):
-    _, queries = street
-    q = queries[0]
+@pytest.fixture(scope="module")
+def quick_result(street, localizer):
+    """Query 0, the standalone preset cut to 4 + 3 + 3 steps, seed 3: (query, image, conf, result)."""
+    q = street[1][0]
     image = load_image(q.image, q.camera)
     conf = _quick(get_preset("standalone"))
-    a = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
+    return q, image, conf, localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
+
+
+def test_result_is_typed_deterministic_and_spd(quick_result, localizer):
+    q, image, conf, a = quick_result
     b = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
     np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
     assert a.score == b.score and a.n_candidates == b.n_candidates
@@ -84,12 +89,8 @@ def test_result_is_typed_deterministic_and_spd(street, localizer):
     assert not np.array_equal(c.world_from_cam, a.world_from_cam)
 
 
-def test_result_outside_the_start_uncertainty_is_not_converged(street, localizer):
-    _, queries = street
-    q = queries[0]
-    image = load_image(q.image, q.camera)
-    conf = _quick(get_preset("standalone"))
-    a = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
+def test_result_outside_the_start_uncertainty_is_not_converged(quick_result, localizer):
+    q, image, conf, a = quick_result
     d2 = a.diagnostics["prior_d2"]
     assert d2 > 0 and "outside the start uncertainty" not in a.reason
     # The same search, judged with a bound below the distance it moved: not converged, and why.
