@@ -46,6 +46,8 @@ class StageConf:
     start_spread_px: float = 0.0     # ... and at least this image motion at the stage start (px, this stage's resolution)
     min_steps: int = 3               # steps before the early stop may end the stage
     stop_spread_px: float = 0.0      # early stop when every beam's noise moves the image less than this (0: off)
+    image_shaped_beams: int = 0      # at the stage start this many beams (the last ones) take the noise shape that
+                                     # moves the image equally in every direction (from the render's depth at its pose)
 
     @property
     def levels(self) -> tuple[str, ...]:
@@ -62,6 +64,8 @@ class StageConf:
             if LEVELS.index(v) < LEVELS.index(self.level):
                 raise ConfError(f"{where}.extra_levels: {v!r} is deeper than the stage's level {self.level!r} "
                                 "(only shallower levels come from the same pass)")
+        if int(self.image_shaped_beams) < 0:
+            raise ConfError(f"{where}.image_shaped_beams: must be >= 0, got {self.image_shaped_beams!r}")
         for name in ("steps", "short_side_px", "min_steps"):
             if int(getattr(self, name)) < 1:
                 raise ConfError(f"{where}.{name}: must be >= 1, got {getattr(self, name)!r}")
@@ -107,6 +111,9 @@ class RefinerConf:
     max_prior_chi2: float = 22.46     # converged needs the result within this Mahalanobis distance^2 of the start
                                       # under the start uncertainty (22.46: 99.9 % of 6 dof; 0: no check)
     max_score: float = 4.0            # converged also needs score <= this (4 = any score passes)
+    ambiguity_rel_score: float = 0.02  # another beam's minimum outside the winner's ellipsoid whose score is within
+                                      # this share of the winner's is as good (the score's ripples along real paths
+                                      # reach about 2 %): the result is ambiguous, not converged
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(
@@ -127,6 +134,8 @@ class RefinerConf:
             v = getattr(self, name)
             if not 0.0 <= v < 1e6:
                 raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")
+        if not 0.0 <= self.ambiguity_rel_score < 1.0:
+            raise ConfError(f"ambiguity_rel_score: must lie in [0, 1), got {self.ambiguity_rel_score!r}")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 
@@ -184,7 +193,7 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=20, level="coarse", extra_levels="mid", short_side_px=120, candidates_per_beam=12,
                       min_steps=5, stop_spread_px=1.5),
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
-                      widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
+                      widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, image_shaped_beams=2),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
         ),

@@ -25,7 +25,7 @@ from .search import ESBeam
 from .uncertainty import image_motion_information, image_noise_covariance
 
 __all__ = ["RefineError", "RefineResult", "Refiner", "Localizer", "feature_distance", "resize_image",
-           "search_space"]
+           "result_covariance", "search_space"]
 
 TIMING_KEYS = ("render", "features", "score", "other", "total")
 # 99 % quantile of the chi-square distribution with 6 degrees of freedom.
@@ -181,6 +181,14 @@ class Refiner:
         bounds = np.asarray(getattr(self.renderer, "bounds", [[-1.0] * 3, [1.0] * 3]), dtype=float)
         return max(0.5 * float(np.linalg.norm(bounds[1] - bounds[0])), 0.1)
 
+    def _image_info(self, world_from_cam: np.ndarray, cam: Camera) -> list[np.ndarray]:
+        """(N, 4, 4) poses -> N (6, 6) image-motion informations (uncertainty.image_motion_information)
+        of the mesh's render at each pose at ``cam``."""
+        t0 = time.perf_counter()
+        out = self.renderer.render(invert_pose(world_from_cam), cam, depth=True)
+        self._t["render"] += time.perf_counter() - t0
+        return [image_motion_information(T, out.depth[k], out.mask[k], cam.K)[0] for k, T in enumerate(world_from_cam)]
+
     # -- main loop ----------------------------------------------------------------------
     def refine(
         self,
@@ -232,15 +240,24 @@ class Refiner:
             s = self._score(np.stack(poses), cam, query)
             if si == last:
                 initial_score = float(s[-1])
+            # The last ``image_shaped_beams`` beams take the image's shape: a portfolio, since which
+            # shape descends better depends on the scene (RESULTS.md); the lowest score wins.
+            shaped = list(range(max(len(beams) - st.image_shaped_beams, 0), len(beams)))
+            infos = dict(zip(shaped, self._image_info(np.stack([beams[i].best_pose for i in shaped]), cam))) if shaped else {}
             for i, b in enumerate(beams):
                 b.move_to(b.best_pose if si else T0, float(s[i] if si else s[0]))
                 b.reset_paths()
                 b.set_population(st.candidates_per_beam)
-                if si:
-                    b.widen(st.widen_factor)
+                if si or i in infos:
+                    px0 = b.spread_px(cam.fx, depth_m)
+                    target = max(st.widen_factor * px0, st.start_spread_px)
+                    if i in infos:
+                        b.shape_to_image(infos[i])
                     px = b.spread_px(cam.fx, depth_m)
-                    if 0 < px < st.start_spread_px:
-                        b.widen(st.start_spread_px / px)
+                    if px > 0:
+                        b.sigma = min(b.sigma * target / px, conf.sigma_max)
+                    if i in infos:
+                        b.cap_noise(conf.sigma_max)
             for step in range(st.steps):
                 centres = np.stack([b.best_pose for b in beams])
                 covs = np.stack([b.sampling_cov() for b in beams])
@@ -327,6 +344,29 @@ def _inside_gate(poses: np.ndarray, T0: np.ndarray, cov_inv: np.ndarray, chi2: f
     return _prior_d2(poses, T0, cov_inv) <= chi2
 
 
+def result_covariance(conf: RefinerConf, info: np.ndarray, scale: np.ndarray, focal_px: float, depth_m: float,
+                      best: np.ndarray, others: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
+    """The result's covariance (6, 6) and the other beams' Mahalanobis distances squared from
+    the winner ``best`` (4, 4) under its image term. Image term: the pose offsets that move the
+    image by ``cov_image_sigma_deg`` at ``focal_px`` (``uncertainty.image_noise_covariance`` of
+    the image-motion information ``info``, capped by the start uncertainty ``scale``); plus the
+    map's own accuracy (a floor on position, and the turn it makes at ``depth_m``); plus the
+    spread of the beams that agree (within the 99 % ellipsoid), over all beams."""
+    rot_floor = max(np.deg2rad(conf.cov_floor_rot_deg), float(np.arctan(conf.map_accuracy_m / max(depth_m, 1e-3))))
+    floor = np.diag([conf.map_accuracy_m ** 2] * 3 + [rot_floor ** 2] * 3)
+    sigma_px = float(np.tan(np.deg2rad(conf.cov_image_sigma_deg)) * focal_px)
+    cov = image_noise_covariance(info, sigma_px, np.diag(np.asarray(scale, dtype=float) ** 2)) + floor
+    cov_inv = np.linalg.inv(cov)
+    spread, d2s = np.zeros((6, 6)), []
+    for pose in others:
+        r = pose_residuals(pose, best)
+        d2 = float(r @ cov_inv @ r)
+        d2s.append(d2)
+        if d2 <= _CHI2_6DOF_99:
+            spread += np.outer(r, r)
+    return cov + spread / (len(others) + 1), d2s
+
+
 def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scale: np.ndarray, cam: Camera,
            depth_m: float, info: np.ndarray, coverage: float) -> dict[str, Any]:
     """Winner, covariance, converged, reason and quality from the beams at the end of the
@@ -338,11 +378,6 @@ def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scal
     best = win.best_pose.copy()
     diag: dict[str, Any] = {"winner": w, "coverage": coverage}
     reasons = []
-    # The map's own accuracy: a floor on position, and the turn it makes at the scene's depth.
-    rot_floor = max(np.deg2rad(conf.cov_floor_rot_deg), float(np.arctan(conf.map_accuracy_m / max(depth_m, 1e-3))))
-    floor = np.diag([conf.map_accuracy_m ** 2] * 3 + [rot_floor ** 2] * 3)
-    sigma_px = float(np.tan(np.deg2rad(conf.cov_image_sigma_deg)) * cam.fx)
-    cov = image_noise_covariance(info, sigma_px, np.diag(scale ** 2)) + floor
     if coverage < conf.min_coverage:
         reasons.append(f"the map covers {100 * coverage:.0f} % of the image at the result "
                        f"(< {100 * conf.min_coverage:.0f} %)")
@@ -350,29 +385,28 @@ def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scal
     diag["spread_px"] = spread
     if spread > conf.converge_spread_px:
         reasons.append(f"still searching: noise {spread:.2f} px > {conf.converge_spread_px} px")
-    # How much the score changes between poses the winner's noise cannot tell apart.
+    # How much the score changes between poses the winner's noise cannot tell apart, and at
+    # least the score's own ripples (a share of the score).
     finite = last_scores[w][np.isfinite(last_scores[w])]
     tol = float(np.median(finite) - win.best_score) if len(finite) else 0.0
+    tol = max(tol, conf.ambiguity_rel_score * float(win.best_score))
     diag["score_tolerance"] = tol
     # The other beams: one that ended inside the winner's ellipsoid agrees (and its offset is
     # evidence of the spread); one that ended outside it with a score within the tolerance is
     # a minimum as good as the winner's elsewhere: the result is ambiguous.
-    cov_inv = np.linalg.inv(cov)
-    agree, spread_beams, others = 1, np.zeros((6, 6)), []
-    for i, b in enumerate(beams):
-        if i == w:
-            continue
+    rest = [i for i in range(len(beams)) if i != w]
+    cov, d2s = result_covariance(conf, info, scale, cam.fx, depth_m, best, [beams[i].best_pose for i in rest])
+    agree, others = 1, []
+    for i, d2 in zip(rest, d2s):
+        b = beams[i]
         r = pose_residuals(b.best_pose, best)
-        d2 = float(r @ cov_inv @ r)
         ds = float(b.best_score - win.best_score)
         others.append({"d2": d2, "dscore": ds})
         if d2 <= _CHI2_6DOF_99:
             agree += 1
-            spread_beams += np.outer(r, r)
         elif ds <= tol:
             reasons.append(f"beam {i} found a minimum as good {np.linalg.norm(r[:3]):.3f} m / "
                            f"{np.rad2deg(np.linalg.norm(r[3:])):.2f} deg away (score +{ds:.4f} <= {tol:.4f})")
-    cov = cov + spread_beams / len(beams)
     diag["beams"] = others
     score = win.best_score
     if score > conf.max_score:

@@ -129,6 +129,33 @@ class ESBeam:
         S = self.sigma * self.scale
         return self.C * np.outer(S, S)
 
+    def shape_to_image(self, info: np.ndarray) -> None:
+        """Give the noise the shape that moves the image equally in every direction: C
+        proportional to the inverse of the image-motion information ``info`` (6, 6; px^2 per
+        residual^2, ``uncertainty.image_motion_information``) in search units, normalised to a
+        mean variance of 1 (the size stays the caller's: ``sigma``). A step forward on a deep
+        view moves the image little and a turn moves it much; noise of the start uncertainty's
+        shape, shrunk by the success rule until the turns succeed, is then far too small
+        forward, and the beam stops on a slope. Directions the view does not constrain keep
+        at most a hundred times the stiffest direction's variance (:meth:`cap_noise` bounds
+        them in absolute terms)."""
+        Ms = np.asarray(info, dtype=float) * np.outer(self.scale, self.scale)
+        ev, V = np.linalg.eigh(0.5 * (Ms + Ms.T))
+        top = float(ev.max())
+        if not top > 0:
+            return
+        var = top / np.maximum(ev, 1e-2 * top)
+        C = (V * var) @ V.T
+        self.C = 0.5 * (C + C.T) / float(np.mean(var))
+
+    def cap_noise(self, std_max: float) -> None:
+        """Clip the noise's principal std at ``std_max`` search units (the start uncertainty x
+        sigma_max), keeping sigma and the directions."""
+        ev, V = np.linalg.eigh(self.sigma ** 2 * self.C)
+        ev = np.minimum(np.maximum(ev, 0.0), std_max ** 2)
+        C = (V * ev) @ V.T / self.sigma ** 2
+        self.C = 0.5 * (C + C.T)
+
     def widen(self, factor: float) -> None:
         """Multiply the step size by ``factor`` (a restart that keeps the learnt shape)."""
         self.sigma = min(self.sigma * float(factor), self.sigma_max)

@@ -138,6 +138,8 @@ def test_bad_inputs_raise_clear_errors(street, localizer):
         localizer.refine(image, q.camera, q.world_from_cam, "refine", prior_cov=-np.eye(6))
     with pytest.raises(ConfError, match="nope"):
         get_preset("nope")
+    with pytest.raises(ConfError, match="stages.1.image_shaped_beams"):
+        get_preset("standalone").replace_flat({"stages.1.image_shaped_beams": -1})
 
 
 def test_search_space_from_the_prior_covariance_or_the_preset_defaults():

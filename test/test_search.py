@@ -153,3 +153,48 @@ def test_prior_gate_keeps_the_poses_the_start_uncertainty_allows():
     poses = apply_residuals(T0, r)
     np.testing.assert_array_equal(_inside_gate(poses, T0, inv, 22.46), [True, False, True, False])
     assert _inside_gate(poses, T0, inv, 0.0).all()  # 0: no gate
+
+
+def test_image_shaped_noise_moves_the_image_equally_in_every_direction():
+    # A deep view: forward (z) and sideways + turn barely move the image, the turns much.
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    z = np.full((120, 160), 8.0)
+    M, _ = image_motion_information(TRUTH, z, np.ones((120, 160), bool), K, stride=4)
+    beam = ESBeam(TRUTH, SCALE, np.eye(6), 1.0, 12, np.random.default_rng(0))
+    beam.shape_to_image(M)
+    # in search units (residual / SCALE) the image moves by y^T Ms y; a step of one noise std
+    # along each principal direction of Ms moves it by the same amount
+    Ms = M * np.outer(SCALE, SCALE)
+    ev, V = np.linalg.eigh(Ms)
+    Cinv = np.linalg.inv(beam.C)
+    motion = np.array([np.sqrt(ev[k] / (V[:, k] @ Cinv @ V[:, k])) for k in range(6)])
+    # (within the 100:1 bound on the variances that the view leaves almost unconstrained)
+    kept = ev >= 1e-2 * ev.max()
+    np.testing.assert_allclose(motion[kept], motion.max(), rtol=1e-6)
+    assert kept.sum() == 3 and np.all(motion[~kept] < motion.max())  # at 8 m only the turns are stiff
+    assert np.mean(np.diag(beam.C)) == pytest.approx(1.0)
+    # the cap bounds each principal std in search units; sigma and the directions stay
+    beam.sigma = 2.0
+    beam.cap_noise(1.5)
+    ev2 = np.linalg.eigvalsh(beam.sigma ** 2 * beam.C)
+    assert beam.sigma == 2.0 and ev2.max() <= 1.5 ** 2 * (1 + 1e-9)
+
+
+def test_judge_calls_two_minima_within_the_score_ripple_ambiguous():
+    from mcloc_ros.geometry import Camera
+    from mcloc_ros.presets import get_preset
+    from mcloc_ros.refiner import _judge
+
+    conf = get_preset("standalone")
+    cam = Camera(270.0, 270.0, 159.5, 119.5, 320, 240)
+    K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]])
+    M, coverage = image_motion_information(TRUTH, np.full((240, 320), 3.0), np.ones((240, 320), bool), K)
+    far = apply_residuals(TRUTH, np.array([0.4, 0.0, 0.0, 0.0, 0.0, np.deg2rad(20.0)]))
+    beams = [ESBeam(T, SCALE, np.eye(6), 0.01, 12, np.random.default_rng(0)) for T in (TRUTH, far)]
+    last = np.full((2, 12), 1.0 + 1e-4)  # the winner's candidates barely worse: a tiny noise tolerance
+    for gap, ambiguous in ((0.015, True), (0.05, False)):  # the other minimum 1.5 % / 5 % worse
+        beams[0].best_score, beams[1].best_score = 1.0, 1.0 + gap
+        j = _judge(conf, beams, last, SCALE, cam, 3.0, M, coverage)
+        assert j["diagnostics"]["score_tolerance"] == pytest.approx(conf.ambiguity_rel_score)
+        assert ("found a minimum as good" in j["reason"]) is ambiguous, j["reason"]
+        assert j["converged"] is (not ambiguous)
