@@ -30,9 +30,10 @@ def _quick(conf: RefinerConf) -> RefinerConf:
 
 @pytest.mark.xfail(strict=True, reason=(
     "known regression of the adaptive search (issue 7 rewrite) on the synthetic street: from "
-    "1.5 m / 10 deg the median ends at 0.59 m (0.27 m from 0.5 m / 10 deg), the noise collapses "
-    "on the street's deep views before the forward and vertical error is removed; the particle "
-    "filter before the rewrite passed this test; see docs/RESULTS.md"))
+    "1.5 m / 10 deg the median ends at 0.38 m (0.59 m before the image-shaped mid stage), on a "
+    "long slope to the truth (benchmarks/score_path.py): the noise collapses on the street's deep "
+    "views before the forward and sideways error is removed; the particle filter before the "
+    "rewrite passed this test; see docs/RESULTS.md"))
 def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):
     """Issue 2: 10 seeded queries, every one ends closer, median < 0.15 m and 1.5 deg."""
     _, queries = street
