@@ -20,26 +20,25 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mcloc_ros.geometry import invert_pose
 from mcloc_ros.metrics import CHI2_6DOF_95, mahalanobis_sq
 from mcloc_ros.presets import get_preset
 from mcloc_ros.queries import load_queries
 from mcloc_ros.refiner import Localizer, result_covariance
-from mcloc_ros.uncertainty import image_motion_information
 
 
 def load_set(spec: str):
     name, mesh, queries, run, traces = spec.split(":")
     rows = next(iter(json.loads(Path(run).read_text())["sets"].values()))["rows"]
-    index = {q.extra.get("name", str(i)): i for i, q in enumerate(load_queries(Path(queries)))}
+    qs = load_queries(Path(queries))
+    index = {q.extra.get("name", str(i)): i for i, q in enumerate(qs)}
     items = []
     for row in rows:
         i = index[row["name"]]
         files = list(Path(traces).glob(f"*_{i:03d}.npz"))
         if len(files) != 1:
             raise SystemExit(f"{name}: expected one trace for query {i} in {traces}, found {len(files)}")
-        items.append((row, np.load(files[0])))
-    return name, mesh, load_queries(Path(queries)), items
+        items.append((row, qs[i], np.load(files[0])))
+    return name, mesh, items
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,19 +51,17 @@ def main(argv: list[str] | None = None) -> int:
     conf = get_preset(args.preset)
     inside: dict[str, dict[float, list[bool]]] = {}
     for spec in args.set:
-        name, mesh, queries, items = load_set(spec)
+        name, mesh, items = load_set(spec)
         loc = Localizer(mesh)
         try:
             ref = loc.refiner
             inside[name] = {s: [] for s in sigmas}
-            for row, z in tqdm(items, desc=name, unit="result"):
+            for row, q, z in tqdm(items, desc=name, unit="result"):
                 if not row["converged"]:
                     continue
-                q = queries[[qq.extra.get("name") for qq in queries].index(row["name"])]
                 cam = q.camera.with_short_side(conf.stages[-1].short_side_px)
                 found, gt = z["found"], z["gt"]
-                out = ref.renderer.render(invert_pose(found[None]), cam, depth=True)
-                info, _ = image_motion_information(found, out.depth[0], out.mask[0], cam.K)
+                info, _ = ref._image_info(found[None], cam)[0]
                 others = [b for b in z["best"] if not np.allclose(b, found)]
                 for s in sigmas:
                     c = dataclasses.replace(conf, cov_image_sigma_deg=s)

@@ -181,13 +181,13 @@ class Refiner:
         bounds = np.asarray(getattr(self.renderer, "bounds", [[-1.0] * 3, [1.0] * 3]), dtype=float)
         return max(0.5 * float(np.linalg.norm(bounds[1] - bounds[0])), 0.1)
 
-    def _image_info(self, world_from_cam: np.ndarray, cam: Camera) -> list[np.ndarray]:
-        """(N, 4, 4) poses -> N (6, 6) image-motion informations (uncertainty.image_motion_information)
-        of the mesh's render at each pose at ``cam``."""
+    def _image_info(self, world_from_cam: np.ndarray, cam: Camera) -> list[tuple[np.ndarray, float]]:
+        """(N, 4, 4) poses -> N (image-motion information (6, 6), coverage) of the mesh's render
+        at each pose at ``cam`` (uncertainty.image_motion_information)."""
         t0 = time.perf_counter()
         out = self.renderer.render(invert_pose(world_from_cam), cam, depth=True)
         self._t["render"] += time.perf_counter() - t0
-        return [image_motion_information(T, out.depth[k], out.mask[k], cam.K)[0] for k, T in enumerate(world_from_cam)]
+        return [image_motion_information(T, out.depth[k], out.mask[k], cam.K) for k, T in enumerate(world_from_cam)]
 
     # -- main loop ----------------------------------------------------------------------
     def refine(
@@ -243,7 +243,8 @@ class Refiner:
             # The last ``image_shaped_beams`` beams take the image's shape: a portfolio, since which
             # shape descends better depends on the scene (RESULTS.md); the lowest score wins.
             shaped = list(range(max(len(beams) - st.image_shaped_beams, 0), len(beams)))
-            infos = dict(zip(shaped, self._image_info(np.stack([beams[i].best_pose for i in shaped]), cam))) if shaped else {}
+            infos = {i: m for i, (m, _) in zip(shaped, self._image_info(
+                np.stack([beams[i].best_pose for i in shaped]), cam))} if shaped else {}
             for i, b in enumerate(beams):
                 b.move_to(b.best_pose if si else T0, float(s[i] if si else s[0]))
                 b.reset_paths()
@@ -290,10 +291,7 @@ class Refiner:
         self.last_trace = {"window": window, "scale": scale, "best": [b.best_pose for b in beams],
                            "best_scores": [b.best_score for b in beams], "depth_m": depth_m, "focal_px": cam.fx}
         w = int(np.argmin([b.best_score for b in beams]))
-        t0 = time.perf_counter()
-        out = self.renderer.render(invert_pose(beams[w].best_pose[None]), cam, depth=True)
-        self._t["render"] += time.perf_counter() - t0
-        info, coverage = image_motion_information(beams[w].best_pose, out.depth[0], out.mask[0], cam.K)
+        info, coverage = self._image_info(beams[w].best_pose[None], cam)[0]
         judged = _judge(conf, beams, cs, scale, cam, depth_m, info, coverage)
         # A result the start uncertainty does not allow is a run-away, not a refinement.
         prior_d2 = float(_prior_d2(judged["pose"][None], T0, gate_inv)[0])
