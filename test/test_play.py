@@ -182,7 +182,8 @@ def test_cli_subprocess_with_clock(small_bag: tuple[Path, bagio.Sequence]) -> No
     assert clocks[0] >= 1_000 * 10**9 and clocks[-1] <= 1_000 * 10**9 + (N_FRAMES - 1) * DT_NS
 
 
-def test_ctrl_c_stops_cleanly(small_bag: tuple[Path, bagio.Sequence]) -> None:
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_stops_cleanly(small_bag: tuple[Path, bagio.Sequence], sig: str) -> None:
     import signal
 
     path, _ = small_bag
@@ -191,14 +192,22 @@ def test_ctrl_c_stops_cleanly(small_bag: tuple[Path, bagio.Sequence]) -> None:
                              "--wait-for-subscribers", "0"], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(4.0)  # imports, DDS start, a few messages
-        proc.send_signal(signal.SIGINT)
+        # Interrupt once it plays (imports and DDS start take seconds on a loaded machine).
+        seen = []
+        for line in iter(proc.stderr.readline, ""):
+            seen.append(line)
+            if line.startswith("playing "):
+                break
+        assert seen and seen[-1].startswith("playing "), "".join(seen)
+        time.sleep(1.0)  # a few messages
+        proc.send_signal(getattr(signal, sig))
         out, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, err
     assert "interrupted:" in out and "Traceback" not in err
+    assert int(out.split("interrupted: ")[1].split()[0]) > 0, out  # messages went out before
 
 
 def test_truncated_bag_is_a_clear_error(small_bag: tuple[Path, bagio.Sequence], tmp_path: Path, capsys) -> None:

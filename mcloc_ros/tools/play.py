@@ -19,18 +19,19 @@ and at ``clock_hz`` while waiting), reliable depth 10 (matches rclpy's best-effo
 
 Before the first message the player waits, at most ``wait_for_subscribers_s``, until a
 subscriber matches, then ``settle_s`` more for the others of that participant, so that early
-messages are not lost. Ctrl-C (or ``stop_event``) stops cleanly.
+messages are not lost. Ctrl-C or SIGTERM (``stop_event`` from Python) stops cleanly.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from ..bagio import BagError, bag_topics, iter_raw
 
@@ -111,6 +112,7 @@ def main(
     stop_event: threading.Event | None = None,
     progress: bool = False,
     domain_id: int | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> PlayStats:
     """Publish ``bag`` over rclpy (own context, node ``mcloc_bag_player``); returns PlayStats.
 
@@ -159,6 +161,9 @@ def main(
             from rclpy.qos import QoSProfile
 
             clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, QoSProfile(depth=10))
+        if log is not None:
+            log(f"playing '{bag}': {len(info)} topics, {sum(s.count for s in info.values())} messages, "
+                f"rate {rate:g}{', looped' if loop else ''}")
         _wait_for_subscribers(list(pubs.values()), wait_for_subscribers_s, settle_s, stop)
 
         def publish_clock(bag_ns: int) -> None:
@@ -288,13 +293,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Ctrl-C and SIGTERM set the stop event, which the player checks between messages (and
+    # every 50 ms while it waits), so that it always leaves through its own clean-up instead of
+    # a KeyboardInterrupt raised inside rclpy or the bag reader.
+    stop = threading.Event()
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         stats = main(args.bag, rate=args.rate, clock=args.clock, loop=args.loop, topics=args.topics,
                      start_offset_s=args.start_offset, wait_for_subscribers_s=args.wait_for_subscribers,
-                     depth=args.depth, clock_hz=args.clock_hz, progress=sys.stderr.isatty())
+                     depth=args.depth, clock_hz=args.clock_hz, progress=sys.stderr.isatty(), stop_event=stop,
+                     log=lambda line: print(line, file=sys.stderr, flush=True))
     except (BagError, ValueError) as err:
         print(f"mcloc play: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     for topic, n in sorted(stats.counts.items()):
         print(f"{topic:40s} {n:7d}")
     state = "interrupted" if stats.interrupted else "done"
