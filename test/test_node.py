@@ -981,13 +981,12 @@ def test_lifecycle_faults_and_saved_pose(world, running, saved_pose, ros_env, tm
         rss5 = node.rss_mb()
         print(f"\nRSS (MB): unconfigured {rss0:.0f}, configured {rss1:.0f}; after two cycles, cleaned up "
               f"{rss2:.0f}, configured {rss3:.0f}, after a frame {rss4:.0f}, cleaned up {rss5:.0f}")
-        # Cleanup gives back most of what configure and a frame took. (Before the refiner's
-        # rewrite six cycles stayed within 506-520 MB after cleanup; with the presets of the
-        # rewrite each cycle now keeps 16-41 MB more (516 -> 532 -> 565 MB over two more cycles,
-        # measured): an open leak or fragmentation, reported in issue 9's note. The bound that
-        # cleanup returns to the first cleanup's RSS is off until it is found.)
+        # Cleanup gives back most of what configure and a frame took, and a cycle keeps nothing:
+        # with the node's fixed mmap threshold six cycles on this mesh ended within 438-443 MB
+        # after cleanup (with glibc's dynamic threshold they wandered over 438-516 MB).
         assert rss3 - rss2 > 30, (rss2, rss3)
         assert rss5 < rss4 - 0.6 * (rss4 - rss2), (rss2, rss3, rss4, rss5)
+        assert rss5 < rss2 + 15.0, (rss2, rss3, rss4, rss5)
         # Shutdown (from unconfigured): the node finalizes and its process exits.
         assert probe.change_state("shutdown")
         node.proc.wait(30.0)

@@ -106,6 +106,27 @@ def _malloc_trim() -> None:
         pass
 
 
+# glibc's mmap threshold is dynamic: it rises to the size of the largest mmapped block freed
+# (up to 32 MiB), and from then on the per-step buffers (render atlases, feature maps: 0.1 to
+# tens of MiB) come from the heap arenas, which fragment and do not shrink. Measured on the
+# street node (six configure / frame / cleanup cycles, issue 9): RSS after cleanup wandered
+# 438-516 MB with the dynamic threshold and stayed at 439-448 MB with 16 MiB fixed; after a frame
+# 623-716 MB against 550-588 MB; a standalone refinement took about 5 % longer (median of six
+# runs, 21.4 s against 20.4 s). 1 MiB fixed held memory flatter still but cost 28 %.
+MMAP_THRESHOLD_BYTES = 16 * 1024 * 1024
+
+
+def _fix_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES) -> bool:
+    """Fix glibc's mmap threshold at ``nbytes`` (blocks at least that large are mmapped and go
+    back to the OS when freed), unless the user set MALLOC_MMAP_THRESHOLD_; True if set."""
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
+    try:
+        return bool(ctypes.CDLL("libc.so.6").mallopt(-3, int(nbytes)))  # -3: M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        return False
+
+
 def _ros_home() -> Path:
     return Path(os.environ.get("ROS_HOME") or Path.home() / ".ros")
 
@@ -1094,6 +1115,7 @@ class _LoadError(RuntimeError):
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``mcloc_node`` (ROS arguments as usual: --ros-args -p ...)."""
     argv = sys.argv if args is None else args
+    _fix_mmap_threshold()
     try:
         rclpy.init(args=argv)
     except Exception as err:  # noqa: BLE001 - rcl's argument / YAML parser: a message, not a traceback
