@@ -1160,6 +1160,12 @@ def _spin(executor: MultiThreadedExecutor) -> None:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # Ctrl-C shuts the context down from rclpy's signal handler; an executor caught between
+        # its shutdown check and building its wait set raises RCLError ("the given context is not
+        # valid"; seen once at the end of a 10-minute soak). That is the shutdown, not a fault.
+        if executor.context.ok():
+            raise
 
 
 if __name__ == "__main__":
