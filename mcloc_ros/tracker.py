@@ -22,7 +22,9 @@ Which prior a frame gets, in order:
        pose lies outside the prior's ``prior_gate_chi2`` ellipsoid (or always with
        ``tracking_uses_priors``);
     3. tracking: the last good pose moved by the odometry motion between the two image
-       stamps -> tracking preset; lost with ``auto_relocalize``: the same propagated pose
+       stamps (without odometry, at the velocity of the last two good poses when
+       ``constant_velocity`` and they are at most ``velocity_max_gap_s`` apart, else where it
+       was) -> tracking preset; lost with ``auto_relocalize``: the same propagated pose
        with a widened covariance -> standalone; while tracking, a frame for which odometry
        says the base moved less than ``update_min_d`` (m) and ``update_min_a`` (rad) since the
        last refinement is not refined: the propagated pose is returned ("propagated");
@@ -112,6 +114,14 @@ class TrackerConf:
     prior_gate_chi2: float = 16.81       # chi2 (6 dof) 99 %: a prior beyond this disagrees
     auto_relocalize: bool = True         # when lost, relocalize from the propagated last pose
     odom_tolerance_s: float = 0.25       # odometry may end this long before an image stamp
+    # Without odometry, move the track on at the velocity of the last two good poses (their
+    # motion in the camera frame, scaled to the time since the last), when both gaps are at
+    # most velocity_max_gap_s; else the last pose stays where it was. Held-out frames of the
+    # real scenes (every 10th of TUM fr3/teddy, 3 Hz; every 5th of SUN3D, 6 Hz) move 9-17 cm /
+    # 2-13 deg and 6-9 cm / 0.4-2.6 deg from frame to frame; the constant-velocity prediction
+    # was off by 1.4-9.0 cm / 1.4-7.8 deg and 1.2-2.4 cm / 0.4-3.0 deg (ground truth).
+    constant_velocity: bool = True
+    velocity_max_gap_s: float = 1.0
     seed: int = 0
     up_axis: str = "z"
     cov_floor_trans_m: float = 0.01      # std floor on position (m)
@@ -442,6 +452,7 @@ class Tracker:
         self._requests: list[_Request] = []
         self._next_rid = 1
         self._last_good: tuple[int, np.ndarray, np.ndarray] | None = None   # stamp, pose, cov
+        self._prev_good: tuple[int, np.ndarray] | None = None               # the one before: stamp, pose
         self._last_stamp: int | None = None
         self._newest: dict[str, int] = {}                                   # stream -> newest stamp
         self._scores: collections.deque = collections.deque(maxlen=max(1, conf.gate_window))
@@ -511,6 +522,7 @@ class Tracker:
         for r in self._requests:
             r.stamp_ns = 0
         self._last_good = None
+        self._prev_good = None
         self._last_stamp = None
         self._scores.clear()
         self._state = TrackerState.WAITING
@@ -664,8 +676,26 @@ class Tracker:
         t0, T0, _ = self._last_good
         o0, o1 = self.odom_at(t0), self.odom_at(stamp_ns)
         if o0 is None or o1 is None:
+            v = self._velocity_motion(stamp_ns)
+            if v is not None:
+                return T0 @ v, "constant velocity"
             return T0.copy(), "last_pose"
         return T0 @ camera_motion(o0, o1, self.conf.base_from_cam_matrix()), "odometry"
+
+    def _velocity_motion(self, stamp_ns: int) -> np.ndarray | None:
+        """cam_last_from_cam_now at the velocity of the last two good poses, or None (off, no
+        two poses, or a gap beyond velocity_max_gap_s)."""
+        c = self.conf
+        if not c.constant_velocity or self._prev_good is None or self._last_good is None:
+            return None
+        (tp, Tp), (t0, T0) = self._prev_good, self._last_good[:2]
+        gap, ahead, max_ns = t0 - tp, stamp_ns - t0, c.velocity_max_gap_s * _NS
+        if not (0 < gap <= max_ns and 0 <= ahead <= max_ns):
+            return None
+        rel = invert_pose(Tp) @ T0
+        f = ahead / gap
+        R = geometry.rotvec_to_matrix(f * geometry.matrix_to_rotvec(rel[:3, :3]))
+        return make_pose(R, f * rel[:3, 3])
 
     def _motion_since_refinement(self, stamp_ns: int) -> tuple[float, float] | None:
         """(m, rad) the base moved by odometry since the last refined pose, or None (no odometry)."""
@@ -894,6 +924,7 @@ class Tracker:
         if preset != "tracking":
             self._scores.clear()
         self._scores.append(score)
+        self._prev_good = None if self._last_good is None else (self._last_good[0], self._last_good[1])
         self._last_good = (stamp_ns, T.copy(), cov.copy())
         self._state = TrackerState.TRACKING
         self.stats.published += 1

@@ -228,6 +228,50 @@ def test_tracker_states_over_the_real_refiner(street):
         loc.close()
 
 
+def test_constant_velocity_without_odometry(street):
+    """Without odometry the track moves on at the velocity of its last two good poses (a
+    camera stepping 6 cm sideways and turning 1 deg per frame, real refinements); off, or
+    after a gap beyond velocity_max_gap_s, it stays where it was. The motion model carries an
+    exact constant-velocity walk forward exactly, for a whole or a partial frame interval."""
+    from mcloc_ros.refiner import Localizer
+    from mcloc_ros.render import Renderer
+
+    scene, cam, walk, _ = street
+    # The same motion in the camera's frame each frame: 6 cm along its x axis (sideways), and a
+    # turn of 1 deg about its y axis (down: a pan).
+    V = make_pose(rotvec_to_matrix(np.array([0.0, math.radians(1.0), 0.0])), [0.06, 0.0, 0.0])
+    poses = [walk[0]]
+    for _ in range(4):
+        poses.append(poses[-1] @ V)
+    poses = np.stack(poses)
+    with Renderer(scene) as r:
+        rgb = r.render(invert_pose(poses), cam).rgb
+    ns = [1_000_000_000 + 200_000_000 * i for i in range(len(poses))]
+    loc = Localizer(scene)
+    try:
+        tr = Tracker(loc, TrackerConf(), build_refiner_confs(overrides=FAST))
+        tr.add_prior(ns[0], poses[0], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
+        sources = []
+        for i in range(3):
+            o = tr.process_frame(ns[i], rgb[i], cam)
+            assert o.published, o.reason
+            sources.append(o.prior_source)
+        assert sources == ["prior_pose", "last_pose", "constant velocity"], sources
+        assert tr._propagated_last(ns[2] + 1_500_000_000)[1] == "last_pose"  # beyond velocity_max_gap_s
+        tr.set_conf(TrackerConf(constant_velocity=False))
+        assert tr._propagated_last(ns[3])[1] == "last_pose"
+        tr.set_conf(TrackerConf())
+        # The model on the true walk: the next pose, and the pose half an interval on.
+        tr._prev_good, tr._last_good = (ns[2], poses[2]), (ns[3], poses[3], np.eye(6))
+        pred, how = tr._propagated_last(ns[4])
+        assert how == "constant velocity" and np.allclose(pred, poses[4], atol=1e-9)
+        half = interpolate_pose(poses[3], poses[4], 0.5)
+        t_half, r_half = pose_errors(tr._propagated_last(ns[3] + 100_000_000)[0], half)
+        assert t_half < 1e-3 and r_half < 1e-3, (t_half, r_half)
+    finally:
+        loc.close()
+
+
 # ----------------------------------------------------------------------------- node logic: frames, 2-D poses, resets
 def test_map_from_odom_is_amcls():
     # The robot is at (2, 1) heading 90 deg in map; odometry believes it is at (1, 0) heading 0.

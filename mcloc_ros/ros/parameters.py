@@ -153,6 +153,10 @@ def base_specs() -> list[ParamSpec]:
           "last pose", when="runtime"),
         S("odom_tolerance_s", t("odom_tolerance_s"), "odometry may end this many seconds before an image stamp "
           "(held constant)", (0.0, 60.0), when="runtime"),
+        S("constant_velocity", t("constant_velocity"), "without odometry, move the track on at the velocity of "
+          "the last two good poses (else it stays where it was)", when="runtime"),
+        S("velocity_max_gap_s", t("velocity_max_gap_s"), "... only when the two poses and the frame are at most "
+          "this many seconds apart", (0.0, 60.0), when="runtime"),
         S("update_min_d", 0.25, "while tracking, refine only after the base moved this far by odometry since the "
           "last refinement (m, nav2_amcl's name and default); in between the propagated pose is published; 0: always",
           (0.0, 1000.0), when="runtime"),
