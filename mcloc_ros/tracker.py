@@ -24,7 +24,9 @@ Which prior a frame gets, in order:
     3. tracking: the last good pose moved by the odometry motion between the two image
        stamps (without odometry, at the velocity of the last two good poses when
        ``constant_velocity`` and they are at most ``velocity_max_gap_s`` apart, else where it
-       was) -> tracking preset; lost with ``auto_relocalize``: the same propagated pose
+       was) -> tracking preset; when that fails and the frame has a prior_pose,
+       ``retry_with_prior`` runs the standalone preset around it for the same frame; lost
+       with ``auto_relocalize``: the same propagated pose
        with a widened covariance -> standalone; while tracking, a frame for which odometry
        says the base moved less than ``update_min_d`` (m) and ``update_min_a`` (rad) since the
        last refinement is not refined: the propagated pose is returned ("propagated");
@@ -113,6 +115,10 @@ class TrackerConf:
     tracking_uses_priors: bool = False
     prior_gate_chi2: float = 16.81       # chi2 (6 dof) 99 %: a prior beyond this disagrees
     auto_relocalize: bool = True         # when lost, relocalize from the propagated last pose
+    # A tracking refinement that fails on a frame with a prior_pose within prior_tolerance_s:
+    # run the standalone preset around that prior for the same frame (instead of losing the
+    # frame and relocalizing on the next one).
+    retry_with_prior: bool = True
     odom_tolerance_s: float = 0.25       # odometry may end this long before an image stamp
     # Without odometry, move the track on at the velocity of the last two good poses (their
     # motion in the camera frame, scaled to the time since the last), when both gaps are at
@@ -402,8 +408,9 @@ class TrackerStats:
     """Counters for diagnostics."""
 
     frames_in: int = 0
-    processed: int = 0
+    processed: int = 0                  # refinements run (a retried frame counts twice)
     published: int = 0
+    tracking_retries: int = 0           # failed tracking refinements retried around the frame's prior_pose
     propagated: int = 0                 # frames not refined (motion gate), propagated pose returned
     failed: int = 0
     skipped: collections.Counter = field(default_factory=collections.Counter)
@@ -877,19 +884,40 @@ class Tracker:
         except Exception as e:  # noqa: BLE001 - reported, the caller keeps running
             res, err = None, e
         secs = self._clock() - t0
+        # A tracking refinement that fails on a frame that has its own prior_pose: the frame is
+        # not given up, the standalone preset runs around that prior at once.
+        retry = preset == "tracking" and prior is not None and c.retry_with_prior
         with self._lock:
             self._running = None
-            return self._judge(stamp_ns, res, err, preset, source, secs, rids)
+            out = self._judge(stamp_ns, res, err, preset, source, secs, rids, count_failure=not retry)
+            if out.status != "failed" or not retry:
+                return out
+            self.stats.tracking_retries += 1
+            self._running = "standalone"
+        why = out.reason
+        try:
+            res = self.localizer.refine(img, camera, prior[0], self._conf_for("standalone"), seed=seed,
+                                        prior_cov=prior[1], up=c.up_axis)
+            err = None
+        except Exception as e:  # noqa: BLE001
+            res, err = None, e
+        secs = self._clock() - t0
+        with self._lock:
+            self._running = None
+            return self._judge(stamp_ns, res, err, "standalone", f"prior_pose (tracking failed: {why})", secs, rids)
 
     def _judge(self, stamp_ns: int, res: Any, err: Exception | None, preset: str, source: str, secs: float,
-               rids: tuple[int, ...]) -> FrameOutcome:
+               rids: tuple[int, ...], count_failure: bool = True) -> FrameOutcome:
+        """The outcome of a refinement; ``count_failure=False``: a failure is not counted as the
+        frame's (another refinement of the same frame follows)."""
         c = self.conf
         self.stats.processed += 1
         self.stats.last_seconds = secs
 
         def fail(reason: str, T=None, cov=None) -> FrameOutcome:
-            self.stats.failed += 1
-            self.stats.failed_reasons[_reason_key(reason)] += 1
+            if count_failure:
+                self.stats.failed += 1
+                self.stats.failed_reasons[_reason_key(reason)] += 1
             self.stats.last_reason = reason
             self._state = TrackerState.LOST
             e = err.with_traceback(None) if err is not None else None  # no frames (and arrays) kept alive

@@ -205,10 +205,11 @@ def test_tracker_states_over_the_real_refiner(street):
         assert o.status == "skipped" and "backwards" in o.reason
         assert tr.stats.skipped["stamp went backwards"] == 1
         # A prior that agrees with the track is not used while tracking. A tracking result that
-        # cannot converge (max_score below any score) -> lost, then the next frame relocalizes
-        # by itself with the standalone preset.
+        # cannot converge (max_score below any score) -> lost (with retry_with_prior off), then
+        # the next frame relocalizes by itself with the standalone preset.
         tr.add_prior(ns[3], poses[3], np.diag([0.25] * 3 + [math.radians(5) ** 2] * 3))
         tr.refiner_confs = build_refiner_confs(overrides={**FAST, "tracking.max_score": 1e-6})
+        tr.set_conf(TrackerConf(retry_with_prior=False))
         o3 = tr.process_frame(ns[3], rgb[3], cam)
         assert o3.preset == "tracking" and tr.stats.priors_agreeing == 1
         assert o3.status == "failed" and o3.reason.startswith("not converged") and tr.state == TrackerState.LOST
@@ -216,6 +217,16 @@ def test_tracker_states_over_the_real_refiner(street):
         o4 = tr.process_frame(ns[3] + 150_000_000, rgb[3], cam)  # beyond prior_tolerance_s of that prior
         assert o4.preset == "standalone" and o4.prior_source.startswith("auto relocalize")
         assert o4.published, o4.reason
+        # With retry_with_prior (the default) the same failure on a frame with its own prior runs
+        # the standalone preset around that prior at once: the frame is published, and the failed
+        # tracking attempt is not counted as a failed frame.
+        tr.set_conf(TrackerConf())
+        failed = tr.stats.failed
+        tr.add_prior(ns[3] + 200_000_000, poses[3], np.diag([0.25] * 3 + [math.radians(5) ** 2] * 3))
+        o = tr.process_frame(ns[3] + 200_000_000, rgb[3], cam)
+        assert o.preset == "standalone" and o.prior_source.startswith("prior_pose (tracking failed: not converged")
+        assert o.published, o.reason
+        assert tr.stats.tracking_retries == 1 and tr.stats.failed == failed and tr.state == TrackerState.TRACKING
         # A prior 3 m off the track, with a covariance that excludes the track, is acted upon.
         far = poses[3].copy()
         far[:3, 3] += [3.0, 0.0, 0.0]

@@ -1078,6 +1078,7 @@ class MclocNode(LifecycleNodeMixin, Node):
                 ("resets", st.resets),
                 ("priors agreeing with the track", st.priors_agreeing),
                 ("priors disagreeing with the track", st.priors_disagreeing),
+                ("tracking failures retried around the prior", st.tracking_retries),
                 ("refinement time (s)", st.last_seconds),
                 ("last score", st.last_score),
                 ("position std (m)", st.position_std_m),

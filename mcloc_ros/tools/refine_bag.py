@@ -125,6 +125,7 @@ def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = "tracking", pr
             "rejected_inputs": dict(st.rejected_inputs),
             "priors_agreeing_with_track": st.priors_agreeing,
             "priors_disagreeing_with_track": st.priors_disagreeing,
+            "tracking_retries_around_prior": st.tracking_retries,
             "median_seconds": float(np.median([o.seconds for o in outcomes if o.result is not None]))
             if any(o.result is not None for o in outcomes) else math.nan,
         },
