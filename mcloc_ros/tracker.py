@@ -115,14 +115,16 @@ class TrackerConf:
     tracking_uses_priors: bool = False
     prior_gate_chi2: float = 16.81       # chi2 (6 dof) 99 %: a prior beyond this disagrees
     auto_relocalize: bool = True         # when lost, relocalize from the propagated last pose
-    # A tracking refinement that fails on a frame with a prior_pose within prior_tolerance_s:
+    # A tracking refinement that fails (not converged, gated; not an exception) on a frame with
+    # a prior_pose within prior_tolerance_s:
     # run the standalone preset around that prior for the same frame (instead of losing the
     # frame and relocalizing on the next one).
     retry_with_prior: bool = True
     odom_tolerance_s: float = 0.25       # odometry may end this long before an image stamp
     # Without odometry, move the track on at the velocity of the last two good poses (their
     # motion in the camera frame, scaled to the time since the last), when both gaps are at
-    # most velocity_max_gap_s; else the last pose stays where it was. Held-out frames of the
+    # most velocity_max_gap_s and the later pose was tracked (a relocalization may jump); else
+    # the last pose stays where it was. Held-out frames of the
     # real scenes (every 10th of TUM fr3/teddy, 3 Hz; every 5th of SUN3D, 6 Hz) move 9-17 cm /
     # 2-13 deg and 6-9 cm / 0.4-2.6 deg from frame to frame; the constant-velocity prediction
     # was off by 1.4-9.0 cm / 1.4-7.8 deg and 1.2-2.4 cm / 0.4-3.0 deg (ground truth).
@@ -884,9 +886,9 @@ class Tracker:
         except Exception as e:  # noqa: BLE001 - reported, the caller keeps running
             res, err = None, e
         secs = self._clock() - t0
-        # A tracking refinement that fails on a frame that has its own prior_pose: the frame is
-        # not given up, the standalone preset runs around that prior at once.
-        retry = preset == "tracking" and prior is not None and c.retry_with_prior
+        # A tracking refinement that fails (not an error) on a frame that has its own prior_pose:
+        # the frame is not given up, the standalone preset runs around that prior at once.
+        retry = preset == "tracking" and prior is not None and c.retry_with_prior and err is None
         with self._lock:
             self._running = None
             out = self._judge(stamp_ns, res, err, preset, source, secs, rids, count_failure=not retry)
@@ -952,7 +954,10 @@ class Tracker:
         if preset != "tracking":
             self._scores.clear()
         self._scores.append(score)
-        self._prev_good = None if self._last_good is None else (self._last_good[0], self._last_good[1])
+        # The velocity needs two poses of one continuous track: a relocalization (standalone)
+        # may jump, so the track's velocity starts again after it.
+        prev = self._last_good if preset == "tracking" else None
+        self._prev_good = None if prev is None else (prev[0], prev[1])
         self._last_good = (stamp_ns, T.copy(), cov.copy())
         self._state = TrackerState.TRACKING
         self.stats.published += 1

@@ -272,6 +272,12 @@ def test_constant_velocity_without_odometry(street):
         tr.set_conf(TrackerConf(constant_velocity=False))
         assert tr._propagated_last(ns[3])[1] == "last_pose"
         tr.set_conf(TrackerConf())
+        assert tr._propagated_last(ns[3])[1] == "constant velocity"
+        # A relocalization may jump: the velocity starts again after it.
+        tr.request_relocalization(poses[3], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
+        o = tr.process_frame(ns[3], rgb[3], cam)
+        assert o.published and o.preset == "standalone", o.reason
+        assert tr._propagated_last(ns[4])[1] == "last_pose"
         # The model on the true walk: the next pose, and the pose half an interval on.
         tr._prev_good, tr._last_good = (ns[2], poses[2]), (ns[3], poses[3], np.eye(6))
         pred, how = tr._propagated_last(ns[4])
