@@ -983,7 +983,7 @@ def test_lifecycle_faults_and_saved_pose(world, running, saved_pose, ros_env, tm
               f"{rss2:.0f}, configured {rss3:.0f}, after a frame {rss4:.0f}, cleaned up {rss5:.0f}")
         # Cleanup gives back most of what configure and a frame took, and a cycle keeps nothing:
         # with the node's fixed mmap threshold six cycles on this mesh ended within 438-443 MB
-        # after cleanup (with glibc's dynamic threshold they wandered over 438-516 MB).
+        # after cleanup (with glibc's dynamic threshold they wandered over 439-516 MB).
         assert rss3 - rss2 > 30, (rss2, rss3)
         assert rss5 < rss4 - 0.6 * (rss4 - rss2), (rss2, rss3, rss4, rss5)
         assert rss5 < rss2 + 15.0, (rss2, rss3, rss4, rss5)

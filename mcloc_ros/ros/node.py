@@ -110,8 +110,8 @@ def _malloc_trim() -> None:
 # (up to 32 MiB), and from then on the per-step buffers (render atlases, feature maps: 0.1 to
 # tens of MiB) come from the heap arenas, which fragment and do not shrink. Measured on the
 # street node (six configure / frame / cleanup cycles, issue 9): RSS after cleanup wandered
-# 438-516 MB with the dynamic threshold and stayed at 439-448 MB with 16 MiB fixed; after a frame
-# 623-716 MB against 550-588 MB; a standalone refinement took about 5 % longer (median of six
+# 439-516 MB with the dynamic threshold and stayed at 438-443 MB with 16 MiB fixed; after a frame
+# 623-716 MB against 551-595 MB; a standalone refinement took about 5 % longer (median of six
 # runs, 21.4 s against 20.4 s). 1 MiB fixed held memory flatter still but cost 28 %.
 MMAP_THRESHOLD_BYTES = 16 * 1024 * 1024
 
