@@ -875,16 +875,16 @@ class Tracker:
             self._running = preset
         seed = frame_seed(c.seed, stamp_ns)
         t0 = self._clock()
-        try:
-            if sweep is not None:
+        res, err = None, None
+        if sweep is not None:
+            try:
                 Tb, cov_b, note = self._yaw_sweep(img, camera, sweep[0], sweep[1], self._conf_for("standalone"))
                 init, cov = base_to_cam(Tb, cov_b, B)
                 source = f"{source}; {note}"
-            res = self.localizer.refine(img, camera, init, self._conf_for(preset), seed=seed, prior_cov=cov,
-                                        up=c.up_axis)
-            err = None
-        except Exception as e:  # noqa: BLE001 - reported, the caller keeps running
-            res, err = None, e
+            except Exception as e:  # noqa: BLE001 - reported, the caller keeps running
+                err = e
+        if err is None:
+            res, err = self._refine(img, camera, init, preset, seed, cov)
         secs = self._clock() - t0
         # A tracking refinement that fails (not an error) on a frame that has its own prior_pose:
         # the frame is not given up, the standalone preset runs around that prior at once.
@@ -897,16 +897,21 @@ class Tracker:
             self.stats.tracking_retries += 1
             self._running = "standalone"
         why = out.reason
-        try:
-            res = self.localizer.refine(img, camera, prior[0], self._conf_for("standalone"), seed=seed,
-                                        prior_cov=prior[1], up=c.up_axis)
-            err = None
-        except Exception as e:  # noqa: BLE001
-            res, err = None, e
+        res, err = self._refine(img, camera, prior[0], "standalone", seed, prior[1])
         secs = self._clock() - t0
         with self._lock:
             self._running = None
             return self._judge(stamp_ns, res, err, "standalone", f"prior_pose (tracking failed: {why})", secs, rids)
+
+    def _refine(self, img: np.ndarray, camera: Camera, init: np.ndarray, role: str, seed: int,
+                cov: np.ndarray | None) -> tuple[Any, Exception | None]:
+        """(result, None) or (None, the exception): a failing refinement is reported, the caller
+        keeps running."""
+        try:
+            return self.localizer.refine(img, camera, init, self._conf_for(role), seed=seed, prior_cov=cov,
+                                         up=self.conf.up_axis), None
+        except Exception as e:  # noqa: BLE001
+            return None, e
 
     def _judge(self, stamp_ns: int, res: Any, err: Exception | None, preset: str, source: str, secs: float,
                rids: tuple[int, ...], count_failure: bool = True) -> FrameOutcome:
