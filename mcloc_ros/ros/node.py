@@ -99,7 +99,7 @@ class _Rate:
 
 
 def _malloc_trim() -> None:
-    """Give freed heap memory back to the OS (glibc), so that RSS drops after cleanup."""
+    """Give freed heap memory back to the OS (glibc): after cleanup and after each refinement."""
     try:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):
@@ -930,6 +930,11 @@ class MclocNode(LifecycleNodeMixin, Node):
             return
         self._extrinsic(msg.header.frame_id)
         o = tr.process_frame(stamp, rgb, cam.camera)
+        if o.preset is not None:
+            # A refinement frees tens of MB of per-step buffers into the heap arenas; give them
+            # back so that RSS between refinements is the node's live memory, not the high-water
+            # mark of its worst step (street, issue 9: 630-660 -> 555-570 MB, 5-10 ms a call).
+            _malloc_trim()
         if self._stop.is_set() or not self.context.ok():
             return  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
         self._last_outcome = o
