@@ -8,11 +8,12 @@ loopback, its own ROS_DOMAIN_ID); this process renders a camera walking up and d
 street and publishes ``image`` + ``camera_info`` at ``--image-hz`` and base odometry at
 ``--odom-hz``, one prior at the start, and calls services while it runs: ``get_parameters``
 and the lifecycle ``get_state`` every 5 s, ``~/relocalize`` every 3 minutes. Every minute it
-prints the node's RSS (from /proc, at the minute mark, and its min / max over the minute,
+prints the node's RSS (from /proc, at the minute mark, and its min / median / max over the minute,
 sampled every second), images sent / received / processed / published /
 dropped, the pose latency (image published -> its pose received, wall clock), the service
 answer times and how stale the frames the worker took were (see ``staleness`` below).
-At the end: RSS growth after the first minute, whether the node stayed up, a JSON summary
+At the end: RSS growth after the first minute (at the marks, of the per-minute medians and
+lows, and their trend), whether the node stayed up, a JSON summary
 and a PNG plot in ``--out``.
 
 Staleness: when the worker finishes frame k-1 it takes the newest image after
@@ -277,6 +278,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
                               float(params.get("input_settle_s", 0.05)), base_at, t_start, t0_ns, pose_errors, n_tf[0])
             row["rss_min_mb"] = round(min(rss_window), 1) if rss_window else math.nan
             row["rss_max_mb"] = round(max(rss_window), 1) if rss_window else math.nan
+            row["rss_median_mb"] = round(float(np.median(rss_window)), 1) if rss_window else math.nan
             rss_window = []
             minutes_rows.append(row)
             tqdm.write(_fmt(row), file=sys.stdout)
@@ -328,10 +330,15 @@ def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz
     new = got[last["poses"]:]
     lat = [r - pub[s] for r, s, _ in new if s in pub]
     # staleness of each taken frame (see the module docstring), over consecutive poses
+    # over consecutive poses. A frame refined in between but not published leaves no pose to mark
+    # its end, and the pair then reads as more negative than one image period: such pairs are
+    # not consecutive frames and are left out.
     stale = []
     for (r0, s0, _), (r1, s1, _) in zip(got[max(0, last["poses"] - 1):-1], got[max(0, last["poses"] - 1) + 1:]):
         if s1 in pub:
-            stale.append((r0 + settle) - pub[s1])
+            v = (r0 + settle) - pub[s1]
+            if v >= -(1.0 / image_hz + 0.1):
+                stale.append(v)
     errs = []
     for _, s, T in new:
         gt = base_at((s - t0_ns) * 1e-9)
@@ -358,7 +365,7 @@ def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz
 
 
 def _fmt(r: dict) -> str:
-    return (f"min {r['minute']:5.2f}  RSS {r['rss_mb']:7.1f} MB (min {r['rss_min_mb']:.0f} max {r['rss_max_mb']:.0f})  sent {r['images_sent']:5d}  poses {r['poses']:4d}  "
+    return (f"min {r['minute']:5.2f}  RSS {r['rss_mb']:7.1f} MB (min {r['rss_min_mb']:.0f} median {r['rss_median_mb']:.0f} max {r['rss_max_mb']:.0f})  sent {r['images_sent']:5d}  poses {r['poses']:4d}  "
             f"node: received {r['received']} processed {r['processed']} published {r['published']} dropped "
             f"{r['dropped']} failed {r['failed']} skipped {r['skipped']} errors {r['worker_errors']} ({r['state']})  "
             f"latency {r['latency_median_s']:.2f} / {r['latency_max_s']:.2f} s  staleness max {r['staleness_max_s']:.3f} s  "
@@ -366,10 +373,19 @@ def _fmt(r: dict) -> str:
             f"error {r['error_median_m']:.3f} m {r['error_median_deg']:.2f} deg")
 
 
+def _trend_pct(y: list[float]) -> float:
+    """Least-squares slope of y[1:] against the minute, times len(y) - 2 minutes, in % of y[0]."""
+    if len(y) < 3:
+        return math.nan
+    slope = float(np.polyfit(np.arange(1, len(y)), np.asarray(y[1:], dtype=float), 1)[0])
+    return 100.0 * slope * (len(y) - 2) / y[0]
+
+
 def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> dict:
     rss = [r["rss_mb"] for r in rows]
     peak = [r["rss_max_mb"] for r in rows]
     low = [r["rss_min_mb"] for r in rows]
+    med = [r["rss_median_mb"] for r in rows]
     reloc_outcomes = sum(1 for _, kv in status_in if kv.get("status") not in ("queued", None))
     return {
         "minutes": len(rows),
@@ -379,6 +395,15 @@ def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> d
         "rss_peak_mb_per_minute": peak, "rss_low_mb_per_minute": low,
         "rss_peak_growth_after_minute_1_pct": (100.0 * (max(peak[1:]) - peak[0]) / peak[0]) if len(peak) > 1 else math.nan,
         "rss_low_growth_after_minute_1_pct": (100.0 * (low[-1] - low[0]) / low[0]) if len(low) > 1 else math.nan,
+        # the median of the minute's 60 one-second samples: not tied to where the worker is in
+        # its refinement at the mark, as the value at the mark is
+        "rss_median_mb_per_minute": med,
+        "rss_median_growth_after_minute_1_pct": (100.0 * (med[-1] - med[0]) / med[0]) if len(med) > 1 else math.nan,
+        "rss_median_max_over_minute_1_pct": (100.0 * (max(med) - med[0]) / med[0]) if len(med) > 1 else math.nan,
+        # a leak is a trend: the least-squares slope of the per-minute medians (and lows) over the
+        # minutes after the first, times those minutes, relative to minute 1
+        "rss_median_trend_after_minute_1_pct": _trend_pct(med),
+        "rss_low_trend_after_minute_1_pct": _trend_pct(low),
         "node_crashed": crashed, "node_exit_code": rc, "traceback_in_log": traceback,
         "service_answer_max_s": max((dt for _, _, dt in service_times), default=math.nan),
         "service_answer_median_s": float(np.median([dt for _, _, dt in service_times])) if service_times else math.nan,
@@ -404,6 +429,7 @@ def _plot(rows, service_times, path: Path) -> None:
     m = [r["minute"] for r in rows]
     fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     ax[0].plot(m, [r["rss_mb"] for r in rows], "o-", label="at the minute")
+    ax[0].plot(m, [r["rss_median_mb"] for r in rows], "s-", label="median over the minute")
     ax[0].fill_between(m, [r["rss_min_mb"] for r in rows], [r["rss_max_mb"] for r in rows], alpha=0.3,
                        label="min-max over the minute")
     ax[0].legend(fontsize=8)
