@@ -6,14 +6,16 @@
 The real node runs in a subprocess on a synthetic street (real mesh, renderer, network, DDS on
 loopback, its own ROS_DOMAIN_ID); this process renders a camera walking up and down the
 street and publishes ``image`` + ``camera_info`` at ``--image-hz`` and base odometry at
-``--odom-hz``, one prior at the start, and calls services while it runs: ``get_parameters``
+``--odom-hz``, a prior at the start (until the first pose), and calls services while it runs: ``get_parameters``
 and the lifecycle ``get_state`` every 5 s, ``~/relocalize`` every 3 minutes. Every minute it
 prints the node's RSS (from /proc, at the minute mark, and its min / median / max over the minute,
 sampled every second), images sent / received / processed / published /
 dropped, the pose latency (image published -> its pose received, wall clock), the service
 answer times and how stale the frames the worker took were (see ``staleness`` below).
-At the end: RSS growth after the first minute (at the marks, of the per-minute medians and
-lows, and their trend), whether the node stayed up, a JSON summary
+Every minute also the node's own RSS right after its last refinement (``/diagnostics``: the heap
+trimmed, its live memory; the figure that a leak raises whatever the worker is doing).
+At the end: RSS growth after the first minute (at the marks, of the per-minute medians, lows
+and post-refinement values, and the trends of the last three), whether the node stayed up, a JSON summary
 and a PNG plot in ``--out``.
 
 Staleness: when the worker finishes frame k-1 it takes the newest image after
@@ -235,7 +237,11 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
             with lock:
                 sent[s] = time.monotonic()
             pub_img.publish(msg)
-            if k == 2:  # one prior to start from (0.2 m / 3 deg off), as a retrieval node would give
+            # a prior to start from (0.2 m / 3 deg off), as a retrieval node would give; re-sent every
+            # 2 s until the first pose arrives (a run once lost its only prior to late discovery)
+            with lock:
+                no_pose = not poses
+            if k % int(2 * image_hz) == 2 and no_pose:
                 T = bases[k % period].copy()
                 T[:3, 3] += [0.15, -0.1, 0.0]
                 Tc, Cc = T, np.diag([0.3 ** 2, 0.3 ** 2, 0.05 ** 2] + [math.radians(5.0) ** 2] * 3)
@@ -351,6 +357,9 @@ def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz
         "published": int(d.get("frames published", 0)), "dropped": int(d.get("frames dropped", 0)),
         "failed": int(d.get("frames failed", 0)), "skipped": int(d.get("frames skipped", 0)),
         "worker_errors": int(d.get("worker errors", 0)), "state": d.get("state", "?"),
+        # the node's RSS right after its last refinement, heap trimmed: its live memory, which a
+        # leak raises whatever the worker was doing at the mark
+        "rss_after_refinement_mb": float(d.get("RSS after the last refinement (MB)", "nan")),
         "latency_median_s": float(np.median(lat)) if lat else math.nan,
         "latency_max_s": float(np.max(lat)) if lat else math.nan,
         "staleness_max_s": float(np.max(stale)) if stale else math.nan,
@@ -365,7 +374,7 @@ def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz
 
 
 def _fmt(r: dict) -> str:
-    return (f"min {r['minute']:5.2f}  RSS {r['rss_mb']:7.1f} MB (min {r['rss_min_mb']:.0f} median {r['rss_median_mb']:.0f} max {r['rss_max_mb']:.0f})  sent {r['images_sent']:5d}  poses {r['poses']:4d}  "
+    return (f"min {r['minute']:5.2f}  RSS {r['rss_mb']:7.1f} MB (min {r['rss_min_mb']:.0f} median {r['rss_median_mb']:.0f} max {r['rss_max_mb']:.0f}; after the last refinement {r['rss_after_refinement_mb']:.1f})  sent {r['images_sent']:5d}  poses {r['poses']:4d}  "
             f"node: received {r['received']} processed {r['processed']} published {r['published']} dropped "
             f"{r['dropped']} failed {r['failed']} skipped {r['skipped']} errors {r['worker_errors']} ({r['state']})  "
             f"latency {r['latency_median_s']:.2f} / {r['latency_max_s']:.2f} s  staleness max {r['staleness_max_s']:.3f} s  "
@@ -374,11 +383,20 @@ def _fmt(r: dict) -> str:
 
 
 def _trend_pct(y: list[float]) -> float:
-    """Least-squares slope of y[1:] against the minute, times len(y) - 2 minutes, in % of y[0]."""
-    if len(y) < 3:
+    """Least-squares slope of the values after the first (NaN left out) against the minute,
+    times the minutes they span, in % of the first value."""
+    pts = [(i, float(v)) for i, v in enumerate(y) if math.isfinite(v)]
+    if len(pts) < 3:
         return math.nan
-    slope = float(np.polyfit(np.arange(1, len(y)), np.asarray(y[1:], dtype=float), 1)[0])
-    return 100.0 * slope * (len(y) - 2) / y[0]
+    x, v = np.array([i for i, _ in pts[1:]], dtype=float), np.array([w for _, w in pts[1:]])
+    slope = float(np.polyfit(x, v, 1)[0])
+    return 100.0 * slope * (x[-1] - x[0]) / pts[0][1]
+
+
+def _growth_pct(y: list[float]) -> float:
+    """Last value against the first (NaN left out), in %."""
+    v = [float(w) for w in y if math.isfinite(w)]
+    return 100.0 * (v[-1] - v[0]) / v[0] if len(v) > 1 else math.nan
 
 
 def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> dict:
@@ -386,6 +404,7 @@ def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> d
     peak = [r["rss_max_mb"] for r in rows]
     low = [r["rss_min_mb"] for r in rows]
     med = [r["rss_median_mb"] for r in rows]
+    after = [r["rss_after_refinement_mb"] for r in rows]
     reloc_outcomes = sum(1 for _, kv in status_in if kv.get("status") not in ("queued", None))
     return {
         "minutes": len(rows),
@@ -404,6 +423,9 @@ def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> d
         # minutes after the first, times those minutes, relative to minute 1
         "rss_median_trend_after_minute_1_pct": _trend_pct(med),
         "rss_low_trend_after_minute_1_pct": _trend_pct(low),
+        "rss_after_refinement_mb_per_minute": after,
+        "rss_after_refinement_growth_after_minute_1_pct": _growth_pct(after),
+        "rss_after_refinement_trend_after_minute_1_pct": _trend_pct(after),
         "node_crashed": crashed, "node_exit_code": rc, "traceback_in_log": traceback,
         "service_answer_max_s": max((dt for _, _, dt in service_times), default=math.nan),
         "service_answer_median_s": float(np.median([dt for _, _, dt in service_times])) if service_times else math.nan,
@@ -430,6 +452,7 @@ def _plot(rows, service_times, path: Path) -> None:
     fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     ax[0].plot(m, [r["rss_mb"] for r in rows], "o-", label="at the minute")
     ax[0].plot(m, [r["rss_median_mb"] for r in rows], "s-", label="median over the minute")
+    ax[0].plot(m, [r["rss_after_refinement_mb"] for r in rows], "^-", label="after the last refinement (node)")
     ax[0].fill_between(m, [r["rss_min_mb"] for r in rows], [r["rss_max_mb"] for r in rows], alpha=0.3,
                        label="min-max over the minute")
     ax[0].legend(fontsize=8)

@@ -734,6 +734,8 @@ def test_bad_inputs_leave_the_node_publishing(world, running):
     _wait_pose(probe, s_good, node)
     d = probe.wait_diag(lambda d: _count(d, "frames published") > _count(d0, "frames published"), 10.0, "diagnostics", node)
     assert d["_level"] in (b"\x00", b"\x01")
+    # the node's live memory after that refinement (heap trimmed), as the soak reads it
+    assert 100.0 < float(d["RSS after the last refinement (MB)"]) < 1e5
 
 
 def test_clock_jump_back_resets(world, running):

@@ -98,6 +98,14 @@ class _Rate:
         return (len(self._t) - 1) / max(1e-9, self._t[-1] - self._t[0])
 
 
+def _rss_mb() -> float:
+    """This process's resident set size (MB, from /proc; NaN where there is none)."""
+    try:
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
 def _malloc_trim() -> None:
     """Give freed heap memory back to the OS (glibc): after cleanup and after each refinement."""
     try:
@@ -170,6 +178,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._tf_sent: collections.deque = collections.deque(maxlen=256)   # stamps sent (no repeats)
         self._tf_resent_ns: int | None = None
         self._last_latency_s = math.nan
+        self._rss_after_refinement_mb = math.nan
         self._worker_errors = 0
         self._last_error = ""
         self._last_outcome: FrameOutcome | None = None
@@ -934,7 +943,9 @@ class MclocNode(LifecycleNodeMixin, Node):
             # A refinement frees tens of MB of per-step buffers into the heap arenas; give them
             # back so that RSS between refinements is the node's live memory, not the high-water
             # mark of its worst step (street, issue 9: 630-660 -> 555-570 MB, 5-10 ms a call).
+            # That RSS, on /diagnostics, is the figure a leak would raise whatever the workload.
             _malloc_trim()
+            self._rss_after_refinement_mb = _rss_mb()
         if self._stop.is_set() or not self.context.ok():
             return  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
         self._last_outcome = o
@@ -1064,6 +1075,7 @@ class MclocNode(LifecycleNodeMixin, Node):
             ("frames ignored while inactive", self._ignored_inactive),
             ("frames dropped", self._dropped),
             ("latency (s)", self._last_latency_s),  # image arrival -> pose published, wall clock
+            ("RSS after the last refinement (MB)", self._rss_after_refinement_mb),  # heap trimmed: live memory
             ("worker errors", self._worker_errors),
             ("last error", self._last_error),
             ("renderer rebuilds", self._renderer_rebuilds),
