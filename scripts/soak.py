@@ -335,10 +335,10 @@ def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz
         pub = dict(sent)
     new = got[last["poses"]:]
     lat = [r - pub[s] for r, s, _ in new if s in pub]
-    # staleness of each taken frame (see the module docstring), over consecutive poses
-    # over consecutive poses. A frame refined in between but not published leaves no pose to mark
-    # its end, and the pair then reads as more negative than one image period: such pairs are
-    # not consecutive frames and are left out.
+    # staleness of each taken frame (see the module docstring), over consecutive poses. A frame
+    # refined in between but not published leaves no pose to mark its end, and the pair then
+    # reads as more negative than one image period: such pairs are not consecutive frames and
+    # are left out.
     stale = []
     for (r0, s0, _), (r1, s1, _) in zip(got[max(0, last["poses"] - 1):-1], got[max(0, last["poses"] - 1) + 1:]):
         if s1 in pub:
@@ -417,10 +417,10 @@ def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> d
         # the median of the minute's 60 one-second samples: not tied to where the worker is in
         # its refinement at the mark, as the value at the mark is
         "rss_median_mb_per_minute": med,
-        "rss_median_growth_after_minute_1_pct": (100.0 * (med[-1] - med[0]) / med[0]) if len(med) > 1 else math.nan,
+        "rss_median_growth_after_minute_1_pct": _growth_pct(med),
         "rss_median_max_over_minute_1_pct": (100.0 * (max(med) - med[0]) / med[0]) if len(med) > 1 else math.nan,
-        # a leak is a trend: the least-squares slope of the per-minute medians (and lows) over the
-        # minutes after the first, times those minutes, relative to minute 1
+        # a leak is a trend: the least-squares slope over the minutes after the first, times the
+        # minutes it spans, relative to the first value (_trend_pct)
         "rss_median_trend_after_minute_1_pct": _trend_pct(med),
         "rss_low_trend_after_minute_1_pct": _trend_pct(low),
         "rss_after_refinement_mb_per_minute": after,

@@ -942,7 +942,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         if o.preset is not None:
             # A refinement frees tens of MB of per-step buffers into the heap arenas; give them
             # back so that RSS between refinements is the node's live memory, not the high-water
-            # mark of its worst step (street, issue 9: 630-660 -> 555-570 MB, 5-10 ms a call).
+            # mark of its worst step (street, issue 9: 630-673 -> 555-571 MB, 5-10 ms a call).
             # That RSS, on /diagnostics, is the figure a leak would raise whatever the workload.
             _malloc_trim()
             self._rss_after_refinement_mb = _rss_mb()
