@@ -40,15 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mcloc_ros.ros.node import rss_mb  # the node's own reader: one definition of RSS
+
 ROOT = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 71
-
-
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return math.nan
 
 
 def _path(start: np.ndarray, n_frames: int, length_m: float) -> np.ndarray:
@@ -273,7 +268,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
             service_times.append((el, "get_state", dt))
         if el >= next_rss:
             next_rss += 1.0
-            rss_window.append(_rss_mb(proc.pid))
+            rss_window.append(rss_mb(proc.pid))
         if el >= next_reloc:
             next_reloc += 180.0
             _, dt = call(Trigger, "/mcloc_node/relocalize", Trigger.Request())
@@ -351,7 +346,7 @@ def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz
         errs.append(pose_errors(T, gt))
     srv = [dt for t, _, dt in service_times if t > el - 60.0]
     row = {
-        "minute": round(el / 60.0, 2), "rss_mb": round(_rss_mb(pid), 1),
+        "minute": round(el / 60.0, 2), "rss_mb": round(rss_mb(pid), 1),
         "images_sent": sent_n - last["sent"], "poses": len(new),
         "received": int(d.get("frames received", 0)), "processed": int(d.get("frames processed", 0)),
         "published": int(d.get("frames published", 0)), "dropped": int(d.get("frames dropped", 0)),

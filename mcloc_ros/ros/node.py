@@ -98,12 +98,16 @@ class _Rate:
         return (len(self._t) - 1) / max(1e-9, self._t[-1] - self._t[0])
 
 
-def _rss_mb() -> float:
-    """This process's resident set size (MB, from /proc; NaN where there is none)."""
+def rss_mb(pid: int | str = "self") -> float:
+    """A process's resident set size (VmRSS from /proc, KiB / 1024, as every RSS figure of the
+    project); NaN where there is none."""
     try:
-        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
     except (OSError, ValueError, IndexError):
-        return math.nan
+        pass
+    return math.nan
 
 
 def _malloc_trim() -> None:
@@ -942,10 +946,10 @@ class MclocNode(LifecycleNodeMixin, Node):
         if o.preset is not None:
             # A refinement frees tens of MB of per-step buffers into the heap arenas; give them
             # back so that RSS between refinements is the node's live memory, not the high-water
-            # mark of its worst step (street, issue 9: 630-673 -> 555-571 MB, 5-10 ms a call).
+            # mark of its worst step (street, issue 9: 601-642 -> 529-545 MB, 5-10 ms a call).
             # That RSS, on /diagnostics, is the figure a leak would raise whatever the workload.
             _malloc_trim()
-            self._rss_after_refinement_mb = _rss_mb()
+            self._rss_after_refinement_mb = rss_mb()
         if self._stop.is_set() or not self.context.ok():
             return  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
         self._last_outcome = o
