@@ -36,6 +36,10 @@ class RefineError(ValueError):
     """Bad input to a refinement (image, intrinsics, initial pose or prior covariance)."""
 
 
+class RefineCancelled(RuntimeError):
+    """The refinement was stopped through ``Refiner.cancel`` (its owner is stopping): no result."""
+
+
 @dataclass
 class RefineResult:
     """Outcome of one refinement. Poses are world_from_cam (4, 4), OpenCV axes, metres.
@@ -142,6 +146,14 @@ class Refiner:
         self._t = dict.fromkeys(TIMING_KEYS, 0.0)
         self._n = 0
         self.last_trace: dict[str, Any] = {}  # the last refinement's final-stage samples, for analysis
+        # An event (anything with ``is_set()``): once set, a running refinement raises
+        # RefineCancelled before its next step, so that its owner can stop within one step (a
+        # node's shutdown or cleanup) instead of waiting out a relocalization of a minute.
+        self.cancel: Any = None
+
+    def _check_cancel(self) -> None:
+        if self.cancel is not None and self.cancel.is_set():
+            raise RefineCancelled("refinement cancelled")
 
     # -- scoring ------------------------------------------------------------------------
     def _query_features(self, image: np.ndarray, cam: Camera, levels: tuple[str, ...], cache: dict) -> dict:
@@ -230,6 +242,7 @@ class Refiner:
         gated = 0  # candidates outside the prior gate (not rendered)
 
         for si, st in enumerate(conf.stages):
+            self._check_cancel()
             cam = camera.with_short_side(st.short_side_px)
             query = self._query_features(image, cam, st.levels, cache)
             # Re-score every beam's best pose at this level and resolution (and the initial pose
@@ -260,6 +273,7 @@ class Refiner:
                     if i in infos:
                         b.cap_noise(conf.sigma_max)
             for step in range(st.steps):
+                self._check_cancel()
                 centres = np.stack([b.best_pose for b in beams])
                 covs = np.stack([b.sampling_cov() for b in beams])
                 cands = np.stack([b.ask() for b in beams])  # (B, lam, 4, 4)

@@ -51,6 +51,7 @@ import numpy as np
 
 from . import geometry
 from .geometry import Camera, invert_pose, make_pose, matrix_to_quat, quat_to_matrix
+from .refiner import RefineCancelled
 
 __all__ = [
     "TrackerState",
@@ -917,6 +918,10 @@ class Tracker:
                rids: tuple[int, ...], count_failure: bool = True) -> FrameOutcome:
         """The outcome of a refinement; ``count_failure=False``: a failure is not counted as the
         frame's (another refinement of the same frame follows)."""
+        if isinstance(err, RefineCancelled):
+            # The owner is stopping (the refiner's cancel event): the frame is given up, and the
+            # track and the failure counts stay as they were.
+            return self._skip(stamp_ns, f"cancelled: {err}", rids)
         c = self.conf
         self.stats.processed += 1
         self.stats.last_seconds = secs

@@ -1129,7 +1129,8 @@ def test_defaults_initial_pose_parameters_and_map_reload(world, ros_env, tmp_pat
         d = probe.wait_diag(lambda d: "not loaded" in d.get("_message", ""), 60.0, "the broken map", node)
         assert str(broken) in d["_message"] and d["mesh_path"] == str(other) and d["_level"] == b"\x02"
         assert node.alive()
-        # Ctrl-C in the middle of a refinement: the node exits at once and cleanly.
+        # Ctrl-C in the middle of a (standalone) refinement: the refinement is cancelled and the
+        # node exits at once and cleanly.
         from std_srvs.srv import Trigger
 
         assert probe.call(Trigger, f"{probe.fqn}/relocalize", Trigger.Request(), 5.0).success
@@ -1141,13 +1142,17 @@ def test_defaults_initial_pose_parameters_and_map_reload(world, ros_env, tmp_pat
                         "a refinement to run", node)
         time.sleep(1.0)
         t = time.monotonic()
-        assert node.stop(timeout=30.0) == 0
-        assert time.monotonic() - t < 20.0
+        rc = node.stop(timeout=30.0)
+        took = time.monotonic() - t
+        print(f"exit {took:.2f} s after SIGINT")
+        assert rc == 0, (rc, node.tail(80))
+        assert took < 8.0  # the refinement is cancelled at its next step, not waited for
         text = node.text()
         assert "Traceback" not in text and "terminate called" not in text, text
     finally:
         probe.close()
-        assert node.stop() == 0
+        rc = node.stop()
+        assert rc == 0, (rc, node.tail(80))
 
 
 def test_launch_file_compiles():

@@ -5,7 +5,7 @@ import pytest
 from mcloc_ros.geometry import offset_poses, pose_errors
 from mcloc_ros.presets import ConfError, RefinerConf, StageConf, get_preset
 from mcloc_ros.queries import load_image, load_queries
-from mcloc_ros.refiner import Localizer, RefineError, feature_distance, search_space
+from mcloc_ros.refiner import Localizer, RefineCancelled, RefineError, feature_distance, search_space
 
 
 @pytest.fixture(scope="module")
@@ -98,6 +98,37 @@ def test_result_outside_the_start_uncertainty_is_not_converged(quick_result, loc
     b = localizer.refine(image, q.camera, q.world_from_cam, conf.replace_flat({"max_prior_chi2": 0.5 * d2}), seed=3)
     np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
     assert not b.converged and f"Mahalanobis distance^2 {d2:.1f} > {0.5 * d2}" in b.reason
+
+
+class _SetAfter:
+    """An event that reads as set from its ``n``-th check on (the refiner checks before every step)."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.checks = n, 0
+
+    def is_set(self) -> bool:
+        self.checks += 1
+        return self.checks >= self.n
+
+
+def test_cancel_stops_a_refinement_within_a_step(quick_result, localizer):
+    """A node that stops (Ctrl-C, cleanup) sets the refiner's cancel event: the refinement
+    raises RefineCancelled before its next step instead of running on, and the refiner then
+    refines as before."""
+    q, image, conf, a = quick_result
+    B, lam = conf.beams, conf.stages[0].candidates_per_beam
+    refiner = localizer.refiner
+    try:
+        refiner.cancel = _SetAfter(4)  # stage 0 start, steps 1 and 2, then cancelled before step 3
+        with pytest.raises(RefineCancelled):
+            localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
+        assert refiner.cancel.checks == 4
+        assert refiner._n <= 1 + 2 * B * lam  # the initial pose and two steps were scored, no more
+        refiner.cancel = _SetAfter(10 ** 6)
+        b = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
+    finally:
+        refiner.cancel = None
+    np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
 
 
 def test_true_pose_scores_best_and_refine_preset_stays(street, localizer):

@@ -1,6 +1,7 @@
 """Tracker: pose math of the odometry prior, covariance handling, input validation, and the
 state machine over the real refiner on a rendered synthetic scene."""
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -235,6 +236,16 @@ def test_tracker_states_over_the_real_refiner(street):
         assert o5.preset == "standalone" and o5.prior_source.startswith("prior_pose (disagrees")
         assert tr.stats.priors_disagreeing == 1
         print("seconds per refinement:", [round(o.seconds, 2) for o in (o1, o2, o3, o4, o5)])
+        # The refiner's cancel event set (its owner is stopping): the frame is skipped as
+        # cancelled; the track and the failure counts stay as they were.
+        failed, state, processed = tr.stats.failed, tr.state, tr.stats.processed
+        stop = threading.Event()
+        stop.set()
+        loc.refiner.cancel = stop
+        o6 = tr.process_frame(ns[3] + 400_000_000, rgb[3], cam)
+        loc.refiner.cancel = None
+        assert (o6.status, o6.reason) == ("skipped", "cancelled: refinement cancelled"), o6
+        assert (tr.stats.failed, tr.state, tr.stats.processed) == (failed, state, processed)
     finally:
         loc.close()
 

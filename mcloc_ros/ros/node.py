@@ -28,6 +28,7 @@ from __future__ import annotations
 import collections
 import ctypes
 import dataclasses
+import faulthandler
 import gc
 import math
 import os
@@ -455,8 +456,8 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._tf = Tf(self)
 
     def _teardown(self, join_timeout_s: float = 300.0) -> None:
-        """Stop the worker (after the refinement it is in), destroy what configure made, free
-        memory (idempotent)."""
+        """Stop the worker (a refinement in progress is cancelled at its next step, through the
+        refiner's cancel event), destroy what configure made, free memory (idempotent)."""
         self._active = False
         self._configured = False
         self._stop.set()
@@ -546,7 +547,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         try:
             if self._configured:
                 self._save_pose(force=True)
-            self._teardown(join_timeout_s=5.0)  # the process exits: a refinement is not waited for
+            self._teardown(join_timeout_s=5.0)  # the process exits: a stuck worker is not waited for
         except Exception as err:  # noqa: BLE001 - destruction never raises
             print(f"mcloc_node: while stopping: {type(err).__name__}: {err}", file=sys.stderr)
         super().destroy_node()
@@ -879,7 +880,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         try:
             scene = load_mesh(Path(mesh_path).expanduser())
             loc = Localizer(scene, backbone=p["backbone"], device=p["device"], checkpoint=p["checkpoint"] or None)
-            _ = loc.refiner  # renderer + extractor, made in this thread
+            loc.refiner.cancel = self._stop  # renderer + extractor, made in this thread; stopping ends a refinement
         except MeshLoadError as err:
             raise _LoadError(f"mesh unreadable: {err}") from err
         except (RendererError, FeatureError, ValueError, OSError, RuntimeError) as err:
@@ -1137,6 +1138,9 @@ class _LoadError(RuntimeError):
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``mcloc_node`` (ROS arguments as usual: --ros-args -p ...)."""
     argv = sys.argv if args is None else args
+    # A crash in native code (rcl, GL, torch) prints every thread's Python stack to stderr, so
+    # that the log says where it happened.
+    faulthandler.enable()
     _fix_mmap_threshold()
     try:
         rclpy.init(args=argv)
@@ -1169,8 +1173,9 @@ def main(args: list[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
         if worker is not None and worker.is_alive():
-            # A refinement cannot be interrupted, and native threads (torch, GL) still running
-            # at interpreter exit abort the process: leave at once (the pose was saved).
+            # The worker is stuck in native code (a refinement is cancelled between its steps),
+            # and native threads (torch, GL) still running at interpreter exit abort the
+            # process: leave at once (the pose was saved).
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(0)
