@@ -98,6 +98,8 @@ class RefinerConf:
     min_prior_trans_std_m: float = 0.01  # floor of a prior covariance's position std
     min_prior_rot_std_deg: float = 0.5   # floor of a prior covariance's rotation std
     sigma_max: float = 3.0            # largest noise, in units of the start uncertainty
+    max_start_spread_px: float = 0.0  # the first stage's noise starts at most this wide in image motion (px at
+                                      # its resolution); the success rule widens it from there (0: no cap)
     step_damping: float = 0.5         # damping of the noise's success-rule adaptation (smaller: faster)
     search_gate_chi2: float = 0.0     # candidates beyond this Mahalanobis distance^2 from the start under the
                                       # start uncertainty are not scored (0: no gate; 22.46: 99.9 % of 6 dof)
@@ -130,7 +132,7 @@ class RefinerConf:
             v = getattr(self, name)
             if not (v > 0 and v < 1e6):
                 raise ConfError(f"{name}: must be a finite value > 0, got {v!r}")
-        for name in ("search_gate_chi2", "max_prior_chi2"):
+        for name in ("search_gate_chi2", "max_prior_chi2", "max_start_spread_px"):
             v = getattr(self, name)
             if not 0.0 <= v < 1e6:
                 raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")
@@ -188,6 +190,9 @@ def _as_bool(key: str, value: Any) -> bool:
 PRESETS: dict[str, RefinerConf] = {
     # Prior from image retrieval: decimetres to a metre, up to tens of degrees off. Deep
     # features first for a wide basin, then mid, then fine at twice the working resolution.
+    # max_start_spread_px stays off: at 24 px it took TUM from 0.3 m / 10 deg without a prior
+    # covariance from 67 to 94 % within 5 cm / 5 deg, and SUN3D from 1 m / 30 deg from 90 to
+    # 70 % within 10 cm / 5 deg (docs/RESULTS.md).
     "standalone": RefinerConf(
         stages=(
             StageConf(steps=20, level="coarse", extra_levels="mid", short_side_px=120, candidates_per_beam=12,

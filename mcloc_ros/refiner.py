@@ -233,6 +233,15 @@ class Refiner:
         beams = [ESBeam(T0, scale, corr, 1.0, st0.candidates_per_beam, np.random.default_rng(rng.integers(2 ** 63)),
                         conf.sigma_max, conf.step_damping, depth_m if conf.pivot_search else None)
                  for _ in range(conf.beams)]
+        if conf.max_start_spread_px > 0:
+            # The first stage's noise starts within the cap (px of image motion); the success
+            # rule widens it from there. Off in the presets (docs/RESULTS.md: it helps TUM's
+            # narrow starts and hurts SUN3D's wide ones).
+            fx0 = camera.with_short_side(st0.short_side_px).fx
+            for b in beams:
+                px = b.spread_px(fx0, depth_m)
+                if px > conf.max_start_spread_px:
+                    b.sigma *= conf.max_start_spread_px / px
         last = len(conf.stages) - 1
         history: list[float] = []
         stages: list[dict[str, Any]] = []
@@ -272,6 +281,7 @@ class Refiner:
                         b.sigma = min(b.sigma * target / px, conf.sigma_max)
                     if i in infos:
                         b.cap_noise(conf.sigma_max)
+            start_spreads = [b.spread_px(cam.fx, depth_m) for b in beams]
             for step in range(st.steps):
                 self._check_cancel()
                 centres = np.stack([b.best_pose for b in beams])
@@ -296,6 +306,7 @@ class Refiner:
                 if st.stop_spread_px > 0 and step + 1 >= st.min_steps and max(spreads) < st.stop_spread_px:
                     break
             stages.append({"level": st.level, "short_side_px": st.short_side_px, "steps": step + 1,
+                           "start_spread_px": [round(v, 3) for v in start_spreads],
                            "spread_px": [round(v, 3) for v in spreads],
                            "best_scores": [round(b.best_score, 5) for b in beams]})
             if si < last and conf.restart_lost_beams:

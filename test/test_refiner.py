@@ -100,6 +100,25 @@ def test_result_outside_the_start_uncertainty_is_not_converged(quick_result, loc
     assert not b.converged and f"Mahalanobis distance^2 {d2:.1f} > {0.5 * d2}" in b.reason
 
 
+def test_first_stage_noise_starts_within_its_cap(quick_result, localizer):
+    """max_start_spread_px caps the image motion of the first stage's starting noise (the
+    success rule widens it from there); a cap above the spread changes nothing."""
+    q, image, conf, a = quick_result
+    assert conf.max_start_spread_px == 0.0  # off in the standalone preset
+    free = a.diagnostics["stages"][0]["start_spread_px"]
+    assert len(free) == conf.beams and max(free) - min(free) < 1e-2 and free[0] > 2.0, free
+    cap = 0.5 * free[0]
+    b = localizer.refine(image, q.camera, q.world_from_cam, conf.replace_flat({"max_start_spread_px": cap}), seed=3)
+    capped = b.diagnostics["stages"][0]["start_spread_px"]
+    assert all(abs(v - cap) < 1e-2 for v in capped), (capped, cap)
+    assert all(len(st["start_spread_px"]) == conf.beams for st in b.diagnostics["stages"])  # every stage reports it
+    c = localizer.refine(image, q.camera, q.world_from_cam,
+                         conf.replace_flat({"max_start_spread_px": 2.0 * free[0]}), seed=3)
+    np.testing.assert_array_equal(a.world_from_cam, c.world_from_cam)
+    with pytest.raises(ConfError, match="max_start_spread_px"):
+        conf.replace_flat({"max_start_spread_px": -1.0})
+
+
 class _SetAfter:
     """An event that reads as set from its ``n``-th check on (the refiner checks before every step)."""
 
