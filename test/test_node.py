@@ -179,10 +179,12 @@ class NodeProcess:
         return "\n".join(self.text().splitlines()[-n:])
 
     def rss_mb(self) -> float:
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-        raise AssertionError("no VmRSS")
+        from mcloc_ros.ros.node import rss_mb  # the node's own reader: one definition of RSS
+
+        v = rss_mb(self.proc.pid)
+        if not math.isfinite(v):
+            raise AssertionError("no VmRSS")
+        return v
 
     def stop(self, timeout: float = 60.0) -> int:
         if self.proc.poll() is None:
