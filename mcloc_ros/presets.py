@@ -98,8 +98,11 @@ class RefinerConf:
     min_prior_trans_std_m: float = 0.01  # floor of a prior covariance's position std
     min_prior_rot_std_deg: float = 0.5   # floor of a prior covariance's rotation std
     sigma_max: float = 3.0            # largest noise, in units of the start uncertainty
-    max_start_spread_px: float = 0.0  # the first stage's noise starts at most this wide in image motion (px at
-                                      # its resolution); the success rule widens it from there (0: no cap)
+    start_caps_px: str = ""           # a portfolio of start widths: one group of ``beams`` beams per comma-separated
+                                      # cap on the first stage's starting noise, in px of image motion at its
+                                      # resolution (0: uncapped, the start uncertainty's width); the success rule
+                                      # widens capped noise from there ("": one uncapped group)
+    last_stage_beams: int = 0         # beams carried into the last stage: those with the lowest scores (0: all)
     step_damping: float = 0.5         # damping of the noise's success-rule adaptation (smaller: faster)
     search_gate_chi2: float = 0.0     # candidates beyond this Mahalanobis distance^2 from the start under the
                                       # start uncertainty are not scored (0: no gate; 22.46: 99.9 % of 6 dof)
@@ -132,7 +135,10 @@ class RefinerConf:
             v = getattr(self, name)
             if not (v > 0 and v < 1e6):
                 raise ConfError(f"{name}: must be a finite value > 0, got {v!r}")
-        for name in ("search_gate_chi2", "max_prior_chi2", "max_start_spread_px"):
+        self.start_caps()  # raises on a bad list
+        if self.last_stage_beams < 0:
+            raise ConfError(f"last_stage_beams: must be >= 0, got {self.last_stage_beams!r}")
+        for name in ("search_gate_chi2", "max_prior_chi2"):
             v = getattr(self, name)
             if not 0.0 <= v < 1e6:
                 raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")
@@ -140,6 +146,26 @@ class RefinerConf:
             raise ConfError(f"ambiguity_rel_score: must lie in [0, 1), got {self.ambiguity_rel_score!r}")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
+
+    def start_caps(self) -> tuple[float, ...]:
+        """The start caps (px) of the beam groups, one per group; (0.0,) without a list."""
+        items = [v.strip() for v in self.start_caps_px.split(",")] if self.start_caps_px.strip() else ["0"]
+        caps = []
+        for v in items:
+            try:
+                cap = float(v)
+            except ValueError:
+                cap = float("nan")
+            if not 0.0 <= cap < 1e6:
+                raise ConfError(f"start_caps_px: {v!r} in {self.start_caps_px!r} is not a finite value >= 0 "
+                                "(comma-separated px; 0: uncapped)")
+            caps.append(cap)
+        return tuple(caps)
+
+    @property
+    def total_beams(self) -> int:
+        """Beams of the first stage: ``beams`` per start cap."""
+        return self.beams * len(self.start_caps())
 
     @property
     def total_steps(self) -> int:
@@ -190,9 +216,6 @@ def _as_bool(key: str, value: Any) -> bool:
 PRESETS: dict[str, RefinerConf] = {
     # Prior from image retrieval: decimetres to a metre, up to tens of degrees off. Deep
     # features first for a wide basin, then mid, then fine at twice the working resolution.
-    # max_start_spread_px stays off: at 24 px it took TUM from 0.3 m / 10 deg without a prior
-    # covariance from 67 to 94 % within 5 cm / 5 deg, and SUN3D from 1 m / 30 deg from 90 to
-    # 70 % within 10 cm / 5 deg (docs/RESULTS.md).
     "standalone": RefinerConf(
         stages=(
             StageConf(steps=20, level="coarse", extra_levels="mid", short_side_px=120, candidates_per_beam=12,
@@ -202,7 +225,11 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
         ),
-        beams=3,
+        # A portfolio of start widths: 3 beams at the start uncertainty's width and 3 whose noise
+        # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image); the
+        # 3 lowest scores go on to the fine stage. Narrow starts land TUM from 0.3 m / 10 deg,
+        # wide ones SUN3D from 1 m / 30 deg; neither width alone did both (docs/RESULTS.md).
+        beams=3, start_caps_px="0,24", last_stage_beams=3,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
     # the search was still descending when its budget ended (synthetic room from 0.1 m / 2 deg:

@@ -230,18 +230,20 @@ class Refiner:
         cache: dict = {}
         st0 = conf.stages[0]
         depth_m = self._scene_depth(T0, camera.with_short_side(st0.short_side_px))
+        caps = conf.start_caps()
         beams = [ESBeam(T0, scale, corr, 1.0, st0.candidates_per_beam, np.random.default_rng(rng.integers(2 ** 63)),
                         conf.sigma_max, conf.step_damping, depth_m if conf.pivot_search else None)
-                 for _ in range(conf.beams)]
-        if conf.max_start_spread_px > 0:
-            # The first stage's noise starts within the cap (px of image motion); the success
-            # rule widens it from there. Off in the presets (docs/RESULTS.md: it helps TUM's
-            # narrow starts and hurts SUN3D's wide ones).
-            fx0 = camera.with_short_side(st0.short_side_px).fx
-            for b in beams:
+                 for _ in range(conf.beams * len(caps))]
+        # A portfolio of start widths: group g's noise starts within caps[g] px of image motion
+        # (0: the start uncertainty's width), and the success rule widens it from there. Which
+        # width descends to the truth depends on the scene and the start error (RESULTS.md:
+        # narrow starts land TUM from 0.3 m, wide ones SUN3D from 1 m); the lowest score wins.
+        fx0 = camera.with_short_side(st0.short_side_px).fx
+        for g, cap in enumerate(caps):
+            for b in beams[g * conf.beams:(g + 1) * conf.beams] if cap > 0 else []:
                 px = b.spread_px(fx0, depth_m)
-                if px > conf.max_start_spread_px:
-                    b.sigma *= conf.max_start_spread_px / px
+                if px > cap:
+                    b.sigma *= cap / px
         last = len(conf.stages) - 1
         history: list[float] = []
         stages: list[dict[str, Any]] = []
@@ -252,6 +254,14 @@ class Refiner:
 
         for si, st in enumerate(conf.stages):
             self._check_cancel()
+            kept = None
+            if si == last and si > 0 and 0 < conf.last_stage_beams < len(beams):
+                # Only the beams with the lowest scores of the last stage but one go on (its
+                # level and resolution score every beam alike): the portfolio's other widths
+                # have had their chance, and the last stage is the costliest per step.
+                kept = sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")
+                              [:conf.last_stage_beams])
+                beams = [beams[i] for i in kept]
             cam = camera.with_short_side(st.short_side_px)
             query = self._query_features(image, cam, st.levels, cache)
             # Re-score every beam's best pose at this level and resolution (and the initial pose
@@ -262,9 +272,10 @@ class Refiner:
             s = self._score(np.stack(poses), cam, query)
             if si == last:
                 initial_score = float(s[-1])
-            # The last ``image_shaped_beams`` beams take the image's shape: a portfolio, since which
-            # shape descends better depends on the scene (RESULTS.md); the lowest score wins.
-            shaped = list(range(max(len(beams) - st.image_shaped_beams, 0), len(beams)))
+            # The last ``image_shaped_beams`` beams of each group take the image's shape: a portfolio,
+            # since which shape descends better depends on the scene (RESULTS.md); the lowest score wins.
+            group = conf.beams if len(beams) > conf.beams else len(beams)
+            shaped = [i for i in range(len(beams)) if i % group >= group - st.image_shaped_beams]
             infos = {i: m for i, (m, _) in zip(shaped, self._image_info(
                 np.stack([beams[i].best_pose for i in shaped]), cam))} if shaped else {}
             for i, b in enumerate(beams):
@@ -309,6 +320,8 @@ class Refiner:
                            "start_spread_px": [round(v, 3) for v in start_spreads],
                            "spread_px": [round(v, 3) for v in spreads],
                            "best_scores": [round(b.best_score, 5) for b in beams]})
+            if kept is not None:
+                stages[-1]["beams_kept"] = kept
             if si < last and conf.restart_lost_beams:
                 stages[-1]["restarted"] = _restart_lost_beams(beams, cs)
 

@@ -28,14 +28,16 @@ def _quick(conf: RefinerConf) -> RefinerConf:
     return conf.replace_flat({"stages.0.steps": 4, "stages.1.steps": 3, "stages.2.steps": 3})
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known regression of the adaptive search (issue 7 rewrite) on the synthetic street: from "
-    "1.5 m / 10 deg the median ends at 0.38 m (0.59 m before the image-shaped mid stage), on a "
-    "long slope to the truth (benchmarks/score_path.py): the noise collapses on the street's deep "
-    "views before the forward and sideways error is removed; the particle filter before the "
-    "rewrite passed this test; see docs/RESULTS.md"))
 def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):
-    """Issue 2: 10 seeded queries, every one ends closer, median < 0.15 m and 1.5 deg."""
+    """Issue 2: 10 seeded queries, every one ends closer, median < 0.15 m and 1.5 deg.
+
+    The median position bar is a known regression of the adaptive search (issue 7 rewrite):
+    from 1.5 m / 10 deg the street's results lie on a long slope to the truth
+    (benchmarks/score_path.py), the noise collapsing on its deep views before the forward and
+    sideways error is removed. The test ends as an expected failure while the median stays
+    above 0.15 m (0.38 m with one start width, 0.15 m with the portfolio of start widths,
+    docs/RESULTS.md) and fails outright if a query ends farther, the rotation bar is missed
+    or the median rises past 0.3 m."""
     _, queries = street
     before, after = [], []
     for i, q in enumerate(queries):
@@ -48,8 +50,11 @@ def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):
     print("after (m, deg):", after.round(3).tolist())
     assert np.allclose(before[:, 0], 1.5) and np.allclose(before[:, 1], 10.0)
     assert np.all(after[:, 0] < before[:, 0]) and np.all(after[:, 1] < before[:, 1])
-    assert np.median(after[:, 0]) < 0.15
     assert np.median(after[:, 1]) < 1.5
+    median_m = float(np.median(after[:, 0]))
+    assert median_m < 0.3, f"median {median_m:.3f} m: worse than the known regression"
+    if not median_m < 0.15:
+        pytest.xfail(f"known regression (see the docstring): median {median_m:.3f} m >= 0.15 m")
 
 
 @pytest.fixture(scope="module")
@@ -70,9 +75,12 @@ def test_result_is_typed_deterministic_and_spd(quick_result, localizer):
     assert [s["steps"] for s in stages] == [4, 3, 3] and a.steps == 10
     # per step: beams x candidates; plus the re-scoring at stage starts (the initial pose first,
     # then every beam's best, and the initial pose again at the last stage's level)
-    B, lam = conf.beams, conf.stages[0].candidates_per_beam
+    lam = conf.stages[0].candidates_per_beam
+    B = [len(s["best_scores"]) for s in stages]  # beams per stage (the last stage may keep fewer)
+    assert B[0] == conf.total_beams and B[-1] == (conf.last_stage_beams or conf.total_beams)
     # (candidates outside the prior gate are counted, not rendered)
-    assert a.n_candidates + a.diagnostics["gated"] == 1 + 10 * B * lam + B + (B + 1)
+    assert a.n_candidates + a.diagnostics["gated"] == 1 + sum(s["steps"] * n * lam for s, n in zip(stages, B)) + \
+        B[1] + (B[2] + 1)
     C = a.covariance
     assert C.shape == (6, 6) and np.all(np.isfinite(C))
     np.testing.assert_allclose(C, C.T)
@@ -91,32 +99,53 @@ def test_result_is_typed_deterministic_and_spd(quick_result, localizer):
 
 
 def test_result_outside_the_start_uncertainty_is_not_converged(quick_result, localizer):
-    q, image, conf, a = quick_result
-    d2 = a.diagnostics["prior_d2"]
-    assert d2 > 0 and "outside the start uncertainty" not in a.reason
-    # The same search, judged with a bound below the distance it moved: not converged, and why.
+    q, image, conf, first = quick_result
+    d2 = first.diagnostics["prior_d2"]
+    assert d2 > 0
+    # The same search judged with a bound above the distance it moved, then below it: the
+    # bound does not change the search; below it the result is not converged, and says why.
+    a = localizer.refine(image, q.camera, q.world_from_cam, conf.replace_flat({"max_prior_chi2": 2.0 * d2}), seed=3)
+    assert a.diagnostics["prior_d2"] == d2 and "outside the start uncertainty" not in a.reason
     b = localizer.refine(image, q.camera, q.world_from_cam, conf.replace_flat({"max_prior_chi2": 0.5 * d2}), seed=3)
     np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
+    np.testing.assert_array_equal(first.world_from_cam, b.world_from_cam)
     assert not b.converged and f"Mahalanobis distance^2 {d2:.1f} > {0.5 * d2}" in b.reason
 
 
-def test_first_stage_noise_starts_within_its_cap(quick_result, localizer):
-    """max_start_spread_px caps the image motion of the first stage's starting noise (the
-    success rule widens it from there); a cap above the spread changes nothing."""
-    q, image, conf, a = quick_result
-    assert conf.max_start_spread_px == 0.0  # off in the standalone preset
+def test_start_widths_portfolio(quick_result, localizer):
+    """start_caps_px runs one group of ``beams`` beams per start cap (0: the start
+    uncertainty's width; a cap shrinks the first stage's starting noise to that image motion),
+    and last_stage_beams carries only the lowest-scoring beams into the last stage; a cap above
+    the spread changes nothing."""
+    q, image, conf, _ = quick_result
+    one = conf.replace_flat({"start_caps_px": "", "last_stage_beams": 0})
+    assert one.start_caps() == (0.0,) and one.total_beams == conf.beams
+    a = localizer.refine(image, q.camera, q.world_from_cam, one, seed=3)
     free = a.diagnostics["stages"][0]["start_spread_px"]
     assert len(free) == conf.beams and max(free) - min(free) < 1e-2 and free[0] > 2.0, free
+    assert all(len(st["start_spread_px"]) == conf.beams for st in a.diagnostics["stages"])  # every stage reports it
     cap = 0.5 * free[0]
-    b = localizer.refine(image, q.camera, q.world_from_cam, conf.replace_flat({"max_start_spread_px": cap}), seed=3)
-    capped = b.diagnostics["stages"][0]["start_spread_px"]
-    assert all(abs(v - cap) < 1e-2 for v in capped), (capped, cap)
-    assert all(len(st["start_spread_px"]) == conf.beams for st in b.diagnostics["stages"])  # every stage reports it
-    c = localizer.refine(image, q.camera, q.world_from_cam,
-                         conf.replace_flat({"max_start_spread_px": 2.0 * free[0]}), seed=3)
+    port = one.replace_flat({"start_caps_px": f"0, {cap}", "last_stage_beams": conf.beams})
+    assert port.start_caps() == (0.0, cap) and port.total_beams == 2 * conf.beams
+    b = localizer.refine(image, q.camera, q.world_from_cam, port, seed=3)
+    st = b.diagnostics["stages"]
+    assert st[0]["start_spread_px"][:conf.beams] == free  # the uncapped group starts as before
+    assert all(abs(v - cap) < 1e-2 for v in st[0]["start_spread_px"][conf.beams:]), (st[0], cap)
+    assert st[0]["best_scores"][:conf.beams] == a.diagnostics["stages"][0]["best_scores"]  # same seeds, same beams
+    assert len(st[-2]["best_scores"]) == 2 * conf.beams and len(st[-1]["best_scores"]) == conf.beams
+    kept = st[-1]["beams_kept"]
+    assert kept == sorted(kept) and len(set(kept)) == conf.beams
+    assert max(st[-2]["best_scores"][i] for i in kept) <= min(
+        v for i, v in enumerate(st[-2]["best_scores"]) if i not in kept)
+    assert b.particles.shape == (conf.beams, 4, 4)
+    c = localizer.refine(image, q.camera, q.world_from_cam, one.replace_flat({"start_caps_px": str(2 * free[0])}),
+                         seed=3)
     np.testing.assert_array_equal(a.world_from_cam, c.world_from_cam)
-    with pytest.raises(ConfError, match="max_start_spread_px"):
-        conf.replace_flat({"max_start_spread_px": -1.0})
+    for bad in ("0,abc", "-1", "nan"):
+        with pytest.raises(ConfError, match=f"start_caps_px: '{bad.split(',')[-1]}'"):
+            conf.replace_flat({"start_caps_px": bad})
+    with pytest.raises(ConfError, match="last_stage_beams: must be >= 0, got -1"):
+        conf.replace_flat({"last_stage_beams": -1})
 
 
 class _SetAfter:
@@ -135,7 +164,7 @@ def test_cancel_stops_a_refinement_within_a_step(quick_result, localizer):
     raises RefineCancelled before its next step instead of running on, and the refiner then
     refines as before."""
     q, image, conf, a = quick_result
-    B, lam = conf.beams, conf.stages[0].candidates_per_beam
+    B, lam = conf.total_beams, conf.stages[0].candidates_per_beam
     refiner = localizer.refiner
     try:
         refiner.cancel = _SetAfter(4)  # stage 0 start, steps 1 and 2, then cancelled before step 3

@@ -225,7 +225,7 @@ def run_convergence(scene: BenchScene, refiner: Refiner, bc: BenchConf, progress
             succ[i, j] = np.mean((np.array(et) <= tol_t) & (np.array(er) <= 2.0))
     return {"trans_m": T, "rot_deg": R, "median_trans_m": med_t.tolist(), "median_rot_deg": med_r.tolist(),
             "success": succ.tolist(), "success_def": [tol_t, 2.0], "seeds": bc.seeds,
-            "steps": conf.total_steps, "candidates_per_step": conf.beams * bc.conv_new_per_kept,
+            "steps": conf.total_steps, "candidates_per_step": conf.total_beams * bc.conv_new_per_kept,
             "config": conf.to_flat()}
 
 
