@@ -162,8 +162,11 @@ def main() -> None:
     if args.replot:
         if not args.plot:
             p.error("--replot needs --plot")
-        docs = [json.loads(f.read_text()) for f in args.replot]
-        sets = {f"{name} ({d['preset']})": v for d in docs for name, v in d["sets"].items()}
+        docs = [(f, json.loads(f.read_text())) for f in args.replot]
+        names = [name for _, d in docs for name in d["sets"]]
+        # Sets of the same name from several files (one scene's query sets) keep the file's name.
+        sets = {(f"{name} {f.stem} ({d['preset']})" if names.count(name) > 1 else f"{name} ({d['preset']})"): v
+                for f, d in docs for name, v in d["sets"].items()}
         plot(sets, args.plot, "bench_truth")
         return
     if not args.sets:
