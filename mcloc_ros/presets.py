@@ -149,7 +149,8 @@ class RefinerConf:
 
     def start_caps(self) -> tuple[float, ...]:
         """The start caps (px) of the beam groups, one per group; (0.0,) without a list."""
-        items = [v.strip() for v in self.start_caps_px.split(",")] if self.start_caps_px.strip() else ["0"]
+        text = str(self.start_caps_px)
+        items = [v.strip() for v in text.split(",")] if text.strip() else ["0"]
         caps = []
         for v in items:
             try:
@@ -157,7 +158,7 @@ class RefinerConf:
             except ValueError:
                 cap = float("nan")
             if not 0.0 <= cap < 1e6:
-                raise ConfError(f"start_caps_px: {v!r} in {self.start_caps_px!r} is not a finite value >= 0 "
+                raise ConfError(f"start_caps_px: {v!r} in {text!r} is not a finite value >= 0 "
                                 "(comma-separated px; 0: uncapped)")
             caps.append(cap)
         return tuple(caps)
