@@ -31,13 +31,9 @@ def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -
     """Seconds per candidate of one render plus one feature pass, weighted like the preset."""
     r = loc.refiner
     total, count = 0.0, 0
-    last = len(conf.stages) - 1
     for si, st in enumerate(conf.stages):
         cam = camera.with_short_side(st.short_side_px)
-        beams = conf.total_beams
-        if si == last and si > 0 and 0 < conf.last_stage_beams < beams:
-            beams = conf.last_stage_beams
-        n = beams * st.candidates_per_beam
+        n = conf.stage_beams(si) * st.candidates_per_beam
         poses = invert_pose(np.broadcast_to(pose, (n, 4, 4)).copy())
         r.extractor.extract_levels(resize_image(image, cam.width, cam.height)[None], st.levels)  # warm-up
         times = []

@@ -168,6 +168,14 @@ class RefinerConf:
         """Beams of the first stage: ``beams`` per start cap."""
         return self.beams * len(self.start_caps())
 
+    def stage_beams(self, i: int) -> int:
+        """Beams that search in stage ``i``: all of them, except that the last stage (of two or
+        more) keeps ``last_stage_beams`` when that is fewer."""
+        n = self.total_beams
+        if i == len(self.stages) - 1 and i > 0 and 0 < self.last_stage_beams < n:
+            return self.last_stage_beams
+        return n
+
     @property
     def total_steps(self) -> int:
         return sum(s.steps for s in self.stages)

@@ -255,12 +255,12 @@ class Refiner:
         for si, st in enumerate(conf.stages):
             self._check_cancel()
             kept = None
-            if si == last and si > 0 and 0 < conf.last_stage_beams < len(beams):
+            if conf.stage_beams(si) < len(beams):
                 # Only the beams with the lowest scores of the last stage but one go on (its
                 # level and resolution score every beam alike): the portfolio's other widths
                 # have had their chance, and the last stage is the costliest per step.
                 kept = sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")
-                              [:conf.last_stage_beams])
+                              [:conf.stage_beams(si)])
                 beams = [beams[i] for i in kept]
             cam = camera.with_short_side(st.short_side_px)
             query = self._query_features(image, cam, st.levels, cache)
