@@ -1,13 +1,20 @@
-"""Benchmark of the core refiner (issue 2): accuracy and cost on the synthetic scenes.
+"""Benchmark of the core refiner (issues 2 and 8): accuracy and cost per scene.
 
-Per scene (street, room): median translation and rotation error before and after,
-recall at (0.25 m, 2 deg) / (0.5 m, 5 deg), time per query, and the time per candidate split
-into render, features, score and the rest. It also measures, in the same run, one render
-plus one feature pass per candidate in isolation (same batch sizes, resolutions and levels
-as the preset's stages) and prints the ratio of the refiner's cost per candidate to it.
+Scenes: the synthetic street and room (``mcloc make-scene``, queries from exactly 1.5 m /
+10 deg, recall at (0.25 m, 2 deg) / (0.5 m, 5 deg)) and ``sun3d``, the real mesh a user gets:
+the SUN3D fragment fused by ``mesh-from-rgbd`` at 1 cm voxels without simplification (a few
+hundred thousand triangles; fused once into ``--work``, shared with ``bench_render.py``), its
+10 held-out frames from exactly 0.3 m / 10 deg without prior covariance (recall at (5 cm,
+5 deg) / (10 cm, 5 deg)). Per scene: median translation and rotation error before and after,
+recall, time per query, steps run per query, and the time per candidate split into render,
+features, score and the rest. It also measures, in the same run, one render plus one feature
+pass per candidate in isolation (same batch sizes, resolutions and levels as the preset's
+stages) and prints the ratio of the refiner's cost per candidate to it. ``--no-early-stop``
+runs every stage to its full step budget (``stop_spread_px`` 0), for the accuracy with and
+without the early stop.
 
-    python benchmarks/bench_refiner.py [--scenes street room] [--n 20] [--preset standalone] [--device cpu]
-        [--renderer batched|pyrender]
+    python benchmarks/bench_refiner.py [--scenes street room sun3d] [--n 20] [--preset standalone]
+        [--device cpu] [--renderer batched|pyrender] [--no-early-stop] [--work runs/bench_render]
 """
 from __future__ import annotations
 
@@ -19,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from bench_render import sun3d_mesh
 
 from mcloc_ros.geometry import invert_pose, pose_errors
 from mcloc_ros.metrics import recall
@@ -47,15 +56,40 @@ def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -
     return total / count
 
 
-def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed: int,
-                renderer: str = "batched") -> dict:
+SYNTHETIC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0))
+REAL_THRESHOLDS = ((0.05, 5.0), (0.10, 5.0))
+
+
+def scene_queries(kind: str, n: int, workdir: Path, work: Path, sun3d_dir: Path, seed: int):
+    """(mesh path, queries, recall thresholds) of a scene: synthetic ones are made in
+    ``workdir``; the real one's mesh and queries are kept in ``work`` between runs."""
+    if kind == "sun3d":
+        from mcloc_ros.tools.make_queries import main as make_queries
+
+        mesh, _ = sun3d_mesh(work, sun3d_dir)
+        qdir = work / "sun3d" / "q_0.3_10_nc"
+        if not (qdir / "queries.json").is_file():
+            make_queries(None, str(mesh) + ".json", qdir, trans_m=0.3, rot_deg=10.0, seed=seed,
+                         with_prior_covariance=False, progress=False)
+        return mesh, load_queries(qdir / "queries.json")[:n], REAL_THRESHOLDS
     from mcloc_ros.scenes import make_scene
 
     qpath = make_scene(kind, workdir / kind, n_queries=n, seed=seed, init_trans_m=1.5, init_rot_deg=10.0,
                        width=320, height=240)
-    queries = load_queries(qpath)
-    conf = get_preset(preset)
-    loc = Localizer(workdir / kind / "mesh.glb", device=device, renderer=renderer)
+    return workdir / kind / "mesh.glb", load_queries(qpath), SYNTHETIC_THRESHOLDS
+
+
+def without_early_stop(conf):
+    """The same preset with every stage run to its full step budget."""
+    return conf.replace_flat({f"stages.{i}.stop_spread_px": 0.0 for i in range(len(conf.stages))})
+
+
+def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed: int,
+                renderer: str = "batched", early_stop: bool = True, work: Path | None = None,
+                sun3d_dir: Path | None = None) -> dict:
+    mesh, queries, thresholds = scene_queries(kind, n, workdir, work, sun3d_dir, seed)
+    conf = get_preset(preset) if early_stop else without_early_stop(get_preset(preset))
+    loc = Localizer(mesh, device=device, renderer=renderer)
     rows = []
     for i, q in enumerate(tqdm(queries, desc=f"{kind} {preset}", unit="query")):
         image = load_image(q.image, q.camera)
@@ -67,17 +101,20 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
                      "converged": res.converged, "candidates": res.n_candidates, "steps": res.steps, **res.timings})
     q0 = queries[0]
     iso = isolated_cost(loc, load_image(q0.image, q0.camera), q0.camera, q0.gt_world_from_cam, conf)
+    loc_triangles = loc.refiner.renderer.triangle_count
     loc.close()
     t0, r0 = np.array([r["t0"] for r in rows]), np.array([r["r0"] for r in rows])
     t1, r1 = np.array([r["t1"] for r in rows]), np.array([r["r1"] for r in rows])
     n_cand = sum(r["candidates"] for r in rows)
     per_cand = {k: sum(r[k] for r in rows) / n_cand for k in ("render", "features", "score", "other", "total")}
     return {
-        "scene": kind, "preset": preset, "n": len(rows),
+        "scene": kind, "preset": preset, "early_stop": early_stop, "mesh": str(mesh),
+        "triangles": int(loc_triangles), "n": len(rows),
         "median_before": [float(np.median(t0)), float(np.median(r0))],
         "median_after": [float(np.median(t1)), float(np.median(r1))],
-        "recall_before": recall(t0, r0, ((0.25, 2.0), (0.5, 5.0))),
-        "recall_after": recall(t1, r1, ((0.25, 2.0), (0.5, 5.0))),
+        "thresholds": [list(th) for th in thresholds],
+        "recall_before": recall(t0, r0, thresholds),
+        "recall_after": recall(t1, r1, thresholds),
         "converged": float(np.mean([r["converged"] for r in rows])),
         "median_seconds_per_query": float(np.median([r["total"] for r in rows])),
         "candidates_per_query": n_cand / len(rows),
@@ -91,10 +128,13 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
 
 def print_report(r: dict) -> None:
     pc = r["per_candidate_ms"]
-    print(f"\n== {r['scene']} ({r['n']} queries, preset {r['preset']})")
+    stop = "early stop" if r["early_stop"] else "no early stop: every stage runs its full budget"
+    print(f"\n== {r['scene']} ({r['triangles']} triangles, {r['n']} queries, preset {r['preset']}, {stop})")
     print(f"median error before: {r['median_before'][0]:.3f} m / {r['median_before'][1]:.2f} deg")
     print(f"median error after:  {r['median_after'][0]:.3f} m / {r['median_after'][1]:.2f} deg")
-    print(f"recall (0.25 m, 2 deg) / (0.5 m, 5 deg): before {r['recall_before'][0]:.2f} / {r['recall_before'][1]:.2f}"
+    (ta, ra), (tb, rb) = r["thresholds"]
+    print(f"recall ({ta:g} m, {ra:g} deg) / ({tb:g} m, {rb:g} deg): before {r['recall_before'][0]:.2f} / "
+          f"{r['recall_before'][1]:.2f}"
           f", after {r['recall_after'][0]:.2f} / {r['recall_after'][1]:.2f}; converged {r['converged']:.2f}")
     print(f"time per query (median): {r['median_seconds_per_query']:.1f} s, "
           f"{r['candidates_per_query']:.0f} candidates and {r['median_steps_per_query']:.0f} steps per query (median)")
@@ -106,12 +146,17 @@ def print_report(r: dict) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", nargs="+", default=["street", "room"], choices=["street", "room"])
+    p.add_argument("--scenes", nargs="+", default=["street", "room", "sun3d"], choices=["street", "room", "sun3d"])
     p.add_argument("--n", type=int, default=20)
     p.add_argument("--preset", default="standalone")
     p.add_argument("--device", default="cpu")
     p.add_argument("--renderer", default="batched", choices=["batched", "pyrender"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-early-stop", action="store_true", help="run every stage to its full step budget")
+    p.add_argument("--work", type=Path, default=Path(__file__).resolve().parents[1] / "runs" / "bench_render",
+                   help="where the real mesh and its queries are kept between runs (shared with bench_render.py)")
+    p.add_argument("--sun3d-dir", type=Path,
+                   default=Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sun3d_studyroom")
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = p.parse_args()
     import torch
@@ -119,7 +164,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}, "
           f"renderer {args.renderer}")
     with tempfile.TemporaryDirectory() as tmp:
-        reports = [bench_scene(k, args.n, args.preset, args.device, Path(tmp), args.seed, args.renderer)
+        reports = [bench_scene(k, args.n, args.preset, args.device, Path(tmp), args.seed, args.renderer,
+                               early_stop=not args.no_early_stop, work=args.work, sun3d_dir=args.sun3d_dir)
                    for k in args.scenes]
     for r in reports:
         print_report(r)
