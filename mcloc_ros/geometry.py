@@ -258,19 +258,33 @@ def offset_poses(
     rot_deg: float,
     up: np.ndarray | str = "z",
     vert_ratio: float = 0.1,
+    gaussian_vertical: bool = False,
 ) -> np.ndarray:
     """(N, 4, 4) poses moved by exactly ``trans_m`` metres and rotated by exactly ``rot_deg``.
 
     The centre moves along a random direction drawn from a Gaussian whose vertical std is
     ``vert_ratio`` of the horizontal one (mostly horizontal, as for a ground robot); the
     rotation axis is uniform on the sphere. Used to make initial guesses of known error.
+
+    Scaling that direction to the exact length gives the vertical part heavy tails (where the
+    horizontal draw is short): 9 % of the offsets lie beyond 3 times the vertical std of a
+    Gaussian offset with these ratios, per axis std ``trans_m / sqrt(2)`` horizontally.
+    ``gaussian_vertical``: the vertical part is that Gaussian instead (std ``vert_ratio *
+    trans_m / sqrt(2)``, at most ``trans_m``) and the horizontal part, along the same
+    horizontal direction, is the rest of the exact length, so that the offsets agree with
+    ``make_queries.prior_covariance`` (the same random draws either way).
     """
     T = np.asarray(world_from_cam, dtype=float)
     n = T.shape[0]
     up_v = up_vector(up) if isinstance(up, str) else _normalize(np.asarray(up, dtype=float))
     e1, e2 = _horizontal_basis(up_v)
     g = rng.standard_normal((n, 3))
-    d = _normalize(g[:, :1] * e1 + g[:, 1:2] * e2 + vert_ratio * g[:, 2:3] * up_v)
+    if gaussian_vertical:
+        v = np.clip(vert_ratio * trans_m / np.sqrt(2.0) * g[:, 2:3], -trans_m, trans_m)
+        h = np.sqrt(np.maximum(trans_m ** 2 - v ** 2, 0.0)) / max(trans_m, 1e-300)
+        d = h * _normalize(g[:, :1] * e1 + g[:, 1:2] * e2) + v / max(trans_m, 1e-300) * up_v
+    else:
+        d = _normalize(g[:, :1] * e1 + g[:, 1:2] * e2 + vert_ratio * g[:, 2:3] * up_v)
     R_delta = rotvec_to_matrix(_random_axes(rng, n) * np.deg2rad(rot_deg))
     out = T.copy()
     out[:, :3, :3] = T[:, :3, :3] @ np.swapaxes(R_delta, -1, -2)

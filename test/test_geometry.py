@@ -102,6 +102,36 @@ def test_offset_poses_exact_magnitudes():
     assert np.abs(O[:, 2, 3]).mean() < 0.3  # mostly horizontal
 
 
+def test_offset_poses_with_gaussian_vertical_agree_with_the_prior_covariance():
+    """make-queries writes a prior covariance beside exact offsets: with a Gaussian vertical
+    part the offsets' distances under it stay inside its 99.9 % bound (22.46, 6 dof); the
+    scaled direction alone puts 9 % of the vertical parts beyond 3 vertical std."""
+    from mcloc_ros.tools.make_queries import prior_covariance
+
+    T = np.broadcast_to(np.eye(4), (4000, 4, 4))
+    cov_inv = np.linalg.inv(prior_covariance(0.3, 10.0, "z"))
+    sigma_v = 0.1 * 0.3 / np.sqrt(2.0)
+    for gaussian, beyond_3_sigma in ((False, (0.06, 0.12)), (True, (0.0, 0.006))):
+        O = g.offset_poses(T, np.random.default_rng(0), 0.3, 10.0, up="z", gaussian_vertical=gaussian)
+        t, r = g.pose_errors(O, T)
+        np.testing.assert_allclose(t, 0.3)
+        np.testing.assert_allclose(r, 10.0)
+        share = np.mean(np.abs(O[:, 2, 3]) > 3 * sigma_v)
+        assert beyond_3_sigma[0] <= share <= beyond_3_sigma[1], (gaussian, share)
+        res = g.pose_residuals(O, T)
+        d2 = np.einsum("ni,ij,nj->n", res, cov_inv, res)
+        if gaussian:
+            assert np.std(O[:, 2, 3]) == pytest.approx(sigma_v, rel=0.05)
+            assert np.mean(d2 > 22.46) < 0.002
+    # The same draws: the horizontal directions and rotations do not change.
+    A = g.offset_poses(T[:50], np.random.default_rng(3), 0.3, 10.0, up="z")
+    B = g.offset_poses(T[:50], np.random.default_rng(3), 0.3, 10.0, up="z", gaussian_vertical=True)
+    np.testing.assert_allclose(A[:, :3, :3], B[:, :3, :3])
+    ha, hb = A[:, :2, 3], B[:, :2, 3]
+    np.testing.assert_allclose(ha / np.linalg.norm(ha, axis=1, keepdims=True),
+                               hb / np.linalg.norm(hb, axis=1, keepdims=True), atol=1e-12)
+
+
 def test_pose_errors_hand_computed():
     A = np.eye(4)
     B = g.make_pose(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [3.0, 4.0, 0.0])

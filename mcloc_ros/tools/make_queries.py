@@ -10,7 +10,10 @@ errors) and, with ``bag=True``, OUT/bag (rosbag2: images, camera info, priors, g
 
 Initial poses, one of:
 * exact offsets: the true pose moved by exactly ``trans_m`` and rotated by exactly
-  ``rot_deg`` (:func:`mcloc_ros.geometry.offset_poses`, seeded);
+  ``rot_deg`` (:func:`mcloc_ros.geometry.offset_poses`, seeded), the vertical part of the move
+  Gaussian with the prior covariance's vertical std (``gaussian_vertical``: until 2026-12-17
+  the scaled direction put some starts, the first of every set among them, beyond the
+  covariance's 99.9 % bound, where a correct landing fails the prior gate);
 * retrieval-like (``prior_from_neighbour_s=S``): the pose of the fused (mapping) frame
   nearest in time to S seconds before or after the query (direction drawn per query,
   seeded; the other one where the sequence ends), as an image-retrieval prior would give.
@@ -151,7 +154,7 @@ def main(frames: str | Path | None, mesh_info: str | Path, out: str | Path, tran
     rng = np.random.default_rng(seed)
     neighbour = None
     if prior_from_neighbour_s is None:
-        init = offset_poses(gt, rng, trans_m, rot_deg, up=up)
+        init = offset_poses(gt, rng, trans_m, rot_deg, up=up, gaussian_vertical=True)
         cov = prior_covariance(trans_m, rot_deg, up)
     else:
         fused_names = [n for n in info_in.get("fused_frames", []) if n in by_name]
