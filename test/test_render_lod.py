@@ -10,10 +10,9 @@ import trimesh
 
 from mcloc_ros.geometry import invert_pose
 from mcloc_ros.render import Renderer
-from mcloc_ros.geometry import Camera
-from mcloc_ros.render.chunks import boxes_in_frusta, frustum_planes, partition, projected_pixels
+from mcloc_ros.render.chunks import boxes_in_frusta, frustum_planes, partition
 from mcloc_ros.render.lod import build_levels, content_key, decimate
-from mcloc_ros.render.meshdata import DrawGroup, draw_groups
+from mcloc_ros.render.meshdata import draw_groups
 from render_fixtures import agreement, edges, fuse_sun3d
 
 
@@ -80,69 +79,6 @@ def test_partition_keeps_every_face_once_inside_its_chunk_box(group):
             if len(v):
                 assert np.all(v >= chunks.boxes[c, 0] - 1e-5) and np.all(v <= chunks.boxes[c, 1] + 1e-5)
     assert chunks.triangles[0].sum() == len(group.faces)
-
-
-def _square(side_m: float, n: int) -> DrawGroup:
-    """A flat square of side ``side_m`` in the plane z = 0, n x n cells of two triangles."""
-    g = np.linspace(-side_m / 2, side_m / 2, n + 1)
-    x, y = np.meshgrid(g, g)
-    pos = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)].astype(np.float32)
-    i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None]
-    i = i.ravel()
-    faces = np.r_[np.c_[i, i + 1, i + n + 2], np.c_[i, i + n + 2, i + n + 1]].astype(np.uint32)
-    return DrawGroup("raw", pos, faces, decimatable=True)
-
-
-def test_projected_pixels_follow_the_pinhole():
-    """A 1 m square seen face-on from 4 m covers f^2 / 16 pixels (all in view); seen at 60
-    degrees, half of it; behind the camera or outside the frustum, nothing; never more than
-    the view has."""
-    sq = _square(1.0, 40)
-    bounds = np.stack([sq.positions.min(0), sq.positions.max(0)]).astype(float)
-    _, chunks = partition([[sq]], bounds, 10.0)
-    cam = Camera(200.0, 200.0, 79.5, 59.5, 160, 120)
-
-    def looking_at_origin(eye):  # OpenCV cam_from_world of a camera at eye looking at the origin
-        z = -np.asarray(eye, float) / np.linalg.norm(eye)
-        x = np.cross([0.0, 1.0, 0.0], z) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z])
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, -R @ eye
-        return T
-
-    a = np.deg2rad(60.0)
-    views = np.stack([looking_at_origin(np.array([0.0, 0.0, 4.0])),
-                      looking_at_origin(np.array([4.0 * np.sin(a), 0.0, 4.0 * np.cos(a)])),
-                      looking_at_origin(np.array([0.0, 0.0, 0.2]))])
-    behind = views[0].copy()
-    behind[:3, :3] = np.diag([-1.0, 1.0, -1.0]) @ behind[:3, :3]  # turned round: the square is behind
-    behind[:3, 3] = -behind[:3, :3] @ np.array([0.0, 0.0, 4.0])
-    views = np.concatenate([views, behind[None]])
-    seen = np.ones((len(views), 1), dtype=bool)
-    px = projected_pixels(views, cam, 0.05, chunks, seen)[:, 0]
-    assert px[0] == pytest.approx(200.0 ** 2 / 16.0, rel=0.03)
-    assert px[1] == pytest.approx(0.5 * 200.0 ** 2 / 16.0, rel=0.06)
-    assert px[2] == 160 * 120  # 20 cm away: the square fills the view, no more
-    assert px[3] == 0.0
-    assert projected_pixels(views, cam, 0.05, chunks, ~seen).max() == 0.0
-
-
-def test_level_of_detail_follows_the_covered_pixels(sun3d):
-    """The estimate of the pixels a view's chunks cover is an upper bound of the pixels the
-    view shows (occlusion ignored) and not far above them; the chosen levels put about the
-    target of triangles on each covered pixel."""
-    cam = sun3d["camera"].with_short_side(120)
-    views = sun3d["views"]
-    with Renderer(sun3d["ply_colour"], lod=False) as r:
-        shown = r.render(views, cam).mask.sum(axis=(1, 2))
-    with Renderer(sun3d["ply_colour"], lod_triangles_per_pixel=1.0) as r:
-        seen = boxes_in_frusta(frustum_planes(views, cam, r.znear, r.zfar), r.chunks.boxes)
-        est = projected_pixels(views, cam, r.znear, r.chunks, seen).sum(axis=1)
-        r.render(views, cam)
-        per_px = r.last_stats["triangles"] / shown.sum()
-    assert np.all(est >= 0.9 * shown) and np.all(est <= 2.0 * shown), (est / shown)
-    assert 0.9 <= per_px <= 3.0, per_px  # levels halve: 1-2x the target per chunk, and overdraw
 
 
 @pytest.mark.parametrize("samples", [0, 4])
@@ -213,17 +149,14 @@ def test_map_of_nine_rooms_costs_about_one_room(sun3d, tmp_path):
                           vertex_colors=np.tile(room.visual.vertex_colors, (9, 1)), process=False)
     cam = sun3d["camera"].with_short_side(120)
     with Renderer(room) as r:
-        one = r.render(sun3d["views"], cam, depth=True)
+        one = r.render(sun3d["views"], cam)
         one_tris = r.last_stats["triangles"]
     with Renderer(big) as r:
         assert r.triangle_count == 9 * len(room.faces)
         nine = r.render(sun3d["views"], cam)
         nine_tris = r.last_stats["triangles"]
     assert nine_tris < 1.5 * one_tris, (nine_tris / one_tris)
-    # Inside the room the images agree except where the other rooms show through its holes. The
-    # map's levels are its own decimation: off the room's silhouettes and depth steps (where
-    # the two decimations' edges differ by a pixel) the room is all there.
-    off_edges = ~edges(one.depth, one.mask)
-    assert np.mean((nine.mask | ~one.mask)[off_edges]) > 0.99
+    # Inside the room the images agree except where the other rooms show through its holes.
+    assert np.mean(nine.mask | ~one.mask) > 0.99  # the room is all there (its levels differ a little)
     close = np.abs(nine.rgb.astype(int) - one.rgb).max(axis=-1) <= 8  # the map's levels are its own
     assert np.mean(close[one.mask]) > 0.9

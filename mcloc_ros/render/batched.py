@@ -3,7 +3,7 @@ texture array (one layer per view), one colour readback (moderngl over headless 
 
 Per call: the views' frusta select the map chunks they meet (per view); each (chunk, view)
 pair picks the coarsest level of detail whose triangles still put ``lod_triangles_per_pixel``
-triangles on each pixel that the chunk covers in the view (its surface patches projected). Every
+triangles on each pixel of a surface facing the view at the chunk's nearest point. Every
 level of a group lives in one vertex and index buffer, so one glMultiDrawElementsIndirect
 draws all (chunk, level) ranges of the call front to back; each command's instances are the
 views that see the chunk at that level (a per-instance view index), and each view draws
@@ -29,7 +29,7 @@ import trimesh
 from ..geometry import Camera, invert_pose
 from . import _gl, shaders
 from .base import EGL_PACKAGES, Renderer, RendererError, RenderOutput
-from .chunks import box_distances, boxes_in_frusta, choose_cell_size, frustum_planes, partition, projected_pixels
+from .chunks import box_distances, boxes_in_frusta, choose_cell_size, frustum_planes, partition
 from .lod import build_levels, default_cache_dir
 from .meshdata import DrawGroup, draw_groups
 
@@ -117,8 +117,7 @@ class BatchedRenderer(Renderer):
     lod: level of detail for decimatable geometry (vertex-coloured or raw meshes of at least
     ``lod_min_triangles`` triangles; textured and face-coloured geometry stays at full detail).
     lod_triangles_per_pixel: a chunk is drawn at the coarsest level that still puts this many
-    triangles on each pixel it covers in the view (estimated from its surface patches
-    projected into the view, occlusion ignored).
+    triangles on each pixel of a surface facing the view at the chunk's nearest point.
     lod_cache: keep decimated levels on disk, in ``lod_cache_dir`` (default
     lod.default_cache_dir()).
     chunk_size_m: edge of the map chunks' grid cells (m), doubled until chunks hold at least
@@ -248,18 +247,19 @@ class BatchedRenderer(Renderer):
         return target
 
     # -- planning --------------------------------------------------------------------------------
-    def _levels_for(self, T: np.ndarray, camera: Camera, visible: np.ndarray) -> np.ndarray:
-        """(N, C) level of detail per view and chunk: the coarsest level whose triangles still
-        put ``lod_triangles_per_pixel`` on each pixel the chunk covers in the view (estimated
-        from the chunk's surface patches projected into it, ``chunks.projected_pixels``)."""
+    def _levels_for(self, eyes: np.ndarray, camera: Camera) -> np.ndarray:
+        """(N, C) level of detail per view and chunk."""
         C = len(self.chunks)
         if self.n_levels == 1:
-            return np.zeros((len(T), C), dtype=np.int64)
-        need = self.lod_triangles_per_pixel * projected_pixels(T, camera, self.znear, self.chunks, visible)
-        level = np.zeros(need.shape, dtype=np.int64)
+            return np.zeros((len(eyes), C), dtype=np.int64)
+        d2 = box_distances(eyes, self.chunks.boxes) ** 2  # (N, C) m^2
+        # A surface facing the view at distance d covers area * f^2 / d^2 pixels, so level L puts
+        # d^2 * n_L / (area * f^2) triangles on a pixel: keep the coarsest level with >= target.
+        need = self.lod_triangles_per_pixel * self.chunks.area_m2 * float(camera.fx) * float(camera.fy)
+        level = np.zeros(d2.shape, dtype=np.int64)
         for L in range(1, self.n_levels):
             n_L = self.chunks.triangles[L]
-            level[(n_L[None] >= need) & (n_L[None] > 0)] = L
+            level[(d2 * n_L[None] >= need[None]) & (n_L[None] > 0)] = L
         return level
 
     def _plan(self, T: np.ndarray, camera: Camera, eyes: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -268,7 +268,7 @@ class BatchedRenderer(Renderer):
         view draws, nearest chunk first; its instances are views[base : base + instances]."""
         planes = frustum_planes(T, camera, self.znear, self.zfar)
         visible = boxes_in_frusta(planes, self.chunks.boxes)  # (N, C)
-        level = self._levels_for(T, camera, visible)
+        level = self._levels_for(eyes, camera)
         dist = np.where(visible, box_distances(eyes, self.chunks.boxes), np.inf).min(axis=0)
         order = np.argsort(dist, kind="stable")  # front to back (early depth test)
         out = []

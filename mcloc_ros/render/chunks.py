@@ -15,30 +15,20 @@ import numpy as np
 from ..geometry import Camera
 from .meshdata import DrawGroup
 
-__all__ = ["Chunks", "choose_cell_size", "partition", "frustum_planes", "boxes_in_frusta", "box_distances",
-           "projected_pixels"]
+__all__ = ["Chunks", "choose_cell_size", "partition", "frustum_planes", "boxes_in_frusta", "box_distances"]
 
 
 @dataclass
 class Chunks:
     """boxes (C, 2, 3) world min / max (m); offsets[g][L] (C + 1,) face offsets of chunk c in
     level L of group g; area_m2 (C,) surface of the decimatable faces at level 0;
-    triangles (n_levels, C) decimatable triangles per level (level index clamped per group);
-    patches, a light stand-in for the decimatable surface to estimate the pixels a chunk covers
-    in a view (``projected_pixels``): the level-0 faces of each sub-cell (a quarter of the cell
-    edge) summed per sign of their normal's dominant axis, patch_centre (P, 3) the area-weighted
-    centre, patch_area (P, 3) the sum of area times unit normal (m^2), float32, patch_radius_m
-    the sub-cell's half diagonal, and patch_chunk (P,)."""
+    triangles (n_levels, C) decimatable triangles per level (level index clamped per group)."""
 
     cell_m: float
     boxes: np.ndarray
     offsets: list[list[np.ndarray]]
     area_m2: np.ndarray
     triangles: np.ndarray
-    patch_centre: np.ndarray
-    patch_area: np.ndarray
-    patch_chunk: np.ndarray
-    patch_radius_m: float
 
     def __len__(self) -> int:
         return len(self.boxes)
@@ -88,7 +78,6 @@ def partition(levels: list[list[DrawGroup]], bounds: np.ndarray, cell_m: float) 
     area = np.zeros(C)
     tris = np.zeros((n_levels, C), dtype=np.int64)
     out_levels, offsets = [], []
-    centres, areas, patch_chunk = [], [], []
     for per_group, per_ids in zip(levels, ids):
         out_g, off_g = [], []
         for L, (g, cid) in enumerate(zip(per_group, per_ids)):
@@ -111,44 +100,12 @@ def partition(levels: list[list[DrawGroup]], bounds: np.ndarray, cell_m: float) 
                 if L == 0:
                     a = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
                     area += np.bincount(chunk, weights=a, minlength=C)
-                    c, av, ch = _patches(tri, chunk, origin, cell_m / 4.0)
-                    centres.append(c)
-                    areas.append(av)
-                    patch_chunk.append(ch)
             out_g.append(g.with_geometry(g.positions, faces, g.colours))
             off_g.append(off)
         out_levels.append(out_g)
         offsets.append(off_g)
     boxes = np.stack([lo, hi], axis=1)
-    return out_levels, Chunks(cell_m=float(cell_m), boxes=boxes, offsets=offsets, area_m2=area, triangles=tris,
-                              patch_centre=_cat(centres, (0, 3), np.float32), patch_area=_cat(areas, (0, 3), np.float32),
-                              patch_chunk=_cat(patch_chunk, (0,), np.int64),
-                              patch_radius_m=float(np.sqrt(3.0) * cell_m / 8.0))
-
-
-def _cat(parts: list[np.ndarray], shape: tuple[int, ...], dtype) -> np.ndarray:
-    return np.concatenate(parts) if parts else np.zeros(shape, dtype)
-
-
-def _patches(tri: np.ndarray, chunk: np.ndarray, origin: np.ndarray, sub_m: float):
-    """(F, 3, 3) faces and their chunks -> patches (centre, area vector, chunk): faces binned by
-    sub-cell of edge ``sub_m`` and by the sign and axis of their normal's largest component."""
-    av = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # area x unit normal
-    a = np.linalg.norm(av, axis=1)
-    cen = tri.mean(axis=1)
-    ijk = np.floor((cen - origin) / sub_m).astype(np.int64)
-    ijk -= ijk.min(axis=0)
-    axis = np.abs(av).argmax(axis=1)
-    side = 2 * axis + (av[np.arange(len(av)), axis] < 0)
-    dims = ijk.max(axis=0) + 1
-    key = ((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]) * 6 + side
-    uniq, inv = np.unique(key, return_inverse=True)
-    wsum = np.maximum(np.bincount(inv, weights=a, minlength=len(uniq)), 1e-30)
-    centre = np.stack([np.bincount(inv, weights=a * cen[:, k], minlength=len(uniq)) for k in range(3)], 1) / wsum[:, None]
-    area = np.stack([np.bincount(inv, weights=av[:, k], minlength=len(uniq)) for k in range(3)], 1)
-    first = np.zeros(len(uniq), dtype=np.int64)
-    first[inv[::-1]] = np.arange(len(inv))[::-1]
-    return centre.astype(np.float32), area.astype(np.float32), chunk[first]
+    return out_levels, Chunks(cell_m=float(cell_m), boxes=boxes, offsets=offsets, area_m2=area, triangles=tris)
 
 
 def frustum_planes(cam_from_world: np.ndarray, camera: Camera, znear: float, zfar: float) -> np.ndarray:
@@ -181,36 +138,3 @@ def box_distances(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     above = points[:, None] - boxes[None, :, 1]
     gap = np.maximum(np.maximum(below, above), 0.0)
     return np.linalg.norm(gap, axis=2)
-
-
-def projected_pixels(cam_from_world: np.ndarray, camera: Camera, znear: float, chunks: Chunks,
-                     visible: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) OpenCV cam_from_world -> (N, C) pixels of each view that each chunk covers,
-    estimated from its patches: a patch of area a and unit normal n at depth z covers
-    fx * fy * a * |n . (c - eye)| / z^3 pixels (its solid angle mapped through the pinhole);
-    patches behind ``znear`` or whose centre projects farther outside the image than their
-    radius cover nothing, and occlusion is ignored (an upper bound up to the patches'
-    fidelity). A chunk covers at most the view's pixel count; chunks a view does not see
-    (``visible`` False) cover nothing."""
-    n, C = cam_from_world.shape[0], len(chunks)
-    w, h = float(camera.width), float(camera.height)
-    keep = np.flatnonzero(visible.any(axis=0)[chunks.patch_chunk])
-    if len(keep) == 0:
-        return np.zeros((n, C))
-    c, a, cid = chunks.patch_centre[keep], chunks.patch_area[keep], chunks.patch_chunk[keep]
-    T = cam_from_world.astype(np.float32)
-    eyes = -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])  # world eye = -R^T t
-    p = np.matmul(c[None], T[:, :3, :3].transpose(0, 2, 1)) + T[:, None, :3, 3]  # (N, P, 3) camera frame
-    z = p[..., 2]
-    zc = np.maximum(z, np.float32(znear))
-    u = camera.fx * p[..., 0] / zc + camera.cx
-    v = camera.fy * p[..., 1] / zc + camera.cy
-    facing = np.abs(np.einsum("pk,pk->p", a, c)[None] - eyes @ a.T)  # |a n . (c - eye)|, (N, P)
-    px = float(camera.fx * camera.fy) * facing / zc ** 3
-    ru = camera.fx * chunks.patch_radius_m / zc
-    rv = camera.fy * chunks.patch_radius_m / zc
-    px[(z <= znear) | (u < -0.5 - ru) | (u > w - 0.5 + ru) | (v < -0.5 - rv) | (v > h - 0.5 + rv)] = 0.0
-    rows = np.arange(n)[:, None] * C + cid[None]
-    out = np.bincount(rows.ravel(), weights=px.ravel(), minlength=n * C).reshape(n, C)
-    out[~visible] = 0.0
-    return np.minimum(out, w * h)
