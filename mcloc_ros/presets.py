@@ -254,7 +254,11 @@ PRESETS: dict[str, RefinerConf] = {
     ),
     # Post-processing of a good pose (a structure-based localizer, a tracked pose): up to about
     # 0.1 m / 5 deg off. At 6 + 6 steps and 2.5 deg none of 8 TUM queries from 0.1 m / 5 deg
-    # converged (the noise was still growing).
+    # converged (the noise was still growing). Two beams, not one: a single beam cannot see a
+    # second minimum as good as its own (the ambiguity check), and with one TUM ended 20.9 cm
+    # off, farther than it started, flagged converged; with two, TUM from 0.1 m / 5 deg went
+    # from 2.9 to 1.7 cm (none converged farther) and SUN3D from 4.3 to 3.6 cm, for twice the
+    # candidates (docs/RESULTS.md).
     "refine": RefinerConf(
         stages=(
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
@@ -262,7 +266,7 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       min_steps=3, stop_spread_px=0.75),
         ),
-        beams=1, default_trans_std_m=0.1, default_vert_std_m=0.05, default_rot_std_deg=5.0,
+        beams=2, default_trans_std_m=0.1, default_vert_std_m=0.05, default_rot_std_deg=5.0,
     ),
 }
 
