@@ -233,14 +233,16 @@ class Refiner:
         caps = conf.start_caps()
         beams = [ESBeam(T0, scale, corr, 1.0, st0.candidates_per_beam, np.random.default_rng(rng.integers(2 ** 63)),
                         conf.sigma_max, conf.step_damping, depth_m if conf.pivot_search else None)
-                 for _ in range(conf.beams * len(caps))]
+                 for _ in range(conf.total_beams)]
         # A portfolio of start widths: group g's noise starts within caps[g] px of image motion
         # (0: the start uncertainty's width), and the success rule widens it from there. Which
         # width descends to the truth depends on the scene and the start error (RESULTS.md:
         # narrow starts land TUM from 0.3 m, wide ones SUN3D from 1 m); the lowest score wins.
         fx0 = camera.with_short_side(st0.short_side_px).fx
         for g, cap in enumerate(caps):
-            for b in beams[g * conf.beams:(g + 1) * conf.beams] if cap > 0 else []:
+            if cap <= 0:
+                continue
+            for b in beams[g * conf.beams:(g + 1) * conf.beams]:
                 px = b.spread_px(fx0, depth_m)
                 if px > cap:
                     b.sigma *= cap / px
@@ -255,12 +257,12 @@ class Refiner:
         for si, st in enumerate(conf.stages):
             self._check_cancel()
             kept = None
-            if conf.stage_beams(si) < len(beams):
+            n_search = conf.stage_beams(si)
+            if n_search < len(beams):
                 # Only the beams with the lowest scores of the last stage but one go on (its
                 # level and resolution score every beam alike): the portfolio's other widths
                 # have had their chance, and the last stage is the costliest per step.
-                kept = sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")
-                              [:conf.stage_beams(si)])
+                kept = sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")[:n_search])
                 beams = [beams[i] for i in kept]
             cam = camera.with_short_side(st.short_side_px)
             query = self._query_features(image, cam, st.levels, cache)
