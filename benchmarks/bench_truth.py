@@ -106,11 +106,18 @@ def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag
         if trace_dir is not None:
             tr = loc.refiner.last_trace
             w = tr["window"]
+            # Each step's beams (padded with NaN where a stage kept fewer): the search's path.
+            nb = max(len(x[2]) for x in tr["path"])
+            pad = lambda a, shape: np.concatenate([a, np.full((nb - len(a),) + shape, np.nan)])
             np.savez_compressed(trace_dir / f"{desc}_{i:03d}.npz", gt=gt, init=q.world_from_cam, found=res.world_from_cam,
                                 poses=np.stack([x[0] for x in w]), scores=np.stack([x[1] for x in w]),
                                 centres=np.stack([x[2] for x in w]), covs=np.stack([x[3] for x in w]),
                                 best=np.stack(tr["best"]), best_scores=np.array(tr["best_scores"]),
-                                scale=tr["scale"], depth_m=tr["depth_m"], focal_px=tr["focal_px"])
+                                scale=tr["scale"], depth_m=tr["depth_m"], focal_px=tr["focal_px"],
+                                path_stage=np.array([x[0] for x in tr["path"]]),
+                                path_best=np.stack([pad(x[1], (4, 4)) for x in tr["path"]]),
+                                path_scores=np.stack([pad(x[2], ()) for x in tr["path"]]),
+                                path_spread_px=np.stack([pad(x[3], ()) for x in tr["path"]]))
         rows.append(row)
     return rows
 

@@ -145,7 +145,7 @@ class Refiner:
         self.extractor = extractor
         self._t = dict.fromkeys(TIMING_KEYS, 0.0)
         self._n = 0
-        self.last_trace: dict[str, Any] = {}  # the last refinement's final-stage samples, for analysis
+        self.last_trace: dict[str, Any] = {}  # the last refinement's final-stage samples and path, for analysis
         # An event (anything with ``is_set()``): once set, a running refinement raises
         # RefineCancelled before its next step, so that its owner can stop within one step (a
         # node's shutdown or cleanup) instead of waiting out a relocalization of a minute.
@@ -250,6 +250,7 @@ class Refiner:
         history: list[float] = []
         stages: list[dict[str, Any]] = []
         window: list[tuple[np.ndarray, np.ndarray]] = []  # per step: (B, lam, 4, 4) poses, (B, lam) scores
+        path: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []  # per step: stage, each beam's best pose, score, spread
         initial_score = float("nan")
         steps_run = 0
         gated = 0  # candidates outside the prior gate (not rendered)
@@ -316,6 +317,8 @@ class Refiner:
                 if si == last:
                     window.append((cands, cs, centres, covs))
                 spreads = [b.spread_px(cam.fx, depth_m) for b in beams]
+                path.append((si, np.stack([b.best_pose for b in beams]), np.array([b.best_score for b in beams]),
+                             np.array(spreads)))
                 if st.stop_spread_px > 0 and step + 1 >= st.min_steps and max(spreads) < st.stop_spread_px:
                     break
             stages.append({"level": st.level, "short_side_px": st.short_side_px, "steps": step + 1,
@@ -328,7 +331,7 @@ class Refiner:
                 stages[-1]["restarted"] = _restart_lost_beams(beams, cs)
 
         cam = camera.with_short_side(conf.stages[-1].short_side_px)
-        self.last_trace = {"window": window, "scale": scale, "best": [b.best_pose for b in beams],
+        self.last_trace = {"window": window, "path": path, "scale": scale, "best": [b.best_pose for b in beams],
                            "best_scores": [b.best_score for b in beams], "depth_m": depth_m, "focal_px": cam.fx}
         w = int(np.argmin([b.best_score for b in beams]))
         info, coverage = self._image_info(beams[w].best_pose[None], cam)[0]
