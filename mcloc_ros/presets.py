@@ -48,6 +48,8 @@ class StageConf:
     stop_spread_px: float = 0.0      # early stop when every beam's noise moves the image less than this (0: off)
     image_shaped_beams: int = 0      # at the stage start this many beams (the last ones) take the noise shape that
                                      # moves the image equally in every direction (from the render's depth at its pose)
+    map_triangles_per_px: float = 0.0  # detail budget of the candidates' renders: at most about this many triangles
+                                     # per pixel of the stage's image (coarser levels of detail; 0: the renderer's rule)
 
     @property
     def levels(self) -> tuple[str, ...]:
@@ -71,7 +73,7 @@ class StageConf:
                 raise ConfError(f"{where}.{name}: must be >= 1, got {getattr(self, name)!r}")
         if int(self.candidates_per_beam) < 4:
             raise ConfError(f"{where}.candidates_per_beam: must be >= 4, got {self.candidates_per_beam!r}")
-        for name in ("widen_factor", "start_spread_px", "stop_spread_px"):
+        for name in ("widen_factor", "start_spread_px", "stop_spread_px", "map_triangles_per_px"):
             v = float(getattr(self, name))
             if not (v >= 0.0 and v < 1e6):
                 raise ConfError(f"{where}.{name}: must be a finite value >= 0, got {v!r}")

@@ -166,10 +166,11 @@ class Refiner:
             self._t["features"] += time.perf_counter() - t0
         return cache[key]
 
-    def _score(self, world_from_cam: np.ndarray, cam: Camera, query: dict) -> np.ndarray:
-        """(N, 4, 4) poses -> (N,) score: eq. 2 summed over the levels of ``query``."""
+    def _score(self, world_from_cam: np.ndarray, cam: Camera, query: dict, detail: float = 0.0) -> np.ndarray:
+        """(N, 4, 4) poses -> (N,) score: eq. 2 summed over the levels of ``query``; ``detail``:
+        the renders' budget in triangles per pixel (0: the renderer's own rule)."""
         t0 = time.perf_counter()
-        out = self.renderer.render(invert_pose(world_from_cam), cam)
+        out = self.renderer.render(invert_pose(world_from_cam), cam, max_triangles_per_px=detail or None)
         t1 = time.perf_counter()
         feats = self.extractor.extract_levels(out.rgb, tuple(query))
         t2 = time.perf_counter()
@@ -272,7 +273,7 @@ class Refiner:
             poses = [T0] if si == 0 else [b.best_pose for b in beams]
             if si == last and si > 0:
                 poses.append(T0)
-            s = self._score(np.stack(poses), cam, query)
+            s = self._score(np.stack(poses), cam, query, st.map_triangles_per_px)
             if si == last:
                 initial_score = float(s[-1])
             # The last ``image_shaped_beams`` beams of each group take the image's shape: a portfolio,
@@ -308,7 +309,7 @@ class Refiner:
                 cs = np.full(len(flat), np.inf)
                 gated += int(len(flat) - inside.sum())
                 if inside.any():
-                    cs[inside] = self._score(flat[inside], cam, query)
+                    cs[inside] = self._score(flat[inside], cam, query, st.map_triangles_per_px)
                 cs = cs.reshape(len(beams), -1)
                 for b, c, sc in zip(beams, cands, cs):
                     b.tell(c, sc)

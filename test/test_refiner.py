@@ -220,6 +220,8 @@ def test_bad_inputs_raise_clear_errors(street, localizer):
         get_preset("nope")
     with pytest.raises(ConfError, match="stages.1.image_shaped_beams"):
         get_preset("standalone").replace_flat({"stages.1.image_shaped_beams": -1})
+    with pytest.raises(ConfError, match="stages.0.map_triangles_per_px"):
+        get_preset("standalone").replace_flat({"stages.0.map_triangles_per_px": -1})
 
 
 def test_search_space_from_the_prior_covariance_or_the_preset_defaults():

@@ -114,6 +114,32 @@ def test_level_of_detail_draws_fewer_triangles_and_looks_the_same(sun3d):
     assert colour >= 0.97 and mask >= 0.99, (colour, mask)
 
 
+def test_a_detail_budget_bounds_the_triangles_a_view_draws(sun3d):
+    cam = sun3d["camera"].with_short_side(120)
+    views = sun3d["views"]
+    px = cam.width * cam.height
+    with Renderer(sun3d["ply_colour"]) as r:
+        default = r.render(views, cam)
+        default_tris = r.last_stats["triangles"] / len(views)
+        # A budget above what any view sees changes nothing.
+        loose = r.render(views, cam, max_triangles_per_px=1e6)
+        np.testing.assert_array_equal(loose.rgb, default.rgb)
+        drawn = {}
+        for budget in (2.0, 0.5):
+            out = r.render(views, cam, max_triangles_per_px=budget)
+            drawn[budget] = r.last_stats["triangles"] / len(views)
+            assert out.mask.mean() > 0.5 * default.mask.mean()
+        coarsest = r.level_triangles[-1]
+        assert drawn[0.5] <= max(0.5 * px, coarsest), (drawn, px, coarsest)
+        assert drawn[0.5] < drawn[2.0] <= max(2.0 * px, coarsest) and drawn[2.0] < default_tris, (drawn, default_tris)
+        with pytest.raises(ValueError, match="max_triangles_per_px -1"):
+            r.render(views, cam, max_triangles_per_px=-1)
+    # The reference renderer draws full detail whatever the budget.
+    with Renderer(sun3d["ply_colour"], backend="pyrender") as ref:
+        np.testing.assert_array_equal(ref.render(views[:2], cam, max_triangles_per_px=0.5).rgb,
+                                      ref.render(views[:2], cam).rgb)
+
+
 def test_frustum_culling_drops_unseen_chunks_without_changing_the_image(sun3d):
     cam = sun3d["camera"].with_short_side(120)
     views = sun3d["views"][:4]

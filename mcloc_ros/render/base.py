@@ -186,13 +186,18 @@ class Renderer:
         return scene
 
     # -- interface ---------------------------------------------------------------------------
-    def render(self, cam_from_world: np.ndarray, camera: Camera, depth: bool = False) -> RenderOutput:
+    def render(self, cam_from_world: np.ndarray, camera: Camera, depth: bool = False,
+               max_triangles_per_px: float | None = None) -> RenderOutput:
         """Render N views.
 
         cam_from_world: (N, 4, 4) or (4, 4), OpenCV camera axes (x right, y down, z forward),
         world units. camera: pinhole intrinsics and image size (OpenCV pixel convention).
         depth: also return depth (metres along the optical axis, 0 = nothing), which costs a
-        second readback. Returns RenderOutput: rgb (N, H, W, 3) uint8, mask (N, H, W) bool.
+        second readback. max_triangles_per_px: a detail budget: each view draws what it sees
+        with at most about this many triangles per pixel of its image, where the backend has
+        coarser levels of detail (the batched one for decimatable meshes; pyrender, the
+        reference, always draws full detail); None: the backend's own rule.
+        Returns RenderOutput: rgb (N, H, W, 3) uint8, mask (N, H, W) bool.
         """
         self._check_thread("render")
         T = np.asarray(cam_from_world, dtype=float)
@@ -206,9 +211,12 @@ class Renderer:
             raise TypeError(f"camera must be a geometry.Camera, got {type(camera).__name__}")
         if int(camera.width) < 1 or int(camera.height) < 1:
             raise ValueError(f"camera size must be positive, got {camera.width}x{camera.height}")
-        return self._render(T, camera, bool(depth))
+        if max_triangles_per_px is not None and not (0 < float(max_triangles_per_px) < 1e9):
+            raise ValueError(f"invalid max_triangles_per_px {max_triangles_per_px!r}: must be a finite value > 0")
+        return self._render(T, camera, bool(depth), None if max_triangles_per_px is None else float(max_triangles_per_px))
 
-    def _render(self, cam_from_world: np.ndarray, camera: Camera, depth: bool) -> RenderOutput:
+    def _render(self, cam_from_world: np.ndarray, camera: Camera, depth: bool,
+                max_triangles_per_px: float | None) -> RenderOutput:
         raise NotImplementedError
 
     def info(self) -> dict[str, Any]:

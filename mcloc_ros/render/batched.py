@@ -262,13 +262,21 @@ class BatchedRenderer(Renderer):
             level[(d2 * n_L[None] >= need[None]) & (n_L[None] > 0)] = L
         return level
 
-    def _plan(self, T: np.ndarray, camera: Camera, eyes: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _plan(self, T: np.ndarray, camera: Camera, eyes: np.ndarray,
+              max_triangles_per_px: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per group: (views (M,) int32, commands (K, 5) uint32) of the multi-draw: one command
         (count, instances, first index, base vertex, base instance) per (chunk, level) that some
         view draws, nearest chunk first; its instances are views[base : base + instances]."""
         planes = frustum_planes(T, camera, self.znear, self.zfar)
         visible = boxes_in_frusta(planes, self.chunks.boxes)  # (N, C)
         level = self._levels_for(eyes, camera)
+        if max_triangles_per_px is not None and self.n_levels > 1:
+            # The detail budget: each view's chunks no finer than the finest level at which all
+            # the chunks it sees hold at most the budget's triangles (the coarsest level if none).
+            seen = visible.astype(np.float64) @ self.chunks.triangles.T.astype(np.float64)  # (N, L)
+            fits = seen <= max_triangles_per_px * float(camera.width) * float(camera.height)
+            floor = np.where(fits.any(axis=1), np.argmax(fits, axis=1), self.n_levels - 1)
+            level = np.maximum(level, floor[:, None])
         dist = np.where(visible, box_distances(eyes, self.chunks.boxes), np.inf).min(axis=0)
         order = np.argsort(dist, kind="stable")  # front to back (early depth test)
         out = []
@@ -297,7 +305,7 @@ class BatchedRenderer(Renderer):
         return out
 
     # -- rendering --------------------------------------------------------------------------------
-    def _render(self, T: np.ndarray, camera: Camera, depth: bool) -> RenderOutput:
+    def _render(self, T: np.ndarray, camera: Camera, depth: bool, max_triangles_per_px: float | None) -> RenderOutput:
         w, h = int(camera.width), int(camera.height)
         n = T.shape[0]
         per_draw = max(1, min(self.max_views, self.max_layers, MAX_PIXELS_PER_DRAW // (w * h)))
@@ -310,7 +318,7 @@ class BatchedRenderer(Renderer):
                 for s in range(0, n, per_draw):
                     e = min(n, s + per_draw)
                     self._render_batch(T[s:e], camera, rgb[s:e], mask[s:e],
-                                       None if depth_m is None else depth_m[s:e], stats)
+                                       None if depth_m is None else depth_m[s:e], stats, max_triangles_per_px)
         except RendererError:
             raise
         except Exception as err:
@@ -326,7 +334,7 @@ class BatchedRenderer(Renderer):
         return np.empty(shape, dtype=np.uint8)
 
     def _render_batch(self, T: np.ndarray, camera: Camera, rgb: np.ndarray, mask: np.ndarray,
-                      depth_m: np.ndarray | None, stats: dict) -> None:
+                      depth_m: np.ndarray | None, stats: dict, max_triangles_per_px: float | None = None) -> None:
         ctx, mgl = self._ctx, self._mgl
         n = T.shape[0]
         w, h = int(camera.width), int(camera.height)
@@ -350,7 +358,7 @@ class BatchedRenderer(Renderer):
         ctx.enable_only(mgl.DEPTH_TEST | (mgl.CULL_FACE if self._cull else 0))
         ctx.front_face = "cw"  # image rows run up the framebuffer: front faces wind clockwise
         ctx.cull_face = "back"
-        for gi, (views, cmds) in enumerate(self._plan(T, camera, eyes)):
+        for gi, (views, cmds) in enumerate(self._plan(T, camera, eyes, max_triangles_per_px)):
             if len(cmds) == 0:
                 continue
             gpu = self._gpu[gi]

@@ -153,7 +153,8 @@ class PyrenderRenderer(Renderer):
                 "gl_version": GL.glGetString(GL.GL_VERSION).decode()}
 
     # -- rendering ---------------------------------------------------------------------------
-    def _render(self, T: np.ndarray, camera: Camera, depth: bool) -> RenderOutput:
+    def _render(self, T: np.ndarray, camera: Camera, depth: bool, max_triangles_per_px: float | None) -> RenderOutput:
+        # The reference draws full detail: max_triangles_per_px has no coarser level to pick.
         w, h = int(camera.width), int(camera.height)
         self._ensure_context(w, h)
         # OpenGL window coordinates put pixel centres at i + 0.5, OpenCV at i.
