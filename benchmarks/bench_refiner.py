@@ -48,7 +48,7 @@ def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            out = r.renderer.render(poses, cam)
+            out = r.renderer.render(poses, cam, max_triangles_per_px=st.map_triangles_per_px or None)
             r.extractor.extract_levels(out.rgb, st.levels)
             times.append((time.perf_counter() - t0) / n)
         total += float(np.median(times)) * n * st.steps
@@ -98,7 +98,11 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
         t0, r0 = pose_errors(q.world_from_cam, gt)
         t1, r1 = pose_errors(res.world_from_cam, gt)
         rows.append({"t0": float(t0), "r0": float(r0), "t1": float(t1), "r1": float(r1),
-                     "converged": res.converged, "candidates": res.n_candidates, "steps": res.steps, **res.timings})
+                     "converged": res.converged, "candidates": res.n_candidates, "steps": res.steps,
+                     "stage_seconds": [st["seconds"] for st in res.diagnostics["stages"]],
+                     "stage_candidates": [len(st["best_scores"]) * c.candidates_per_beam * st["steps"]
+                                          for st, c in zip(res.diagnostics["stages"], conf.stages)],
+                     **res.timings})
     q0 = queries[0]
     iso = isolated_cost(loc, load_image(q0.image, q0.camera), q0.camera, q0.gt_world_from_cam, conf)
     loc_triangles = loc.refiner.renderer.triangle_count
@@ -120,6 +124,9 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
         "candidates_per_query": n_cand / len(rows),
         "median_steps_per_query": float(np.median([r["steps"] for r in rows])),
         "per_candidate_ms": {k: 1e3 * v for k, v in per_cand.items()},
+        "stages": [f"{'+'.join(st.levels)}@{st.short_side_px}" for st in conf.stages],
+        "median_stage_seconds": np.median([r["stage_seconds"] for r in rows], axis=0).tolist(),
+        "median_stage_candidates": np.median([r["stage_candidates"] for r in rows], axis=0).tolist(),
         "isolated_render_plus_features_ms": 1e3 * iso,
         "ratio_to_isolated": per_cand["total"] / iso,
         "rows": rows,
@@ -140,6 +147,9 @@ def print_report(r: dict) -> None:
           f"{r['candidates_per_query']:.0f} candidates and {r['median_steps_per_query']:.0f} steps per query (median)")
     print(f"per candidate: render {pc['render']:.2f} ms, features {pc['features']:.2f} ms, score {pc['score']:.3f} ms,"
           f" other {pc['other']:.2f} ms, total {pc['total']:.2f} ms")
+    print("per stage (median s / candidates): " + ", ".join(
+        f"{name} {sec:.1f} s / {n:.0f}" for name, sec, n in
+        zip(r["stages"], r["median_stage_seconds"], r["median_stage_candidates"])))
     print(f"isolated render + feature pass per candidate: {r['isolated_render_plus_features_ms']:.2f} ms; "
           f"ratio {r['ratio_to_isolated']:.3f}")
 

@@ -258,6 +258,7 @@ class Refiner:
 
         for si, st in enumerate(conf.stages):
             self._check_cancel()
+            t_stage = time.perf_counter()
             kept = None
             n_search = conf.stage_beams(si)
             if n_search < len(beams):
@@ -325,7 +326,8 @@ class Refiner:
             stages.append({"level": st.level, "short_side_px": st.short_side_px, "steps": step + 1,
                            "start_spread_px": [round(v, 3) for v in start_spreads],
                            "spread_px": [round(v, 3) for v in spreads],
-                           "best_scores": [round(b.best_score, 5) for b in beams]})
+                           "best_scores": [round(b.best_score, 5) for b in beams],
+                           "seconds": round(time.perf_counter() - t_stage, 3)})
             if kept is not None:
                 stages[-1]["beams_kept"] = kept
             if si < last and conf.restart_lost_beams:
