@@ -10,7 +10,8 @@ lies inside the 95 % ellipsoid of their covariance (6 dof), and time per query. 
 evidence for "score wrong" vs "search wrong").
 
     python benchmarks/bench_truth.py --set sun3d:MESH.ply:q/queries_nocov.json [--set ...]
-        [--preset standalone] [--set-key stages.0.steps=10] [--n 10] [--json out.json] [--diagnose]
+        [--preset standalone] [--set-key stages.0.steps=10] [--renderer-option cull_faces=true] [--n 10]
+        [--json out.json] [--diagnose]
         [--plot sigma.png]
     python benchmarks/bench_truth.py --replot a.json b.json --plot sigma.png
 
@@ -158,6 +159,8 @@ def main() -> None:
     p.add_argument("--plot", type=Path, default=None, help="error vs reported 2-sigma per set (PNG)")
     p.add_argument("--preset", default="standalone")
     p.add_argument("--set-key", action="append", default=[], help="refiner override KEY=VALUE (repeatable)")
+    p.add_argument("--renderer-option", action="append", default=[],
+                   help="batched renderer option KEY=VALUE, the value as JSON (e.g. cull_faces=true; repeatable)")
     p.add_argument("--n", type=int, default=None, help="first N queries of each set")
     p.add_argument("--only", default=None, help="comma-separated query indices to run")
     p.add_argument("--seed", type=int, default=0)
@@ -181,11 +184,12 @@ def main() -> None:
     conf = get_preset(args.preset)
     if args.set_key:
         conf = conf.replace_flat(dict(kv.split("=", 1) for kv in args.set_key))
+    render_opts = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.renderer_option)}
     locs: dict[str, Localizer] = {}
-    report = {"preset": args.preset, "overrides": args.set_key, "sets": {}}
+    report = {"preset": args.preset, "overrides": args.set_key, "renderer_options": render_opts, "sets": {}}
     for spec in args.sets:
         name, mesh, qpath = spec.split(":")
-        loc = locs.setdefault(mesh, Localizer(mesh))
+        loc = locs.setdefault(mesh, Localizer(mesh, renderer_options=render_opts))
         if args.traces:
             args.traces.mkdir(parents=True, exist_ok=True)
         only = [int(v) for v in args.only.split(",")] if args.only else None
