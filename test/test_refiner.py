@@ -73,6 +73,17 @@ def test_result_is_typed_deterministic_and_spd(quick_result, localizer):
     assert a.score == b.score and a.n_candidates == b.n_candidates
     stages = a.diagnostics["stages"]
     assert [s["steps"] for s in stages] == [4, 3, 3] and a.steps == 10
+    assert all(s["seconds"] > 0 for s in stages) and sum(s["seconds"] for s in stages) <= a.timings["total"]
+    # The search's path (of b, the same run): each step's stage, and per beam its best pose, score
+    # and noise; within a stage a beam's best score never gets worse, and the path ends on the result.
+    path = localizer.refiner.last_trace["path"]
+    assert [p[0] for p in path] == [0] * 4 + [1] * 3 + [2] * 3
+    assert all(len(p[1]) == len(p[2]) == len(p[3]) == len(s["best_scores"]) for p in path for s in [stages[p[0]]])
+    for si in range(3):
+        scores = np.stack([p[2] for p in path if p[0] == si])
+        assert np.all(np.diff(scores, axis=0) <= 0)
+    np.testing.assert_allclose(path[-1][2], stages[-1]["best_scores"], atol=1e-5)
+    assert np.any([np.allclose(T, a.world_from_cam) for T in path[-1][1]])
     # per step: beams x candidates; plus the re-scoring at stage starts (the initial pose first,
     # then every beam's best, and the initial pose again at the last stage's level)
     lam = conf.stages[0].candidates_per_beam
