@@ -389,13 +389,15 @@ def _inside_gate(poses: np.ndarray, T0: np.ndarray, cov_inv: np.ndarray, chi2: f
 
 
 def result_covariance(conf: RefinerConf, info: np.ndarray, scale: np.ndarray, focal_px: float, depth_m: float,
-                      best: np.ndarray, others: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
+                      best: np.ndarray, others: list[np.ndarray],
+                      terms: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, list[float]]:
     """The result's covariance (6, 6) and the other beams' Mahalanobis distances squared from
     the winner ``best`` (4, 4) under its image term. Image term: the pose offsets that move the
     image by ``cov_image_sigma_deg`` at ``focal_px`` (``uncertainty.image_noise_covariance`` of
     the image-motion information ``info``, capped by the start uncertainty ``scale``); plus the
     map's own accuracy (a floor on position, and the turn it makes at ``depth_m``); plus the
-    spread of the beams that agree (within the 99 % ellipsoid), over all beams."""
+    spread of the beams that agree (within the 99 % ellipsoid), over all beams. ``terms``, when
+    given, receives the two parts: "image" (image term plus floor) and "beams" (the spread)."""
     rot_floor = max(np.deg2rad(conf.cov_floor_rot_deg), float(np.arctan(conf.map_accuracy_m / max(depth_m, 1e-3))))
     floor = np.diag([conf.map_accuracy_m ** 2] * 3 + [rot_floor ** 2] * 3)
     sigma_px = float(np.tan(np.deg2rad(conf.cov_image_sigma_deg)) * focal_px)
@@ -408,6 +410,8 @@ def result_covariance(conf: RefinerConf, info: np.ndarray, scale: np.ndarray, fo
         d2s.append(d2)
         if d2 <= _CHI2_6DOF_99:
             spread += np.outer(r, r)
+    if terms is not None:
+        terms["image"], terms["beams"] = cov, spread / (len(others) + 1)
     return cov + spread / (len(others) + 1), d2s
 
 
@@ -439,7 +443,12 @@ def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scal
     # evidence of the spread); one that ended outside it with a score within the tolerance is
     # a minimum as good as the winner's elsewhere: the result is ambiguous.
     rest = [i for i in range(len(beams)) if i != w]
-    cov, d2s = result_covariance(conf, info, scale, cam.fx, depth_m, best, [beams[i].best_pose for i in rest])
+    terms: dict[str, np.ndarray] = {}
+    cov, d2s = result_covariance(conf, info, scale, cam.fx, depth_m, best, [beams[i].best_pose for i in rest], terms)
+    # Each part's largest std (position m, rotation deg): which part sets the covariance's size.
+    diag["cov_terms"] = {name: {"std_m": float(np.sqrt(max(np.linalg.eigvalsh(C[:3, :3]).max(), 0.0))),
+                                "std_deg": float(np.rad2deg(np.sqrt(max(np.linalg.eigvalsh(C[3:, 3:]).max(), 0.0))))}
+                         for name, C in terms.items()}
     agree, others = 1, []
     for i, d2 in zip(rest, d2s):
         b = beams[i]

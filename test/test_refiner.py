@@ -105,6 +105,11 @@ def test_result_is_typed_deterministic_and_spd(quick_result, localizer):
     assert all(x >= y for x, y in zip(last, last[1:]))
     assert a.score == pytest.approx(min(a.diagnostics["stages"][-1]["best_scores"]), abs=1e-5)  # rounded there
     assert 0.0 < a.quality <= 1.0
+    # The covariance's two parts, each no larger than the whole.
+    terms = a.diagnostics["cov_terms"]
+    assert set(terms) == {"image", "beams"}
+    top_m = np.sqrt(np.linalg.eigvalsh(C[:3, :3]).max())
+    assert 0 < terms["image"]["std_m"] <= top_m * (1 + 1e-9) and 0 <= terms["beams"]["std_m"] <= top_m * (1 + 1e-9)
     c = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=4)
     assert not np.array_equal(c.world_from_cam, a.world_from_cam)
 
