@@ -228,7 +228,12 @@ def plot_sigma_scatter(groups: dict, path: Path, title: str) -> Path:
             ax.tick_params(labelsize=6)
             if col == 0 and row == 0 and err.size:
                 ax.legend(fontsize=6, loc="upper left")
-    fig.suptitle(f"{title}: error vs reported 2-sigma (line: error = 2 sigma; dashed: 95 % ellipsoid radius, 3 dof)",
-                 fontsize=9)
-    fig.tight_layout()
+    # Wrapped to the figure's width (one column is narrow), with room kept above the axes.
+    import textwrap
+
+    width_in = fig.get_size_inches()[0]
+    lines = textwrap.wrap(f"{title}: error vs reported 2-sigma (line: error = 2 sigma; dashed: 95 % ellipsoid "
+                          "radius, 3 dof)", width=max(30, int(width_in * 72 / (9 * 0.6))))
+    fig.suptitle("\n".join(lines), fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.028 * len(lines)))
     return _save(fig, path)
