@@ -1,6 +1,7 @@
 """PNG plots of the benchmark results (matplotlib, Agg backend, small files)."""
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -229,8 +230,6 @@ def plot_sigma_scatter(groups: dict, path: Path, title: str) -> Path:
             if col == 0 and row == 0 and err.size:
                 ax.legend(fontsize=6, loc="upper left")
     # Wrapped to the figure's width (one column is narrow), with room kept above the axes.
-    import textwrap
-
     width_in = fig.get_size_inches()[0]
     lines = textwrap.wrap(f"{title}: error vs reported 2-sigma (line: error = 2 sigma; dashed: 95 % ellipsoid "
                           "radius, 3 dof)", width=max(30, int(width_in * 72 / (9 * 0.6))))

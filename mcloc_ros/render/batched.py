@@ -247,8 +247,10 @@ class BatchedRenderer(Renderer):
         return target
 
     # -- planning --------------------------------------------------------------------------------
-    def _levels_for(self, eyes: np.ndarray, camera: Camera) -> np.ndarray:
-        """(N, C) level of detail per view and chunk."""
+    def _levels_for(self, eyes: np.ndarray, camera: Camera, visible: np.ndarray,
+                    max_triangles_per_px: float | None = None) -> np.ndarray:
+        """(N, C) level of detail per view and chunk; ``visible`` (N, C): the chunks each view's
+        frustum meets (for the detail budget)."""
         C = len(self.chunks)
         if self.n_levels == 1:
             return np.zeros((len(eyes), C), dtype=np.int64)
@@ -260,6 +262,13 @@ class BatchedRenderer(Renderer):
         for L in range(1, self.n_levels):
             n_L = self.chunks.triangles[L]
             level[(d2 * n_L[None] >= need[None]) & (n_L[None] > 0)] = L
+        if max_triangles_per_px is not None:
+            # The detail budget: each view's chunks no finer than the finest level at which all
+            # the chunks it sees hold at most the budget's triangles (the coarsest level if none).
+            seen = visible.astype(np.float64) @ self.chunks.triangles.T.astype(np.float64)  # (N, L)
+            fits = seen <= max_triangles_per_px * float(camera.width) * float(camera.height)
+            floor = np.where(fits.any(axis=1), np.argmax(fits, axis=1), self.n_levels - 1)
+            level = np.maximum(level, floor[:, None])
         return level
 
     def _plan(self, T: np.ndarray, camera: Camera, eyes: np.ndarray,
@@ -269,14 +278,7 @@ class BatchedRenderer(Renderer):
         view draws, nearest chunk first; its instances are views[base : base + instances]."""
         planes = frustum_planes(T, camera, self.znear, self.zfar)
         visible = boxes_in_frusta(planes, self.chunks.boxes)  # (N, C)
-        level = self._levels_for(eyes, camera)
-        if max_triangles_per_px is not None and self.n_levels > 1:
-            # The detail budget: each view's chunks no finer than the finest level at which all
-            # the chunks it sees hold at most the budget's triangles (the coarsest level if none).
-            seen = visible.astype(np.float64) @ self.chunks.triangles.T.astype(np.float64)  # (N, L)
-            fits = seen <= max_triangles_per_px * float(camera.width) * float(camera.height)
-            floor = np.where(fits.any(axis=1), np.argmax(fits, axis=1), self.n_levels - 1)
-            level = np.maximum(level, floor[:, None])
+        level = self._levels_for(eyes, camera, visible, max_triangles_per_px)
         dist = np.where(visible, box_distances(eyes, self.chunks.boxes), np.inf).min(axis=0)
         order = np.argsort(dist, kind="stable")  # front to back (early depth test)
         out = []
