@@ -103,6 +103,47 @@ def test_bag_holds_the_held_out_frames(setup):
         assert p.covariance is not None and np.allclose(p.covariance.ravel(), q.extra["prior_covariance"])
 
 
+def test_bag_with_drifting_odometry_and_sparse_priors(setup):
+    """``bag_odom_drift``: /odom over every posed frame of the sequence, exact with 0 (the
+    ground truth's motion from the first frame), drifting with 1 (its error grows along the
+    path and its covariance with it); ``bag_prior_every``: priors on every N-th frame."""
+    from mcloc_ros import bagio
+    from mcloc_ros.geometry import invert_pose
+
+    frames_dir, info, held, out = setup
+    posed = sorted(list_frames(frames_dir), key=lambda f: f.index)
+    truth = np.stack([f.world_from_cam() for f in posed])
+    odom = {}
+    for drift in (0.0, 1.0):
+        q = out.parent / f"q{drift:g}"
+        res = make_queries(frames_dir, info, q, width=64, height=48, bag=True, bag_odom_drift=drift,
+                           bag_prior_every=3, progress=False)
+        seq = bagio.read_sequence(q / "bag")
+        assert len(seq.frames) == len(held) and len(seq.ground_truth) == len(held)
+        assert [p.stamp_ns for p in seq.priors] == [seq.frames[k].stamp_ns for k in range(0, len(held), 3)]
+        assert len(seq.odom) == len(posed) == res["bag_odom"]["n"] and res["bag_prior_every"] == 3
+        stamps = [o.stamp_ns for o in seq.odom]
+        assert stamps == sorted(stamps) and stamps[0] <= seq.frames[0].stamp_ns
+        assert {f.stamp_ns for f in seq.frames} <= set(stamps)  # odometry at every held-out frame
+        T = np.stack([o.world_from_cam for o in seq.odom])
+        # odom frame = map at the first stamp: odom_from_cam(t0) is the true first pose.
+        assert np.allclose(T[0], truth[0], atol=1e-6)
+        odom[drift] = (T, np.stack([o.covariance for o in seq.odom]))
+    T0, _ = odom[0.0]
+    assert np.allclose(T0, truth, atol=1e-6)
+    T1, C1 = odom[1.0]
+    t_err = np.linalg.norm(T1[:, :3, 3] - truth[:, :3, 3], axis=1)
+    assert 0.0 < t_err[-1] < 0.1 and t_err[-1] > t_err[1]
+    rel = np.stack([invert_pose(a) @ b for a, b in zip(truth[:-1], truth[1:])])
+    rel1 = np.stack([invert_pose(a) @ b for a, b in zip(T1[:-1], T1[1:])])
+    assert np.abs(rel1[:, :3, 3] - rel[:, :3, 3]).max() < 0.02  # per-frame motion: millimetres off
+    assert C1[-1, 0, 0] > C1[1, 0, 0] > 0
+    with pytest.raises(ValueError, match="bag_prior_every"):
+        make_queries(frames_dir, info, out, bag=True, bag_prior_every=0, progress=False)
+    with pytest.raises(ValueError, match="bag_odom_drift"):
+        make_queries(frames_dir, info, out, bag=True, bag_odom_drift=-1.0, progress=False)
+
+
 def test_bad_inputs(setup, tmp_path):
     frames_dir, info, _, out = setup
     bad = tmp_path / "bad.json"

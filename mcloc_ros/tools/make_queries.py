@@ -6,7 +6,11 @@ refine`` format, plus ``gt_world_from_cam``, ``name``, ``stamp``, ``up_axis`` an
 ``prior_covariance=False``, ``prior_covariance`` per query), OUT/images/*.png resized to
 ``width x height``, OUT/gt.tum and OUT/initial.tum (TUM trajectories, stamps in seconds:
 TUM's own, SUN3D frame number / rate), OUT/info.json (settings, layout, realised start
-errors) and, with ``bag=True``, OUT/bag (rosbag2: images, camera info, priors, ground truth).
+errors) and, with ``bag=True``, OUT/bag (rosbag2: images, camera info, priors, ground truth;
+with ``bag_odom_drift`` also /odom, a drifting odometry of the camera over every posed frame of
+the sequence, the error model of ``mcloc make-bag`` scaled by the value; with
+``bag_prior_every=N`` a prior on every N-th held-out frame only, as a retrieval node that
+answers now and then).
 
 Initial poses, one of:
 * exact offsets: the true pose moved by exactly ``trans_m`` and rotated by exactly
@@ -85,14 +89,17 @@ def main(frames: str | Path | None, mesh_info: str | Path, out: str | Path, tran
          rot_deg: float = 10.0, seed: int = 0, width: int = 320, height: int = 240,
          up_axis: str = "auto", bag: bool = False, rate_hz: float | None = None,
          intrinsics: str | Path | None = None, with_prior_covariance: bool = True,
-         prior_from_neighbour_s: float | None = None, overwrite: bool = False, progress: bool = True) -> dict:
+         prior_from_neighbour_s: float | None = None, bag_odom_drift: float | None = None,
+         bag_prior_every: int = 1, overwrite: bool = False, progress: bool = True) -> dict:
     """Write the queries of the held-out frames of ``mesh_info`` into ``out``; returns info.
 
     ``frames`` None: the sidecar's ``frames_dir``. ``rate_hz``: SUN3D stamps (default
     30 Hz; TUM frames have their own). ``with_prior_covariance=False`` writes no
     ``prior_covariance`` (and all-zero = unknown covariances in the bag's priors), as a user
     with a retrieval prior runs it. ``prior_from_neighbour_s``: retrieval-like starts (see
-    the module docstring) instead of the exact ``trans_m`` / ``rot_deg`` offsets."""
+    the module docstring) instead of the exact ``trans_m`` / ``rot_deg`` offsets.
+    ``bag_odom_drift``: /odom in the bag (None: none; 0: exact; 1: make-bag's error model);
+    ``bag_prior_every``: priors on every N-th held-out frame of the bag (the queries keep all)."""
     from PIL import Image
     from tqdm import tqdm
 
@@ -106,6 +113,10 @@ def main(frames: str | Path | None, mesh_info: str | Path, out: str | Path, tran
         raise ValueError(f"rate_hz must be positive, got {rate_hz}")
     if prior_from_neighbour_s is not None and not prior_from_neighbour_s > 0:
         raise ValueError(f"prior_from_neighbour_s must be positive seconds, got {prior_from_neighbour_s}")
+    if bag_odom_drift is not None and not (bag_odom_drift >= 0 and np.isfinite(bag_odom_drift)):
+        raise ValueError(f"bag_odom_drift must be a finite value >= 0, got {bag_odom_drift}")
+    if int(bag_prior_every) != bag_prior_every or bag_prior_every < 1:
+        raise ValueError(f"bag_prior_every must be an integer >= 1, got {bag_prior_every}")
     try:
         info_in = json.loads(mesh_info.read_text())
         held_names = list(info_in["held_out_frames"])
@@ -209,13 +220,39 @@ def main(frames: str | Path | None, mesh_info: str | Path, out: str | Path, tran
 
         ns = [_stamp_ns(f, seq.layout) for f in held]
         prior_cov = cov if with_prior_covariance else None
+        every = int(bag_prior_every)
+        odom, twist_cov = [], None
+        if bag_odom_drift is not None:
+            from ..bagio import ODOM_FRAME
+            from .make_bag import OdomModel, simulate_odometry
+
+            # The camera's odometry over every posed frame (fused and held out, in stamp
+            # order): the odometry's own rate is the sequence's frame rate.
+            posed = sorted(all_frames, key=lambda f: f.stamp_s)
+            T_true = np.stack([f.world_from_cam() for f in posed])
+            t_s = np.array([f.stamp_s for f in posed])
+            model = OdomModel()
+            odom_T, odom_C, drawn = simulate_odometry(T_true, t_s, up, np.random.default_rng([seed, 1]), model,
+                                                      float(bag_odom_drift))
+            odom = [PoseStamp(_stamp_ns(f, seq.layout), T, C, ODOM_FRAME) for f, T, C in zip(posed, odom_T, odom_C)]
+            rate = (len(t_s) - 1) / max(float(t_s[-1] - t_s[0]), 1e-9)
+            speed = float(np.sum(np.linalg.norm(np.diff(T_true[:, :3, 3], axis=0), axis=1))) / max(
+                float(t_s[-1] - t_s[0]), 1e-9)
+            d = float(bag_odom_drift)
+            twist_cov = np.diag([(abs(drawn["scale_error"]) * speed + model.trans_noise_m * rate * d + 1e-3) ** 2] * 3
+                                + [(np.deg2rad(abs(drawn["heading_drift_deg_s"]) + model.rot_noise_deg * rate * d)
+                                    + 1e-3) ** 2] * 3)
+            info["bag_odom"] = {"drift": d, "n": len(odom), "rate_hz": rate, **drawn,
+                                "final_error_m": float(np.linalg.norm(odom_T[-1, :3, 3] - T_true[-1, :3, 3]))}
         seq_out = Sequence(
             frames=[BagFrame(n, rgb, cam, Tg) for n, (rgb, cam), Tg in zip(ns, bag_frames, gt)],
-            priors=[PoseStamp(n, T, prior_cov) for n, T in zip(ns, init)],
+            odom=odom,
+            priors=[PoseStamp(n, T, prior_cov) for k, (n, T) in enumerate(zip(ns, init)) if k % every == 0],
             ground_truth=[PoseStamp(n, T) for n, T in zip(ns, gt)],
         )
-        write_sequence(out / "bag", seq_out, storage="mcap", overwrite=overwrite)
+        write_sequence(out / "bag", seq_out, storage="mcap", overwrite=overwrite, odom_twist_covariance=twist_cov)
         info["bag"] = "bag"
+        info["bag_prior_every"] = every
     (out / "info.json").write_text(json.dumps(info, indent=1))
     return info
 
@@ -251,6 +288,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"SUN3D only: frame rate turning frame numbers into stamps (default {SUN3D_RATE_HZ:g} Hz)")
     parser.add_argument("--intrinsics", default=None, help="3x3 K file (default: the one in the mesh info)")
     parser.add_argument("--bag", action="store_true", help="also write a rosbag2 (mcap) of the held-out frames")
+    parser.add_argument("--bag-odom-drift", type=float, default=None, metavar="D",
+                        help="also write /odom into the bag: the camera's drifting odometry over every posed frame, "
+                             "make-bag's error model times D (0: exact; default: no odometry)")
+    parser.add_argument("--bag-prior-every", type=int, default=1, metavar="N",
+                        help="a prior on every N-th held-out frame of the bag only (default 1: every frame)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -267,6 +309,7 @@ def run(args: argparse.Namespace) -> int:
                     bag=args.bag, rate_hz=args.rate_hz, intrinsics=args.intrinsics,
                     with_prior_covariance=not args.no_prior_covariance,
                     prior_from_neighbour_s=args.prior_from_neighbour_s,
+                    bag_odom_drift=args.bag_odom_drift, bag_prior_every=args.bag_prior_every,
                     overwrite=args.overwrite, progress=not args.no_progress)
     except (RGBDError, ValueError, FileExistsError, ImportError) as err:
         print(f"mcloc make-queries: error: {err}")
