@@ -47,7 +47,7 @@ from ..bagio import ODOM_FRAME, BagError, BagFrame, PoseStamp, Sequence, write_s
 from ..geometry import Camera, invert_pose, look_at, make_pose, rotvec_to_matrix, up_vector
 
 __all__ = ["MakeBagError", "OdomModel", "MakeBagReport", "SceneInfo", "load_scene_info", "camera_path",
-           "simulate_odometry", "noisy_priors", "main", "add_arguments", "run"]
+           "simulate_odometry", "odom_twist_covariance", "noisy_priors", "main", "add_arguments", "run"]
 
 
 class MakeBagError(ValueError):
@@ -248,6 +248,16 @@ def simulate_odometry(
     return out, covs, {"scale_error": scale_err, "heading_drift_deg_s": heading}
 
 
+def odom_twist_covariance(model: OdomModel, drawn: dict[str, float], speed_mps: float, rate_hz: float,
+                          drift: float) -> np.ndarray:
+    """(6, 6) nominal twist covariance of odometry from ``simulate_odometry`` (its ``drawn``
+    scale error and heading drift) at ``speed_mps`` and ``rate_hz``: the same model's errors per
+    second, plus 1e-3 per component."""
+    return np.diag([(abs(drawn["scale_error"]) * speed_mps + model.trans_noise_m * rate_hz * drift + 1e-3) ** 2] * 3
+                   + [(np.deg2rad(abs(drawn["heading_drift_deg_s"]) + model.rot_noise_deg * rate_hz * drift)
+                       + 1e-3) ** 2] * 3)
+
+
 def noisy_priors(map_from_cam: np.ndarray, trans_std_m: float, rot_std_deg: float,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4, 4) true poses -> ((N, 4, 4) noisy priors, (6, 6) their covariance), residual
@@ -350,11 +360,7 @@ def main(
         renderer.close()
     render_s = time.perf_counter() - t_r
 
-    speed = speed_mps * (1.0 + drawn["scale_error"])
-    twist_cov = np.diag([(abs(drawn["scale_error"]) * speed + odom_model.trans_noise_m * odom_rate * odom_drift
-                          + 1e-3) ** 2] * 3
-                        + [(np.deg2rad(abs(drawn["heading_drift_deg_s"]) + odom_model.rot_noise_deg * odom_rate
-                                       * odom_drift) + 1e-3) ** 2] * 3)
+    twist_cov = odom_twist_covariance(odom_model, drawn, speed_mps * (1.0 + drawn["scale_error"]), odom_rate, odom_drift)
     seq = Sequence(
         frames=[BagFrame(int(s), np.ascontiguousarray(rgb, dtype=np.uint8), camera, T)
                 for s, rgb, T in zip(img_ns, rgbs, T_img)],

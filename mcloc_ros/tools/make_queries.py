@@ -224,7 +224,7 @@ def main(frames: str | Path | None, mesh_info: str | Path, out: str | Path, tran
         odom, twist_cov = [], None
         if bag_odom_drift is not None:
             from ..bagio import ODOM_FRAME
-            from .make_bag import OdomModel, simulate_odometry
+            from .make_bag import OdomModel, odom_twist_covariance, simulate_odometry
 
             # The camera's odometry over every posed frame (fused and held out, in stamp
             # order): the odometry's own rate is the sequence's frame rate.
@@ -239,9 +239,7 @@ def main(frames: str | Path | None, mesh_info: str | Path, out: str | Path, tran
             speed = float(np.sum(np.linalg.norm(np.diff(T_true[:, :3, 3], axis=0), axis=1))) / max(
                 float(t_s[-1] - t_s[0]), 1e-9)
             d = float(bag_odom_drift)
-            twist_cov = np.diag([(abs(drawn["scale_error"]) * speed + model.trans_noise_m * rate * d + 1e-3) ** 2] * 3
-                                + [(np.deg2rad(abs(drawn["heading_drift_deg_s"]) + model.rot_noise_deg * rate * d)
-                                    + 1e-3) ** 2] * 3)
+            twist_cov = odom_twist_covariance(model, drawn, speed, rate, d)
             info["bag_odom"] = {"drift": d, "n": len(odom), "rate_hz": rate, **drawn,
                                 "final_error_m": float(np.linalg.norm(odom_T[-1, :3, 3] - T_true[-1, :3, 3]))}
         seq_out = Sequence(
