@@ -43,6 +43,8 @@
     odom_tolerance_s: 0.25  # odometry may end this many seconds before an image stamp (held constant)
     constant_velocity: true  # without odometry, move the track on at the velocity of the last two good poses (else it stays where it was)
     velocity_max_gap_s: 1.0  # ... only when the two poses and the frame are at most this many seconds apart
+    odom_noise_ratio: 0.2  # a tracking frame's start uncertainty grows by this share of the odometry's motion (std, m per m and rad per rad; AMCL's alphas), on top of the tracking preset's width and the last pose's covariance
+    velocity_noise_ratio: 0.5  # ... and by this share of a constant-velocity prediction's motion
     update_min_d: 0.25  # while tracking, refine only after the base moved this far by odometry since the last refinement (m, nav2_amcl's name and default); in between the propagated pose is published; 0: always
     update_min_a: 0.2  # ... or turned this much (rad, nav2_amcl's name and default)
     planar_var_max: 0.0001  # an initialpose whose z, roll and pitch variances are all <= this is 2-D (rviz's 2D Pose Estimate): height, roll, pitch from the track or the extrinsic (m^2, rad^2)

@@ -24,8 +24,8 @@ from .presets import RefinerConf, get_preset
 from .search import ESBeam
 from .uncertainty import image_motion_information, image_noise_covariance
 
-__all__ = ["RefineError", "RefineResult", "Refiner", "Localizer", "feature_distance", "resize_image",
-           "result_covariance", "search_space"]
+__all__ = ["RefineError", "RefineResult", "Refiner", "Localizer", "JudgeInputs", "judge", "feature_distance",
+           "resize_image", "result_covariance", "search_space"]
 
 TIMING_KEYS = ("render", "features", "score", "other", "total")
 # 99 % quantile of the chi-square distribution with 6 degrees of freedom.
@@ -338,15 +338,16 @@ class Refiner:
                            "best_scores": [b.best_score for b in beams], "depth_m": depth_m, "focal_px": cam.fx}
         w = int(np.argmin([b.best_score for b in beams]))
         info, coverage = self._image_info(beams[w].best_pose[None], cam)[0]
-        judged = _judge(conf, beams, cs, scale, cam, depth_m, info, coverage)
-        # A result the start uncertainty does not allow is a run-away, not a refinement.
-        prior_d2 = float(_prior_d2(judged["pose"][None], T0, gate_inv)[0])
-        judged["diagnostics"]["prior_d2"] = prior_d2
-        if conf.max_prior_chi2 > 0 and prior_d2 > conf.max_prior_chi2:
-            judged["converged"] = False
-            judged["reason"] = "; ".join(v for v in (judged["reason"], (
-                f"the result lies outside the start uncertainty: Mahalanobis distance^2 {prior_d2:.1f} > "
-                f"{conf.max_prior_chi2}")) if v)
+        finite = cs[w][np.isfinite(cs[w])]
+        inputs = JudgeInputs(
+            poses=np.stack([b.best_pose for b in beams]), scores=np.array([b.best_score for b in beams]),
+            winner_spread_px=float(beams[w].spread_px(cam.fx, depth_m)),
+            winner_last_median=float(np.median(finite)) if len(finite) else float("nan"),
+            scale=np.asarray(scale, dtype=float), focal_px=float(cam.fx), depth_m=float(depth_m),
+            info=np.asarray(info, dtype=float), coverage=float(coverage),
+            prior_d2=float(_prior_d2(beams[w].best_pose[None], T0, gate_inv)[0]))
+        judged = judge(conf, inputs)
+        judged["diagnostics"]["judge_inputs"] = inputs.to_json()
         self._t["total"] = time.perf_counter() - t_start
         self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
         judged["diagnostics"].update({"stages": stages, "scene_depth_m": depth_m, "gated": gated})
@@ -415,45 +416,83 @@ def result_covariance(conf: RefinerConf, info: np.ndarray, scale: np.ndarray, fo
     return cov + spread / (len(others) + 1), d2s
 
 
-def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scale: np.ndarray, cam: Camera,
-           depth_m: float, info: np.ndarray, coverage: float) -> dict[str, Any]:
-    """Winner, covariance, converged, reason and quality from the beams at the end of the
-    last stage. ``last_scores``: (B, lam) the last step's candidate scores; ``info``: (6, 6)
-    image-motion information at the winner (``uncertainty.image_motion_information``) with
-    the share ``coverage`` of the image that shows surface."""
-    w = int(np.argmin([b.best_score for b in beams]))
-    win = beams[w]
-    best = win.best_pose.copy()
-    diag: dict[str, Any] = {"winner": w, "coverage": coverage}
+@dataclass
+class JudgeInputs:
+    """Everything the verdict on a refinement reads (:func:`judge`), as plain numbers. The
+    result keeps them in ``diagnostics["judge_inputs"]``, so that saved results can be judged
+    again under other settings of the covariance and of ``converged`` without searching again
+    (a calibration on real data: ``benchmarks/rejudge.py``)."""
+
+    poses: np.ndarray             # (B, 4, 4) each beam's best pose at the end of the last stage
+    scores: np.ndarray            # (B,) their scores
+    winner_spread_px: float       # the winning beam's noise at the end, px of image motion
+    winner_last_median: float     # median of the winning beam's last candidates' finite scores (nan: none)
+    scale: np.ndarray             # (6,) start uncertainty std (m, rad)
+    focal_px: float               # focal length of the last stage's camera
+    depth_m: float                # the scene's depth (median) at the start
+    info: np.ndarray              # (6, 6) image-motion information at the winner
+    coverage: float               # share of the image that shows surface at the winner
+    prior_d2: float               # the winner's Mahalanobis distance^2 from the start, start uncertainty
+
+    def to_json(self) -> dict[str, Any]:
+        return {"poses": np.asarray(self.poses, dtype=float).reshape(-1, 16).tolist(),
+                "scores": [float(v) for v in self.scores], "winner_spread_px": float(self.winner_spread_px),
+                "winner_last_median": None if not np.isfinite(self.winner_last_median)
+                else float(self.winner_last_median),
+                "scale": [float(v) for v in self.scale], "focal_px": float(self.focal_px),
+                "depth_m": float(self.depth_m), "info": np.asarray(self.info, dtype=float).reshape(-1).tolist(),
+                "coverage": float(self.coverage), "prior_d2": float(self.prior_d2)}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "JudgeInputs":
+        med = d.get("winner_last_median")
+        return cls(poses=np.asarray(d["poses"], dtype=float).reshape(-1, 4, 4),
+                   scores=np.asarray(d["scores"], dtype=float), winner_spread_px=float(d["winner_spread_px"]),
+                   winner_last_median=float("nan") if med is None else float(med),
+                   scale=np.asarray(d["scale"], dtype=float), focal_px=float(d["focal_px"]),
+                   depth_m=float(d["depth_m"]), info=np.asarray(d["info"], dtype=float).reshape(6, 6),
+                   coverage=float(d["coverage"]), prior_d2=float(d["prior_d2"]))
+
+
+def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
+    """Winner, covariance, converged, reason and quality of the beams at the end of the last
+    stage (``inp``). Not converged when: the map covers too little of the image at the
+    winner; the winning beam is still searching; another beam found a minimum as good
+    elsewhere (ambiguous); the score is above ``max_score``; or the result lies outside the
+    start uncertainty (a run-away)."""
+    scores = np.asarray(inp.scores, dtype=float)
+    w = int(np.argmin(scores))
+    best = np.asarray(inp.poses[w], dtype=float).copy()
+    best_score = float(scores[w])
+    diag: dict[str, Any] = {"winner": w, "coverage": inp.coverage}
     reasons = []
-    if coverage < conf.min_coverage:
-        reasons.append(f"the map covers {100 * coverage:.0f} % of the image at the result "
+    if inp.coverage < conf.min_coverage:
+        reasons.append(f"the map covers {100 * inp.coverage:.0f} % of the image at the result "
                        f"(< {100 * conf.min_coverage:.0f} %)")
-    spread = win.spread_px(cam.fx, depth_m)
+    spread = inp.winner_spread_px
     diag["spread_px"] = spread
     if spread > conf.converge_spread_px:
         reasons.append(f"still searching: noise {spread:.2f} px > {conf.converge_spread_px} px")
     # How much the score changes between poses the winner's noise cannot tell apart, and at
     # least the score's own ripples (a share of the score).
-    finite = last_scores[w][np.isfinite(last_scores[w])]
-    tol = float(np.median(finite) - win.best_score) if len(finite) else 0.0
-    tol = max(tol, conf.ambiguity_rel_score * float(win.best_score))
+    tol = inp.winner_last_median - best_score if np.isfinite(inp.winner_last_median) else 0.0
+    tol = max(tol, conf.ambiguity_rel_score * best_score)
     diag["score_tolerance"] = tol
     # The other beams: one that ended inside the winner's ellipsoid agrees (and its offset is
     # evidence of the spread); one that ended outside it with a score within the tolerance is
     # a minimum as good as the winner's elsewhere: the result is ambiguous.
-    rest = [i for i in range(len(beams)) if i != w]
+    rest = [i for i in range(len(scores)) if i != w]
     terms: dict[str, np.ndarray] = {}
-    cov, d2s = result_covariance(conf, info, scale, cam.fx, depth_m, best, [beams[i].best_pose for i in rest], terms)
+    cov, d2s = result_covariance(conf, inp.info, inp.scale, inp.focal_px, inp.depth_m, best,
+                                 [inp.poses[i] for i in rest], terms)
     # Each part's largest std (position m, rotation deg): which part sets the covariance's size.
     diag["cov_terms"] = {name: {"std_m": float(np.sqrt(max(np.linalg.eigvalsh(C[:3, :3]).max(), 0.0))),
                                 "std_deg": float(np.rad2deg(np.sqrt(max(np.linalg.eigvalsh(C[3:, 3:]).max(), 0.0))))}
                          for name, C in terms.items()}
     agree, others = 1, []
     for i, d2 in zip(rest, d2s):
-        b = beams[i]
-        r = pose_residuals(b.best_pose, best)
-        ds = float(b.best_score - win.best_score)
+        r = pose_residuals(inp.poses[i], best)
+        ds = float(scores[i] - best_score)
         others.append({"d2": d2, "dscore": ds})
         if d2 <= _CHI2_6DOF_99:
             agree += 1
@@ -461,12 +500,16 @@ def _judge(conf: RefinerConf, beams: list[ESBeam], last_scores: np.ndarray, scal
             reasons.append(f"beam {i} found a minimum as good {np.linalg.norm(r[:3]):.3f} m / "
                            f"{np.rad2deg(np.linalg.norm(r[3:])):.2f} deg away (score +{ds:.4f} <= {tol:.4f})")
     diag["beams"] = others
-    score = win.best_score
-    if score > conf.max_score:
-        reasons.append(f"score {score:.4f} above max_score {conf.max_score}")
+    if best_score > conf.max_score:
+        reasons.append(f"score {best_score:.4f} above max_score {conf.max_score}")
+    # A result the start uncertainty does not allow is a run-away, not a refinement.
+    diag["prior_d2"] = inp.prior_d2
+    if conf.max_prior_chi2 > 0 and inp.prior_d2 > conf.max_prior_chi2:
+        reasons.append(f"the result lies outside the start uncertainty: Mahalanobis distance^2 {inp.prior_d2:.1f} > "
+                       f"{conf.max_prior_chi2}")
     cov = validate_covariance(0.5 * (cov + cov.T), "result covariance", error=RefineError)
-    return {"pose": best, "cov": cov, "score": float(score), "converged": not reasons,
-            "reason": "; ".join(reasons), "quality": agree / len(beams), "diagnostics": diag}
+    return {"pose": best, "cov": cov, "score": best_score, "converged": not reasons,
+            "reason": "; ".join(reasons), "quality": agree / len(scores), "diagnostics": diag}
 
 
 def _check_inputs(image, camera: Camera, T, prior_cov) -> np.ndarray:

@@ -131,6 +131,15 @@ class TrackerConf:
     # was off by 1.4-9.0 cm / 1.4-7.8 deg and 1.2-2.4 cm / 0.4-3.0 deg (ground truth).
     constant_velocity: bool = True
     velocity_max_gap_s: float = 1.0
+    # A tracking frame's start uncertainty, as AMCL predicts its particles: the tracking
+    # preset's default width, plus the last published pose's covariance, plus an error of the
+    # predicted motion that grows with it: std odom_noise_ratio (by odometry) or
+    # velocity_noise_ratio (at constant velocity) of the motion's length across the ground (m
+    # per m; along the up axis of the move's vertical part only) and of its turn (rad per rad,
+    # about every axis). A pose that stays where it was (no motion model) gets the default
+    # width alone; 0 and 0: the default width and the last covariance alone.
+    odom_noise_ratio: float = 0.2
+    velocity_noise_ratio: float = 0.5
     seed: int = 0
     up_axis: str = "z"
     cov_floor_trans_m: float = 0.01      # std floor on position (m)
@@ -681,6 +690,12 @@ class Tracker:
             return interpolate_pose(T0, T1, (stamp_ns - t0) / (t1 - t0))
 
     def _propagated_last(self, stamp_ns: int) -> tuple[np.ndarray, str] | None:
+        p = self._predicted(stamp_ns)
+        return None if p is None else (p[0], p[1])
+
+    def _predicted(self, stamp_ns: int) -> tuple[np.ndarray, str, np.ndarray | None] | None:
+        """(the last published pose moved on to ``stamp_ns``, how, the motion cam_last_from_cam_now
+        or None where the pose stays where it was), or None before the first pose."""
         if self._last_good is None:
             return None
         t0, T0, _ = self._last_good
@@ -688,9 +703,41 @@ class Tracker:
         if o0 is None or o1 is None:
             v = self._velocity_motion(stamp_ns)
             if v is not None:
-                return T0 @ v, "constant velocity"
-            return T0.copy(), "last_pose"
-        return T0 @ camera_motion(o0, o1, self.conf.base_from_cam_matrix()), "odometry"
+                return T0 @ v, "constant velocity", v
+            return T0.copy(), "last_pose", None
+        m = camera_motion(o0, o1, self.conf.base_from_cam_matrix())
+        return T0 @ m, "odometry", m
+
+    def tracking_start_cov(self, motion: np.ndarray | None, how: str) -> np.ndarray:
+        """(6, 6) start uncertainty of a tracking frame (world_from_cam, the refiner's
+        convention): the tracking preset's default width, plus the last published pose's
+        covariance, plus ``odom_noise_ratio`` (by odometry) or ``velocity_noise_ratio`` (at
+        constant velocity) of the predicted ``motion``'s (cam_last_from_cam_now) length and
+        turn as std: across the ground the whole length, along the up axis the move's vertical
+        part, the turn about every axis; none where the pose stays where it was."""
+        from .presets import get_preset
+        from .refiner import search_space
+
+        c = self.conf
+        conf = self._conf_for("tracking")
+        conf = get_preset(conf) if isinstance(conf, str) else conf
+        scale, _ = search_space(conf, None, geometry.up_vector(c.up_axis))
+        cov = np.diag(scale ** 2)
+        if self._last_good is not None:
+            cov = cov + self._last_good[2]
+        ratio = {"odometry": c.odom_noise_ratio, "constant velocity": c.velocity_noise_ratio}.get(how, 0.0)
+        if motion is not None and ratio > 0 and self._last_good is not None:
+            # Across the ground the error grows with the whole move (a heading error turns it
+            # sideways); along the up axis only with the move's own vertical part, so that a
+            # robot driving on a floor keeps the preset's narrow vertical search.
+            u = geometry.up_vector(c.up_axis)
+            d = self._last_good[1][:3, :3] @ motion[:3, 3]  # the move in the world frame
+            P_up = np.outer(u, u)
+            cov_t = ratio ** 2 * (float(d @ d) * (np.eye(3) - P_up) + float(d @ u) ** 2 * P_up)
+            s_r = ratio * _rotation_angle(motion[:3, :3])
+            cov[:3, :3] += cov_t
+            cov[3:, 3:] += s_r ** 2 * np.eye(3)
+        return 0.5 * (cov + cov.T)
 
     def _velocity_motion(self, stamp_ns: int) -> np.ndarray | None:
         """cam_last_from_cam_now at the velocity of the last two good poses, or None (off, no
@@ -853,7 +900,7 @@ class Tracker:
             else:
                 if prior is not None:
                     self.stats.priors_agreeing += 1
-                prop = self._propagated_last(stamp_ns)
+                prop = self._predicted(stamp_ns)
                 if prop is not None and req is not None:
                     init, cov, preset, source = prop[0], None, "standalone", f"relocalize ({prop[1]})"
                 elif prop is not None and self._state == TrackerState.TRACKING:
@@ -866,7 +913,7 @@ class Tracker:
                                             f"(update_min_d {c.update_min_d:g} m, update_min_a {c.update_min_a:g} rad)",
                                             self.state, None, "odometry", None, prop[0], self._last_good[2].copy(),
                                             0.0, rids)
-                    init, cov, preset, source = prop[0], None, "tracking", prop[1]
+                    init, cov, preset, source = prop[0], self.tracking_start_cov(prop[2], prop[1]), "tracking", prop[1]
                 elif prop is not None and self._state == TrackerState.LOST and c.auto_relocalize:
                     init, cov, preset, source = prop[0], self._lost_cov(), "standalone", f"auto relocalize ({prop[1]})"
             if init is None:

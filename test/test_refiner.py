@@ -128,6 +128,33 @@ def test_result_outside_the_start_uncertainty_is_not_converged(quick_result, loc
     assert not b.converged and f"Mahalanobis distance^2 {d2:.1f} > {0.5 * d2}" in b.reason
 
 
+def test_saved_judge_inputs_judge_the_result_again(quick_result):
+    """A result keeps what its verdict read (diagnostics.judge_inputs, JSON): judged again
+    with the same settings it gives the same pose, covariance, converged, reason and quality;
+    under other settings the covariance and converged follow them, with no new search."""
+    import json
+
+    from mcloc_ros.refiner import JudgeInputs, judge
+
+    q, image, conf, first = quick_result
+    saved = json.loads(json.dumps(first.to_json()))["diagnostics"]["judge_inputs"]
+    inp = JudgeInputs.from_json(saved)
+    assert inp.poses.shape == (conf.stage_beams(len(conf.stages) - 1), 4, 4)
+    again = judge(conf, inp)
+    np.testing.assert_array_equal(again["pose"], first.world_from_cam)
+    np.testing.assert_allclose(again["cov"], first.covariance, rtol=1e-12, atol=1e-15)
+    assert (again["converged"], again["reason"], again["quality"]) == (first.converged, first.reason, first.quality)
+    assert again["score"] == first.score
+    # A wider image term: a covariance at least as wide along every direction, and wider overall.
+    wide = judge(conf.replace_flat({"cov_image_sigma_deg": 4 * conf.cov_image_sigma_deg}), inp)
+    assert np.linalg.eigvalsh(wide["cov"] - again["cov"]).min() > -1e-12
+    assert np.trace(wide["cov"][:3, :3]) > 1.5 * np.trace(again["cov"][:3, :3])
+    # A stricter bar on the winner's noise: not converged, and the reason says why.
+    strict = judge(conf.replace_flat({"converge_spread_px": 0.5 * inp.winner_spread_px}), inp)
+    assert not strict["converged"] and "still searching" in strict["reason"]
+    np.testing.assert_array_equal(strict["pose"], first.world_from_cam)
+
+
 def test_start_widths_portfolio(quick_result, localizer):
     """start_caps_px runs one group of ``beams`` beams per start cap (0: the start
     uncertainty's width; a cap shrinks the first stage's starting noise to that image motion),

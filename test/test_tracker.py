@@ -296,6 +296,34 @@ def test_constant_velocity_without_odometry(street):
         half = interpolate_pose(poses[3], poses[4], 0.5)
         t_half, r_half = pose_errors(tr._propagated_last(ns[3] + 100_000_000)[0], half)
         assert t_half < 1e-3 and r_half < 1e-3, (t_half, r_half)
+        # A tracking frame's start uncertainty: the tracking preset's default width, plus the last
+        # pose's covariance, plus velocity_noise_ratio (odom_noise_ratio by odometry) of the
+        # predicted motion's length and turn as std; nothing more where the pose stays put.
+        from mcloc_ros.geometry import up_vector
+        from mcloc_ros.refiner import search_space
+
+        last_cov = np.diag([1e-4] * 3 + [1e-6] * 3)
+        tr._last_good = (ns[3], poses[3], last_cov)
+        scale, _ = search_space(tr._conf_for("tracking"), None, up_vector(tr.conf.up_axis))
+        still = tr.tracking_start_cov(None, "last_pose")
+        assert np.allclose(still, np.diag(scale ** 2) + last_cov)
+        u = up_vector(tr.conf.up_axis)
+        M = make_pose(V[:3, :3], [0.06, 0.03, 0.0])  # the step, and 3 cm along the camera's y (down)
+        d = poses[3][:3, :3] @ M[:3, 3]  # the move in the world frame
+        P_up = np.outer(u, u)
+        assert abs(d @ u) > 0.02  # a move with a vertical part: both parts are exercised
+        for how, ratio in (("constant velocity", 0.5), ("odometry", 0.2)):
+            grown = tr.tracking_start_cov(M, how) - still
+            expect = np.zeros((6, 6))
+            expect[:3, :3] = ratio ** 2 * ((d @ d) * (np.eye(3) - P_up) + (d @ u) ** 2 * P_up)
+            expect[3:, 3:] = (ratio * math.radians(1.0)) ** 2 * np.eye(3)
+            assert np.allclose(grown, expect)
+        # A (nearly) level move widens the search across the ground, hardly along the up axis.
+        level = tr.tracking_start_cov(V, "odometry") - still
+        assert np.trace(level[:3, :3]) > 1e-4 and abs(u @ level[:3, :3] @ u) < 1e-3 * np.trace(level[:3, :3])
+        tr.set_conf(TrackerConf(velocity_noise_ratio=0.0))
+        assert np.allclose(tr.tracking_start_cov(M, "constant velocity"), still)
+        assert np.allclose(tr.tracking_start_cov(M, "last_pose"), still)
     finally:
         loc.close()
 

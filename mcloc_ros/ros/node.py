@@ -386,10 +386,13 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._make_entities()
         # Mesh, renderer and network are made in the worker thread (EGL contexts are bound to
         # the thread that made them); configure waits for them.
-        self._stop.clear()
+        # A stop event of its own per worker: a worker that outlived its teardown's join (a
+        # refinement past join_timeout_s) still sees its stop set, never cleared by the next
+        # configure.
+        self._stop = threading.Event()
         self._loaded.clear()
         self._load_error = ""
-        self._worker = threading.Thread(target=self._work, name="mcloc-worker", daemon=True)
+        self._worker = threading.Thread(target=self._work, args=(self._stop,), name="mcloc-worker", daemon=True)
         self._worker.start()
         self._loaded.wait()
         if self._load_error:
@@ -819,11 +822,14 @@ class MclocNode(LifecycleNodeMixin, Node):
             tr.reset(f"ROS time jumped back by {-jump.delta.nanoseconds * 1e-9:.3f} s", time_jump=True)
 
     # ================================================================== worker
-    def _work(self) -> None:
+    def _work(self, stop: threading.Event) -> None:
+        """The worker: builds the localizer, then handles frames and map reloads until
+        ``stop`` (its own event, set by teardown) is set. It keeps to the tracker configure
+        made for it: a later configure makes a new one for the next worker."""
         loc = None
+        tr = self.tracker
         try:
-            loc = self._build_localizer(self._p["mesh_path"])
-            tr = self.tracker
+            loc = self._build_localizer(self._p["mesh_path"], stop)
             if tr is not None:
                 tr.localizer = loc
         except _LoadError as err:
@@ -835,38 +841,41 @@ class MclocNode(LifecycleNodeMixin, Node):
         if loc is None:
             return
         try:
-            while not self._stop.is_set():
+            while not stop.is_set():
                 with self._cond:
-                    while not self._stop.is_set() and self._reload is None and not (self._slot and self._active):
+                    while not stop.is_set() and self._reload is None and not (self._slot and self._active):
                         self._cond.wait(0.5)
-                    if self._stop.is_set():
+                    if stop.is_set():
                         break
                     reload, self._reload = self._reload, None
                 if reload is not None:
-                    loc = self._reload_map(loc, reload)
+                    loc = self._reload_map(loc, reload, stop)
                     continue
-                if not self._take_and_handle():
-                    continue
+                self._take_and_handle(stop)
+                if tr is not None and tr.localizer is not None:
+                    loc = tr.localizer  # a renderer rebuilt after a failed render replaces the old one
         finally:
-            t = self.tracker
-            if t is not None:
-                t.localizer = None
+            cur = None
+            if tr is not None:
+                cur, tr.localizer = tr.localizer, None
+            if cur is not None and cur is not loc:
+                _close_quietly(cur, self.get_logger())
             _close_quietly(loc, self.get_logger())
 
-    def _take_and_handle(self) -> bool:
+    def _take_and_handle(self, stop: threading.Event) -> bool:
         """Wait input_settle_s after the slot filled, then take the newest frame and handle it."""
         settle = float(self._p.get("input_settle_s", 0.0))
         with self._cond:
             seen = self._slot_seen or time.monotonic()
-            while not self._stop.is_set() and time.monotonic() < seen + settle:
+            while not stop.is_set() and time.monotonic() < seen + settle:
                 self._cond.wait(seen + settle - time.monotonic())
-            if self._stop.is_set() or self._slot is None or not self._active:
+            if stop.is_set() or self._slot is None or not self._active:
                 return False
             msg, arrived = self._slot
             self._slot = None
             self._slot_seen = None
         try:
-            self._handle(msg, arrived)
+            self._handle(msg, arrived, stop)
         except Exception as err:  # noqa: BLE001 - reported; the node keeps running
             self._worker_errors += 1
             self._last_error = f"{type(err).__name__}: {err}"
@@ -875,12 +884,12 @@ class MclocNode(LifecycleNodeMixin, Node):
             self._settle(msg)
         return True
 
-    def _build_localizer(self, mesh_path: str):
+    def _build_localizer(self, mesh_path: str, stop: threading.Event):
         p = self._p
         try:
             scene = load_mesh(Path(mesh_path).expanduser())
             loc = Localizer(scene, backbone=p["backbone"], device=p["device"], checkpoint=p["checkpoint"] or None)
-            loc.refiner.cancel = self._stop  # renderer + extractor, made in this thread; stopping ends a refinement
+            loc.refiner.cancel = stop  # renderer + extractor, made in this thread; stopping ends a refinement
         except MeshLoadError as err:
             raise _LoadError(f"mesh unreadable: {err}") from err
         except (RendererError, FeatureError, ValueError, OSError, RuntimeError) as err:
@@ -889,9 +898,9 @@ class MclocNode(LifecycleNodeMixin, Node):
         self.get_logger().info(f"localizer ready: mesh '{mesh_path}', {p['backbone']} on {p['device']}")
         return loc
 
-    def _reload_map(self, loc: Any, path: str):
+    def _reload_map(self, loc: Any, path: str, stop: threading.Event):
         try:
-            new = self._build_localizer(path)
+            new = self._build_localizer(path, stop)
         except _LoadError as err:
             self._map_error = f"mesh_path '{path}' not loaded ({err}); still using '{self._map_path}'"
             self.get_logger().error(self._map_error)
@@ -929,7 +938,7 @@ class MclocNode(LifecycleNodeMixin, Node):
                              f"{cam.camera.width}x{cam.camera.height}")
         return cv.stamp_to_ns(msg.header.stamp), cam.undistort(rgb), cam
 
-    def _handle(self, msg: Any, arrived: float) -> None:
+    def _handle(self, msg: Any, arrived: float, stop: threading.Event) -> None:
         tr = self.tracker
         if tr is None:
             return
@@ -951,12 +960,12 @@ class MclocNode(LifecycleNodeMixin, Node):
             # That RSS, on /diagnostics, is the figure a leak would raise whatever the workload.
             _malloc_trim()
             self._rss_after_refinement_mb = rss_mb()
-        if self._stop.is_set() or not self.context.ok():
+        if stop.is_set() or not self.context.ok():
             return  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
         self._last_outcome = o
         if o.error is not None:
             self._last_error = f"{type(o.error).__name__}: {o.error}"
-            self._maybe_rebuild(o.error)
+            self._maybe_rebuild(o.error, stop)
         if o.has_pose:
             if o.published:
                 self.get_logger().info(f"frame {stamp * 1e-9:.3f}: {o.preset} from {o.prior_source}, score "
@@ -970,14 +979,14 @@ class MclocNode(LifecycleNodeMixin, Node):
         for rid in o.request_ids:
             self._status(rid, o.status, o.reason or f"{o.preset} from {o.prior_source}", o)
 
-    def _maybe_rebuild(self, err: BaseException) -> None:
+    def _maybe_rebuild(self, err: BaseException, stop: threading.Event) -> None:
         """A render that failed leaves pyrender's context unusable: make a new renderer."""
         tr = self.tracker
         if not isinstance(err, RendererError) or tr is None or tr.localizer is None:
             return
         old = tr.localizer
         try:
-            new = self._build_localizer(self._map_path)
+            new = self._build_localizer(self._map_path, stop)
         except _LoadError as e:
             self._map_error = f"renderer rebuild failed: {e}"
             self.get_logger().error(self._map_error)

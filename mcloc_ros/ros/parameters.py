@@ -159,6 +159,11 @@ def base_specs() -> list[ParamSpec]:
           "the last two good poses (else it stays where it was)", when="runtime"),
         S("velocity_max_gap_s", t("velocity_max_gap_s"), "... only when the two poses and the frame are at most "
           "this many seconds apart", (0.0, 60.0), when="runtime"),
+        S("odom_noise_ratio", t("odom_noise_ratio"), "a tracking frame's start uncertainty grows by this share of "
+          "the odometry's motion (std, m per m and rad per rad; AMCL's alphas), on top of the tracking preset's "
+          "width and the last pose's covariance", (0.0, 10.0), when="runtime"),
+        S("velocity_noise_ratio", t("velocity_noise_ratio"), "... and by this share of a constant-velocity "
+          "prediction's motion", (0.0, 10.0), when="runtime"),
         S("update_min_d", 0.25, "while tracking, refine only after the base moved this far by odometry since the "
           "last refinement (m, nav2_amcl's name and default); in between the propagated pose is published; 0: always",
           (0.0, 1000.0), when="runtime"),
