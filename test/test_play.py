@@ -149,10 +149,17 @@ def test_topics_offset_and_loop(small_bag: tuple[Path, bagio.Sequence]) -> None:
 def test_stop_event_and_errors(small_bag: tuple[Path, bagio.Sequence]) -> None:
     path, _ = small_bag
     stop = threading.Event()
-    threading.Timer(0.3, stop.set).start()
-    t0 = time.monotonic()
-    stats = play.main(path, rate=0.05, wait_for_subscribers_s=0.0, stop_event=stop)  # would take 9 s
-    assert stats.interrupted and time.monotonic() - t0 < 3.0
+    started: list[float] = []
+
+    def on_log(line: str) -> None:
+        # Stop 0.3 s after playing starts, not after the call: rclpy's start-up alone can take
+        # longer than that on a loaded machine, and nothing would have been published.
+        if line.startswith("playing ") and not started:
+            started.append(time.monotonic())
+            threading.Timer(0.3, stop.set).start()
+
+    stats = play.main(path, rate=0.05, wait_for_subscribers_s=0.0, stop_event=stop, log=on_log)  # would take 9 s
+    assert started and stats.interrupted and time.monotonic() - started[0] < 3.0
     assert 0 < stats.n_published < 2 * N_FRAMES + 2 * N_FRAMES
     with pytest.raises(bagio.BagError, match="/nope"):
         play.main(path, topics=["/nope"])
