@@ -107,6 +107,7 @@
     tracking.max_prior_chi2: 22.46  # refiner setting max_prior_chi2 of the tracking preset (tracking)
     tracking.max_score: 4.0  # refiner setting max_score of the tracking preset (tracking)
     tracking.ambiguity_rel_score: 0.02  # refiner setting ambiguity_rel_score of the tracking preset (tracking)
+    tracking.ridge_probes: 3  # refiner setting ridge_probes of the tracking preset (tracking)
     standalone.stages.0.steps: 20  # refiner setting stages.0.steps of the standalone preset (standalone)
     standalone.stages.0.level: "coarse"  # refiner setting stages.0.level of the standalone preset (standalone)
     standalone.stages.0.extra_levels: "mid"  # refiner setting stages.0.extra_levels of the standalone preset (standalone)
@@ -161,3 +162,4 @@
     standalone.max_prior_chi2: 22.46  # refiner setting max_prior_chi2 of the standalone preset (standalone)
     standalone.max_score: 4.0  # refiner setting max_score of the standalone preset (standalone)
     standalone.ambiguity_rel_score: 0.02  # refiner setting ambiguity_rel_score of the standalone preset (standalone)
+    standalone.ridge_probes: 3  # refiner setting ridge_probes of the standalone preset (standalone)

@@ -121,6 +121,9 @@ class RefinerConf:
     ambiguity_rel_score: float = 0.02  # another beam's minimum outside the winner's ellipsoid whose score is within
                                       # this share of the winner's is as good (the score's ripples along real paths
                                       # reach about 2 %): the result is ambiguous, not converged
+    ridge_probes: int = 3             # ... unless no ridge parts them: poses probed on the straight path between
+                                      # the two (0: none); a path that nowhere scores worse than the worse end by the
+                                      # score tolerance is one valley, whose length joins the covariance
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(
@@ -146,6 +149,8 @@ class RefinerConf:
                 raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")
         if not 0.0 <= self.ambiguity_rel_score < 1.0:
             raise ConfError(f"ambiguity_rel_score: must lie in [0, 1), got {self.ambiguity_rel_score!r}")
+        if not 0 <= self.ridge_probes <= 32 or int(self.ridge_probes) != self.ridge_probes:
+            raise ConfError(f"ridge_probes: must be an integer in [0, 32], got {self.ridge_probes!r}")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 

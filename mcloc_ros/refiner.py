@@ -18,14 +18,14 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import (Camera, invert_pose, pose_residuals, up_vector, validate_covariance,
+from .geometry import (Camera, apply_residuals, invert_pose, pose_residuals, up_vector, validate_covariance,
                        validate_pose)
 from .presets import RefinerConf, get_preset
 from .search import ESBeam
 from .uncertainty import image_motion_information, image_noise_covariance
 
 __all__ = ["RefineError", "RefineResult", "Refiner", "Localizer", "JudgeInputs", "judge", "feature_distance",
-           "resize_image", "result_covariance", "search_space"]
+           "resize_image", "result_covariance", "score_tolerance", "search_space"]
 
 TIMING_KEYS = ("render", "features", "score", "other", "total")
 # 99 % quantile of the chi-square distribution with 6 degrees of freedom.
@@ -202,6 +202,27 @@ class Refiner:
         self._t["render"] += time.perf_counter() - t0
         return [image_motion_information(T, out.depth[k], out.mask[k], cam.K) for k, T in enumerate(world_from_cam)]
 
+    def _ridges(self, conf: RefinerConf, beams: list[ESBeam], w: int, cam: Camera, query: dict, detail: float,
+                tol: float) -> np.ndarray:
+        """(B,) per beam whose score is within ``tol`` of the winner ``w``'s, the highest score
+        of ``conf.ridge_probes`` poses evenly spaced on the straight path (pose residuals) between
+        the two, above the worse of the two ends: about 0 or below where one valley joins them, a
+        ridge's height where two minima are apart. nan for the winner and the beams not probed."""
+        out = np.full(len(beams), np.nan)
+        n = int(conf.ridge_probes)
+        win = beams[w]
+        near = [i for i, b in enumerate(beams) if i != w and b.best_score - win.best_score <= tol]
+        if n <= 0 or not near:
+            return out
+        ts = np.arange(1, n + 1) / (n + 1)
+        probes = np.concatenate([apply_residuals(win.best_pose, ts[:, None] * pose_residuals(beams[i].best_pose,
+                                                                                          win.best_pose)[None])
+                                 for i in near])
+        s = self._score(probes, cam, query, detail).reshape(len(near), n)
+        for k, i in enumerate(near):
+            out[i] = float(s[k].max() - max(win.best_score, beams[i].best_score))
+        return out
+
     # -- main loop ----------------------------------------------------------------------
     def refine(
         self,
@@ -339,13 +360,16 @@ class Refiner:
         w = int(np.argmin([b.best_score for b in beams]))
         info, coverage = self._image_info(beams[w].best_pose[None], cam)[0]
         finite = cs[w][np.isfinite(cs[w])]
+        last_median = float(np.median(finite)) if len(finite) else float("nan")
+        ridges = self._ridges(conf, beams, w, cam, query, conf.stages[-1].map_triangles_per_px,
+                              score_tolerance(conf, beams[w].best_score, last_median))
         inputs = JudgeInputs(
             poses=np.stack([b.best_pose for b in beams]), scores=np.array([b.best_score for b in beams]),
             winner_spread_px=float(beams[w].spread_px(cam.fx, depth_m)),
-            winner_last_median=float(np.median(finite)) if len(finite) else float("nan"),
+            winner_last_median=last_median,
             scale=np.asarray(scale, dtype=float), focal_px=float(cam.fx), depth_m=float(depth_m),
             info=np.asarray(info, dtype=float), coverage=float(coverage),
-            prior_d2=float(_prior_d2(beams[w].best_pose[None], T0, gate_inv)[0]))
+            prior_d2=float(_prior_d2(beams[w].best_pose[None], T0, gate_inv)[0]), ridges=ridges)
         judged = judge(conf, inputs)
         judged["diagnostics"]["judge_inputs"] = inputs.to_json()
         self._t["total"] = time.perf_counter() - t_start
@@ -391,25 +415,27 @@ def _inside_gate(poses: np.ndarray, T0: np.ndarray, cov_inv: np.ndarray, chi2: f
 
 def result_covariance(conf: RefinerConf, info: np.ndarray, scale: np.ndarray, focal_px: float, depth_m: float,
                       best: np.ndarray, others: list[np.ndarray],
-                      terms: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, list[float]]:
+                      terms: dict[str, np.ndarray] | None = None,
+                      joined: list[bool] | None = None) -> tuple[np.ndarray, list[float]]:
     """The result's covariance (6, 6) and the other beams' Mahalanobis distances squared from
     the winner ``best`` (4, 4) under its image term. Image term: the pose offsets that move the
     image by ``cov_image_sigma_deg`` at ``focal_px`` (``uncertainty.image_noise_covariance`` of
     the image-motion information ``info``, capped by the start uncertainty ``scale``); plus the
     map's own accuracy (a floor on position, and the turn it makes at ``depth_m``); plus the
-    spread of the beams that agree (within the 99 % ellipsoid), over all beams. ``terms``, when
-    given, receives the two parts: "image" (image term plus floor) and "beams" (the spread)."""
+    spread of the beams that agree (within the 99 % ellipsoid, or ``joined[k]``: in one valley
+    with the winner), over all beams. ``terms``, when given, receives the two parts: "image"
+    (image term plus floor) and "beams" (the spread)."""
     rot_floor = max(np.deg2rad(conf.cov_floor_rot_deg), float(np.arctan(conf.map_accuracy_m / max(depth_m, 1e-3))))
     floor = np.diag([conf.map_accuracy_m ** 2] * 3 + [rot_floor ** 2] * 3)
     sigma_px = float(np.tan(np.deg2rad(conf.cov_image_sigma_deg)) * focal_px)
     cov = image_noise_covariance(info, sigma_px, np.diag(np.asarray(scale, dtype=float) ** 2)) + floor
     cov_inv = np.linalg.inv(cov)
     spread, d2s = np.zeros((6, 6)), []
-    for pose in others:
+    for k, pose in enumerate(others):
         r = pose_residuals(pose, best)
         d2 = float(r @ cov_inv @ r)
         d2s.append(d2)
-        if d2 <= _CHI2_6DOF_99:
+        if d2 <= _CHI2_6DOF_99 or (joined is not None and joined[k]):
             spread += np.outer(r, r)
     if terms is not None:
         terms["image"], terms["beams"] = cov, spread / (len(others) + 1)
@@ -433,6 +459,8 @@ class JudgeInputs:
     info: np.ndarray              # (6, 6) image-motion information at the winner
     coverage: float               # share of the image that shows surface at the winner
     prior_d2: float               # the winner's Mahalanobis distance^2 from the start, start uncertainty
+    ridges: np.ndarray | None = None  # (B,) per beam, the highest score probed on the straight path from the
+                                      # winner to its best pose, above the worse of the two ends (nan: not probed)
 
     def to_json(self) -> dict[str, Any]:
         return {"poses": np.asarray(self.poses, dtype=float).reshape(-1, 16).tolist(),
@@ -441,7 +469,9 @@ class JudgeInputs:
                 else float(self.winner_last_median),
                 "scale": [float(v) for v in self.scale], "focal_px": float(self.focal_px),
                 "depth_m": float(self.depth_m), "info": np.asarray(self.info, dtype=float).reshape(-1).tolist(),
-                "coverage": float(self.coverage), "prior_d2": float(self.prior_d2)}
+                "coverage": float(self.coverage), "prior_d2": float(self.prior_d2),
+                "ridges": None if self.ridges is None
+                else [None if not np.isfinite(v) else float(v) for v in self.ridges]}
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> "JudgeInputs":
@@ -451,7 +481,17 @@ class JudgeInputs:
                    winner_last_median=float("nan") if med is None else float(med),
                    scale=np.asarray(d["scale"], dtype=float), focal_px=float(d["focal_px"]),
                    depth_m=float(d["depth_m"]), info=np.asarray(d["info"], dtype=float).reshape(6, 6),
-                   coverage=float(d["coverage"]), prior_d2=float(d["prior_d2"]))
+                   coverage=float(d["coverage"]), prior_d2=float(d["prior_d2"]),
+                   ridges=None if d.get("ridges") is None
+                   else np.array([np.nan if v is None else float(v) for v in d["ridges"]]))
+
+
+def score_tolerance(conf: RefinerConf, best_score: float, winner_last_median: float) -> float:
+    """How much the score changes between poses the winner's noise cannot tell apart (its last
+    candidates' median above its best), and at least the score's own ripples (a share
+    ``ambiguity_rel_score`` of the score)."""
+    tol = winner_last_median - best_score if np.isfinite(winner_last_median) else 0.0
+    return max(tol, conf.ambiguity_rel_score * best_score)
 
 
 def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
@@ -473,28 +513,32 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     diag["spread_px"] = spread
     if spread > conf.converge_spread_px:
         reasons.append(f"still searching: noise {spread:.2f} px > {conf.converge_spread_px} px")
-    # How much the score changes between poses the winner's noise cannot tell apart, and at
-    # least the score's own ripples (a share of the score).
-    tol = inp.winner_last_median - best_score if np.isfinite(inp.winner_last_median) else 0.0
-    tol = max(tol, conf.ambiguity_rel_score * best_score)
+    tol = score_tolerance(conf, best_score, inp.winner_last_median)
     diag["score_tolerance"] = tol
     # The other beams: one that ended inside the winner's ellipsoid agrees (and its offset is
     # evidence of the spread); one that ended outside it with a score within the tolerance is
-    # a minimum as good as the winner's elsewhere: the result is ambiguous.
+    # a minimum as good as the winner's elsewhere, and the result is ambiguous, unless the
+    # path between the two nowhere rises above the worse end by more than the tolerance: then
+    # both lie in one valley of the score, the pose is loose along it, and the beam joins the
+    # spread (the covariance reaches along the valley) instead.
     rest = [i for i in range(len(scores)) if i != w]
+    ridges = (np.full(len(scores), np.nan) if inp.ridges is None or conf.ridge_probes <= 0
+              else np.asarray(inp.ridges, dtype=float))
+    valley = [bool(np.isfinite(ridges[i]) and ridges[i] <= tol and scores[i] - best_score <= tol) for i in rest]
     terms: dict[str, np.ndarray] = {}
     cov, d2s = result_covariance(conf, inp.info, inp.scale, inp.focal_px, inp.depth_m, best,
-                                 [inp.poses[i] for i in rest], terms)
+                                 [inp.poses[i] for i in rest], terms, joined=valley)
     # Each part's largest std (position m, rotation deg): which part sets the covariance's size.
     diag["cov_terms"] = {name: {"std_m": float(np.sqrt(max(np.linalg.eigvalsh(C[:3, :3]).max(), 0.0))),
                                 "std_deg": float(np.rad2deg(np.sqrt(max(np.linalg.eigvalsh(C[3:, 3:]).max(), 0.0))))}
                          for name, C in terms.items()}
     agree, others = 1, []
-    for i, d2 in zip(rest, d2s):
+    for i, d2, joined in zip(rest, d2s, valley):
         r = pose_residuals(inp.poses[i], best)
         ds = float(scores[i] - best_score)
-        others.append({"d2": d2, "dscore": ds})
-        if d2 <= _CHI2_6DOF_99:
+        others.append({"d2": d2, "dscore": ds, "ridge": None if not np.isfinite(ridges[i]) else float(ridges[i]),
+                       "one_valley": joined and d2 > _CHI2_6DOF_99})
+        if d2 <= _CHI2_6DOF_99 or joined:
             agree += 1
         elif ds <= tol:
             reasons.append(f"beam {i} found a minimum as good {np.linalg.norm(r[:3]):.3f} m / "

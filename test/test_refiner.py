@@ -90,8 +90,10 @@ def test_result_is_typed_deterministic_and_spd(quick_result, localizer):
     B = [len(s["best_scores"]) for s in stages]  # beams per stage (the last stage may keep fewer)
     assert B[0] == conf.total_beams and B[-1] == (conf.last_stage_beams or conf.total_beams)
     # (candidates outside the prior gate are counted, not rendered)
+    # and the ridge probes between the winner and each beam whose score is as good
+    probed = sum(v is not None for v in a.diagnostics["judge_inputs"]["ridges"])
     assert a.n_candidates + a.diagnostics["gated"] == 1 + sum(s["steps"] * n * lam for s, n in zip(stages, B)) + \
-        B[1] + (B[2] + 1)
+        B[1] + (B[2] + 1) + probed * conf.ridge_probes
     C = a.covariance
     assert C.shape == (6, 6) and np.all(np.isfinite(C))
     np.testing.assert_allclose(C, C.T)
@@ -155,6 +157,51 @@ def test_saved_judge_inputs_judge_the_result_again(quick_result):
     np.testing.assert_array_equal(strict["pose"], first.world_from_cam)
 
 
+def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, localizer):
+    """Another beam ending outside the winner's ellipsoid with a score as good makes the result
+    ambiguous, unless the path between the two nowhere rises above the worse end by more than
+    the score tolerance: then the beam joins the spread and the covariance reaches it. On the
+    real renderer, the path between two poses on either side of the truth dips (no ridge)."""
+    from types import SimpleNamespace
+
+    from mcloc_ros.geometry import apply_residuals, pose_residuals
+    from mcloc_ros.refiner import JudgeInputs, _CHI2_6DOF_99, judge, score_tolerance
+
+    q, image, conf, first = quick_result
+    inp = JudgeInputs.from_json(first.diagnostics["judge_inputs"])
+    win = int(np.argmin(inp.scores))
+    tol = score_tolerance(conf, float(inp.scores[win]), inp.winner_last_median)
+    # The other beams 0.3 m to the side of the winner, as good (a settled, in-prior result).
+    side = apply_residuals(inp.poses[win], np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    poses = np.stack([inp.poses[win] if i == win else side for i in range(len(inp.scores))])
+    scores = np.where(np.arange(len(inp.scores)) == win, inp.scores[win], inp.scores[win] + 0.5 * tol)
+    base = dict(vars(inp), poses=poses, scores=scores, winner_spread_px=0.5 * conf.converge_spread_px, prior_d2=0.0,
+                coverage=1.0)
+    apart = judge(conf, JudgeInputs(**base))
+    assert not apart["converged"] and "found a minimum as good 0.300 m" in apart["reason"], apart["reason"]
+    ridge = np.where(np.arange(len(scores)) == win, np.nan, 2.0 * tol)
+    assert "found a minimum as good" in judge(conf, JudgeInputs(**{**base, "ridges": ridge}))["reason"]
+    valley = judge(conf, JudgeInputs(**{**base, "ridges": np.where(np.isnan(ridge), np.nan, 0.5 * tol)}))
+    assert valley["converged"], valley["reason"]
+    assert valley["quality"] == 1.0 and all(b["one_valley"] for b in valley["diagnostics"]["beams"])
+    r = pose_residuals(side, inp.poses[win])
+    assert r @ np.linalg.solve(valley["cov"], r) < _CHI2_6DOF_99 < r @ np.linalg.solve(apart["cov"], r)
+    # The probes on the real renderer: two beams 4 cm either side of the truth, the winner's
+    # score the better one; the straight path between them crosses the truth and scores lower.
+    gt = q.gt_world_from_cam
+    st = conf.stages[-1]
+    cam = q.camera.with_short_side(st.short_side_px)
+    ref = localizer.refiner
+    query = ref._query_features(image, cam, st.levels, {})
+    ends = apply_residuals(gt, np.array([[0.04, 0, 0, 0, 0, 0], [-0.04, 0, 0, 0, 0, 0]], dtype=float))
+    s_ends = ref._score(ends, cam, query)
+    beams = [SimpleNamespace(best_pose=T, best_score=float(v)) for T, v in zip(ends, s_ends)]
+    w = int(np.argmin(s_ends))
+    out = ref._ridges(conf, beams, w, cam, query, 0.0, tol=float(abs(s_ends[1] - s_ends[0])) + 1.0)
+    assert np.isnan(out[w]) and out[1 - w] < 0.0, (out, s_ends)
+    assert np.isnan(ref._ridges(conf.replace_flat({"ridge_probes": 0}), beams, w, cam, query, 0.0, 1.0)).all()
+
+
 def test_start_widths_portfolio(quick_result, localizer):
     """start_caps_px runs one group of ``beams`` beams per start cap (0: the start
     uncertainty's width; a cap shrinks the first stage's starting noise to that image motion),
@@ -189,6 +236,9 @@ def test_start_widths_portfolio(quick_result, localizer):
             conf.replace_flat({"start_caps_px": bad})
     with pytest.raises(ConfError, match="last_stage_beams: must be >= 0, got -1"):
         conf.replace_flat({"last_stage_beams": -1})
+    for bad in (-1, 2.5, 33):
+        with pytest.raises(ConfError, match=f"ridge_probes: must be an integer in \\[0, 32\\], got {bad}"):
+            conf.replace_flat({"ridge_probes": bad})
 
 
 class _SetAfter:
