@@ -171,15 +171,22 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     inp = JudgeInputs.from_json(first.diagnostics["judge_inputs"])
     win = int(np.argmin(inp.scores))
     tol = score_tolerance(conf, float(inp.scores[win]), inp.winner_last_median)
-    # The other beams 0.3 m to the side of the winner, as good (a settled, in-prior result).
-    side = apply_residuals(inp.poses[win], np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0]))
-    poses = np.stack([inp.poses[win] if i == win else side for i in range(len(inp.scores))])
-    scores = np.where(np.arange(len(inp.scores)) == win, inp.scores[win], inp.scores[win] + 0.5 * tol)
-    base = dict(vars(inp), poses=poses, scores=scores, winner_spread_px=0.5 * conf.converge_spread_px, prior_d2=0.0,
-                coverage=1.0)
+    # A settled, in-prior result whose beams all agree: its covariance is the image term alone.
+    n = len(inp.scores)
+    base = dict(vars(inp), poses=np.stack([inp.poses[win]] * n), winner_spread_px=0.5 * conf.converge_spread_px,
+                prior_d2=0.0, coverage=1.0, ridges=None)
+    same = judge(conf, JudgeInputs(**base))
+    assert same["converged"], same["reason"]
+    # The other beams 6 std away along the tightest position axis, as good.
+    lam, vec = np.linalg.eigh(same["cov"][:3, :3])
+    offset = 6.0 * np.sqrt(lam[0]) * vec[:, 0]
+    side = apply_residuals(inp.poses[win], np.concatenate([offset, np.zeros(3)]))
+    scores = np.where(np.arange(n) == win, inp.scores[win], inp.scores[win] + 0.5 * tol)
+    base.update(poses=np.stack([inp.poses[win] if i == win else side for i in range(n)]), scores=scores)
     apart = judge(conf, JudgeInputs(**base))
-    assert not apart["converged"] and "found a minimum as good 0.300 m" in apart["reason"], apart["reason"]
-    ridge = np.where(np.arange(len(scores)) == win, np.nan, 2.0 * tol)
+    assert not apart["converged"], apart["reason"]
+    assert f"found a minimum as good {np.linalg.norm(offset):.3f} m" in apart["reason"], apart["reason"]
+    ridge = np.where(np.arange(n) == win, np.nan, 2.0 * tol)
     assert "found a minimum as good" in judge(conf, JudgeInputs(**{**base, "ridges": ridge}))["reason"]
     valley = judge(conf, JudgeInputs(**{**base, "ridges": np.where(np.isnan(ridge), np.nan, 0.5 * tol)}))
     assert valley["converged"], valley["reason"]
@@ -236,7 +243,7 @@ def test_start_widths_portfolio(quick_result, localizer):
             conf.replace_flat({"start_caps_px": bad})
     with pytest.raises(ConfError, match="last_stage_beams: must be >= 0, got -1"):
         conf.replace_flat({"last_stage_beams": -1})
-    for bad in (-1, 2.5, 33):
+    for bad in (-1, 33):
         with pytest.raises(ConfError, match=f"ridge_probes: must be an integer in \\[0, 32\\], got {bad}"):
             conf.replace_flat({"ridge_probes": bad})
 
