@@ -122,8 +122,8 @@ class RefinerConf:
                                       # this share of the winner's is as good (the score's ripples along real paths
                                       # reach about 2 %): the result is ambiguous, not converged
     ridge_probes: int = 3             # ... unless no ridge parts them: poses probed on the straight path between
-                                      # the two (0: none); a path that nowhere scores worse than the worse end by the
-                                      # score tolerance is one valley, whose length joins the covariance
+                                      # the two (0: none); a path where no probe scores worse than the worse end is
+                                      # one valley, whose length joins the covariance
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(

@@ -517,14 +517,16 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     diag["score_tolerance"] = tol
     # The other beams: one that ended inside the winner's ellipsoid agrees (and its offset is
     # evidence of the spread); one that ended outside it with a score within the tolerance is
-    # a minimum as good as the winner's elsewhere, and the result is ambiguous, unless the
-    # path between the two nowhere rises above the worse end by more than the tolerance: then
-    # both lie in one valley of the score, the pose is loose along it, and the beam joins the
-    # spread (the covariance reaches along the valley) instead.
+    # a minimum as good as the winner's elsewhere, and the result is ambiguous, unless no
+    # probe on the straight path between the two scores worse than the worse end: then both
+    # lie in one valley of the score, the pose is loose along it, and the beam joins the
+    # spread (the covariance reaches along the valley). Any rise counts as a ridge: on TUM
+    # from 1 m a wrong landing's as-good neighbour lay behind a rise of 0.0046 (1/5 of the
+    # score tolerance, 2 % of the score), and "ambiguous" was what kept it from being published.
     rest = [i for i in range(len(scores)) if i != w]
     ridges = (np.full(len(scores), np.nan) if inp.ridges is None or conf.ridge_probes <= 0
               else np.asarray(inp.ridges, dtype=float))
-    valley = [bool(np.isfinite(ridges[i]) and ridges[i] <= tol and scores[i] - best_score <= tol) for i in rest]
+    valley = [bool(np.isfinite(ridges[i]) and ridges[i] <= 0.0 and scores[i] - best_score <= tol) for i in rest]
     terms: dict[str, np.ndarray] = {}
     cov, d2s = result_covariance(conf, inp.info, inp.scale, inp.focal_px, inp.depth_m, best,
                                  [inp.poses[i] for i in rest], terms, joined=valley)

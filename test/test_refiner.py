@@ -159,8 +159,8 @@ def test_saved_judge_inputs_judge_the_result_again(quick_result):
 
 def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, localizer):
     """Another beam ending outside the winner's ellipsoid with a score as good makes the result
-    ambiguous, unless the path between the two nowhere rises above the worse end by more than
-    the score tolerance: then the beam joins the spread and the covariance reaches it. On the
+    ambiguous, unless no probe on the path between the two scores worse than the worse end:
+    then the beam joins the spread and the covariance reaches it. On the
     real renderer, the path between two poses on either side of the truth dips (no ridge)."""
     from types import SimpleNamespace
 
@@ -186,9 +186,10 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     apart = judge(conf, JudgeInputs(**base))
     assert not apart["converged"], apart["reason"]
     assert f"found a minimum as good {np.linalg.norm(offset):.3f} m" in apart["reason"], apart["reason"]
-    ridge = np.where(np.arange(n) == win, np.nan, 2.0 * tol)
+    # Any rise on the path is a ridge (even one well inside the score tolerance); none is a valley.
+    ridge = np.where(np.arange(n) == win, np.nan, 0.1 * tol)
     assert "found a minimum as good" in judge(conf, JudgeInputs(**{**base, "ridges": ridge}))["reason"]
-    valley = judge(conf, JudgeInputs(**{**base, "ridges": np.where(np.isnan(ridge), np.nan, 0.5 * tol)}))
+    valley = judge(conf, JudgeInputs(**{**base, "ridges": np.where(np.isnan(ridge), np.nan, -0.1 * tol)}))
     assert valley["converged"], valley["reason"]
     assert valley["quality"] == 1.0 and all(b["one_valley"] for b in valley["diagnostics"]["beams"])
     r = pose_residuals(side, inp.poses[win])
