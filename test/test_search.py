@@ -183,7 +183,7 @@ def test_image_shaped_noise_moves_the_image_equally_in_every_direction():
 def test_judge_calls_two_minima_within_the_score_ripple_ambiguous():
     from mcloc_ros.geometry import Camera
     from mcloc_ros.presets import get_preset
-    from mcloc_ros.refiner import _judge
+    from mcloc_ros.refiner import JudgeInputs, judge
 
     conf = get_preset("standalone")
     cam = Camera(270.0, 270.0, 159.5, 119.5, 320, 240)
@@ -194,7 +194,10 @@ def test_judge_calls_two_minima_within_the_score_ripple_ambiguous():
     last = np.full((2, 12), 1.0 + 1e-4)  # the winner's candidates barely worse: a tiny noise tolerance
     for gap, ambiguous in ((0.015, True), (0.05, False)):  # the other minimum 1.5 % / 5 % worse
         beams[0].best_score, beams[1].best_score = 1.0, 1.0 + gap
-        j = _judge(conf, beams, last, SCALE, cam, 3.0, M, coverage)
+        inp = JudgeInputs(poses=np.stack([b.best_pose for b in beams]), scores=np.array([b.best_score for b in beams]),
+                          winner_spread_px=beams[0].spread_px(cam.fx, 3.0), winner_last_median=float(np.median(last[0])),
+                          scale=SCALE, focal_px=cam.fx, depth_m=3.0, info=M, coverage=coverage, prior_d2=0.0)
+        j = judge(conf, inp)
         assert j["diagnostics"]["score_tolerance"] == pytest.approx(conf.ambiguity_rel_score)
         assert ("found a minimum as good" in j["reason"]) is ambiguous, j["reason"]
         assert j["converged"] is (not ambiguous)
