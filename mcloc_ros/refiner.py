@@ -203,16 +203,24 @@ class Refiner:
         return [image_motion_information(T, out.depth[k], out.mask[k], cam.K) for k, T in enumerate(world_from_cam)]
 
     def _ridges(self, conf: RefinerConf, beams: list[ESBeam], w: int, cam: Camera, query: dict, detail: float,
-                tol: float) -> np.ndarray:
-        """(B,) per beam whose score is within ``tol`` of the winner ``w``'s, the highest score
-        of ``conf.ridge_probes`` poses evenly spaced on the straight path (pose residuals) between
-        the two, above the worse of the two ends: about 0 or below where one valley joins them, a
-        ridge's height where two minima are apart. nan for the winner and the beams not probed."""
+                tol: float, info: np.ndarray, scale: np.ndarray, depth_m: float) -> np.ndarray:
+        """(B,) per beam whose score is within ``tol`` of the winner ``w``'s and that ended outside
+        the winner's 99 % ellipsoid, the highest score of ``conf.ridge_probes`` poses evenly spaced
+        on the straight path (pose residuals) between the two, above the worse of the two ends:
+        about 0 or below where one valley joins them, a ridge's height where two minima are apart.
+        The ellipsoid is the one :func:`judge` reads (:func:`result_covariance` of the image-motion
+        information ``info`` at the winner, ``scale``, ``cam.fx`` and ``depth_m``): a beam inside it
+        agrees whatever its ridge, so it is not probed. nan for the winner and the beams not probed."""
         out = np.full(len(beams), np.nan)
         n = int(conf.ridge_probes)
         win = beams[w]
         near = [i for i, b in enumerate(beams) if i != w and b.best_score - win.best_score <= tol]
         if n <= 0 or not near:
+            return out
+        _, d2s = result_covariance(conf, np.asarray(info, dtype=float), np.asarray(scale, dtype=float),
+                                   float(cam.fx), float(depth_m), win.best_pose, [beams[i].best_pose for i in near])
+        near = [i for i, d2 in zip(near, d2s) if d2 > _CHI2_6DOF_99]
+        if not near:
             return out
         ts = np.arange(1, n + 1) / (n + 1)
         probes = np.concatenate([apply_residuals(win.best_pose, ts[:, None] * pose_residuals(beams[i].best_pose,
@@ -362,7 +370,7 @@ class Refiner:
         finite = cs[w][np.isfinite(cs[w])]
         last_median = float(np.median(finite)) if len(finite) else float("nan")
         ridges = self._ridges(conf, beams, w, cam, query, conf.stages[-1].map_triangles_per_px,
-                              score_tolerance(conf, beams[w].best_score, last_median))
+                              score_tolerance(conf, beams[w].best_score, last_median), info, scale, depth_m)
         inputs = JudgeInputs(
             poses=np.stack([b.best_pose for b in beams]), scores=np.array([b.best_score for b in beams]),
             winner_spread_px=float(beams[w].spread_px(cam.fx, depth_m)),
@@ -523,6 +531,8 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     # spread (the covariance reaches along the valley). Any rise counts as a ridge: on TUM
     # from 1 m a wrong landing's as-good neighbour lay behind a rise of 0.0046 (1/5 of the
     # score tolerance, 2 % of the score), and "ambiguous" was what kept it from being published.
+    # Only such beams are probed (Refiner._ridges): one inside the ellipsoid, or worse than the
+    # tolerance, keeps nan (not probed), and its ridge would change nothing here.
     rest = [i for i in range(len(scores)) if i != w]
     ridges = (np.full(len(scores), np.nan) if inp.ridges is None or conf.ridge_probes <= 0
               else np.asarray(inp.ridges, dtype=float))

@@ -92,6 +92,11 @@ def test_result_is_typed_deterministic_and_spd(quick_result, localizer):
     # (candidates outside the prior gate are counted, not rendered)
     # and the ridge probes between the winner and each beam whose score is as good
     probed = sum(v is not None for v in a.diagnostics["judge_inputs"]["ridges"])
+    # that ended outside the winner's 99 % ellipsoid (one inside agrees whatever its ridge)
+    from mcloc_ros.refiner import _CHI2_6DOF_99
+    tol = a.diagnostics["score_tolerance"]
+    assert all((o["ridge"] is not None) == (o["d2"] > _CHI2_6DOF_99 and o["dscore"] <= tol)
+               for o in a.diagnostics["beams"]), a.diagnostics["beams"]
     assert a.n_candidates + a.diagnostics["gated"] == 1 + sum(s["steps"] * n * lam for s, n in zip(stages, B)) + \
         B[1] + (B[2] + 1) + probed * conf.ridge_probes
     C = a.covariance
@@ -161,11 +166,12 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     """Another beam ending outside the winner's ellipsoid with a score as good makes the result
     ambiguous, unless no probe on the path between the two scores worse than the worse end:
     then the beam joins the spread and the covariance reaches it. On the
-    real renderer, the path between two poses on either side of the truth dips (no ridge)."""
+    real renderer, the path between two poses on either side of the truth dips (no ridge); only
+    beams outside the winner's ellipsoid and as good are probed."""
     from types import SimpleNamespace
 
     from mcloc_ros.geometry import apply_residuals, pose_residuals
-    from mcloc_ros.refiner import JudgeInputs, _CHI2_6DOF_99, judge, score_tolerance
+    from mcloc_ros.refiner import JudgeInputs, _CHI2_6DOF_99, judge, result_covariance, score_tolerance
 
     q, image, conf, first = quick_result
     inp = JudgeInputs.from_json(first.diagnostics["judge_inputs"])
@@ -194,20 +200,35 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     assert valley["quality"] == 1.0 and all(b["one_valley"] for b in valley["diagnostics"]["beams"])
     r = pose_residuals(side, inp.poses[win])
     assert r @ np.linalg.solve(valley["cov"], r) < _CHI2_6DOF_99 < r @ np.linalg.solve(apart["cov"], r)
-    # The probes on the real renderer: two beams 4 cm either side of the truth, the winner's
-    # score the better one; the straight path between them crosses the truth and scores lower.
+    # The probes on the real renderer: two beams 30 cm either side of the truth (outside each
+    # other's 99 % ellipsoid), the winner's score the better one; the straight path between them
+    # crosses the truth and scores lower. A third beam 1 mm from the winner ends inside its
+    # ellipsoid (it agrees whatever its ridge): it is not probed, and renders nothing.
     gt = q.gt_world_from_cam
     st = conf.stages[-1]
     cam = q.camera.with_short_side(st.short_side_px)
     ref = localizer.refiner
     query = ref._query_features(image, cam, st.levels, {})
-    ends = apply_residuals(gt, np.array([[0.04, 0, 0, 0, 0, 0], [-0.04, 0, 0, 0, 0, 0]], dtype=float))
+    ends = apply_residuals(gt, np.array([[0.3, 0, 0, 0, 0, 0], [-0.3, 0, 0, 0, 0, 0]], dtype=float))
     s_ends = ref._score(ends, cam, query)
-    beams = [SimpleNamespace(best_pose=T, best_score=float(v)) for T, v in zip(ends, s_ends)]
     w = int(np.argmin(s_ends))
-    out = ref._ridges(conf, beams, w, cam, query, 0.0, tol=float(abs(s_ends[1] - s_ends[0])) + 1.0)
-    assert np.isnan(out[w]) and out[1 - w] < 0.0, (out, s_ends)
-    assert np.isnan(ref._ridges(conf.replace_flat({"ridge_probes": 0}), beams, w, cam, query, 0.0, 1.0)).all()
+    near = apply_residuals(ends[w], np.array([0.001, 0, 0, 0, 0, 0], dtype=float))
+    poses, s_all = np.concatenate([ends, near[None]]), np.append(s_ends, ref._score(near[None], cam, query))
+    beams = [SimpleNamespace(best_pose=T, best_score=float(v)) for T, v in zip(poses, s_all)]
+    info = ref._image_info(ends[w][None], cam)[0][0]
+    _, d2s = result_covariance(conf, info, inp.scale, cam.fx, inp.depth_m, ends[w], [ends[1 - w], near])
+    assert d2s[0] > _CHI2_6DOF_99 >= d2s[1], d2s
+    n0 = ref._n
+    out = ref._ridges(conf, beams, w, cam, query, 0.0, float(np.ptp(s_all)) + 1.0, info, inp.scale, inp.depth_m)
+    assert ref._n - n0 == conf.ridge_probes  # the outside beam's probes only
+    assert np.isnan(out[w]) and out[1 - w] < 0.0 and np.isnan(out[2]), (out, s_all)
+    # Outside but worse than the tolerance: not probed either.
+    n0 = ref._n
+    tight = ref._ridges(conf, beams, w, cam, query, 0.0, 0.5 * abs(s_ends[1] - s_ends[0]), info, inp.scale,
+                        inp.depth_m)
+    assert ref._n == n0 and np.isnan(tight).all()
+    assert np.isnan(ref._ridges(conf.replace_flat({"ridge_probes": 0}), beams, w, cam, query, 0.0, 1.0, info,
+                                inp.scale, inp.depth_m)).all()
 
 
 def test_start_widths_portfolio(quick_result, localizer):
