@@ -9,6 +9,8 @@ rescaled from the prior covariance when one is given):
     standalone  prior from image retrieval (metres, tens of degrees): deep -> mid -> fine.
     tracking    prior from odometry (centimetres to decimetres): mid -> fine, few steps.
     refine      post-processing of a good pose: about 5 fine steps.
+    align       prior from odometry or a tracked pose (centimetres, a degree or two): Gauss-Newton
+                on the features, coarse -> mid -> fine, one render per step (``optimizer: align``).
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from typing import Any
 __all__ = ["ConfError", "StageConf", "RefinerConf", "PRESETS", "get_preset", "preset_names"]
 
 LEVELS = ("coarse", "mid", "fine")
+OPTIMIZERS = ("beams", "align")
 
 
 class ConfError(ValueError):
@@ -93,6 +96,10 @@ class RefinerConf:
     """
 
     stages: tuple[StageConf, ...] = field(default_factory=lambda: (StageConf(),))
+    optimizer: str = "beams"          # beams: adaptive search with candidates (search.py); align: Gauss-Newton on the
+                                      # features, one render per step, for starts within the features' basin
+                                      # (align.py: a stage's steps are its renders, its stop_spread_px the step's
+                                      # image motion that ends it; beams and candidates do not apply)
     beams: int = 3                    # independent beams (multi-hypothesis)
     default_trans_std_m: float = 0.5  # start uncertainty without a prior covariance (per horizontal axis)
     default_vert_std_m: float = 0.1   # ... along the up axis
@@ -124,6 +131,8 @@ class RefinerConf:
     ridge_probes: int = 3             # ... unless no ridge parts them: poses probed on the straight path between
                                       # the two (0: none); a path where no probe scores worse than the worse end is
                                       # one valley, whose length joins the covariance
+    min_agree: int = 1                # converged needs this many beams, the winner included, to end inside the
+                                      # winner's 99 % ellipsoid or in one valley with it (1: the winner alone)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(
@@ -140,6 +149,8 @@ class RefinerConf:
             v = getattr(self, name)
             if not (v > 0 and v < 1e6):
                 raise ConfError(f"{name}: must be a finite value > 0, got {v!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ConfError(f"optimizer: {self.optimizer!r} is not one of {', '.join(OPTIMIZERS)}")
         self.start_caps()  # raises on a bad list
         if self.last_stage_beams < 0:
             raise ConfError(f"last_stage_beams: must be >= 0, got {self.last_stage_beams!r}")
@@ -151,6 +162,8 @@ class RefinerConf:
             raise ConfError(f"ambiguity_rel_score: must lie in [0, 1), got {self.ambiguity_rel_score!r}")
         if not 0 <= self.ridge_probes <= 32 or int(self.ridge_probes) != self.ridge_probes:
             raise ConfError(f"ridge_probes: must be an integer in [0, 32], got {self.ridge_probes!r}")
+        if not 1 <= self.min_agree <= 64 or int(self.min_agree) != self.min_agree:
+            raise ConfError(f"min_agree: must be an integer in [1, 64], got {self.min_agree!r}")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 
@@ -274,6 +287,20 @@ PRESETS: dict[str, RefinerConf] = {
                       min_steps=3, stop_spread_px=0.75),
         ),
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.05, default_rot_std_deg=5.0,
+    ),
+    # Odometry-like priors (a few cm, a degree or two) solved for instead of searched: Gauss-
+    # Newton on the features, one render per step, deep to shallow; at most 22 renders against
+    # the tracking preset's several hundred candidates (docs/RESULTS.md). Converged needs the
+    # step still left at the result to move the image by less than converge_spread_px.
+    "align": RefinerConf(
+        optimizer="align",
+        stages=(
+            StageConf(steps=6, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1, start_spread_px=8.0),
+            StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1),
+            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
+        ),
+        beams=3, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
+        converge_spread_px=1.0, ridge_probes=0, min_agree=2,
     ),
 }
 

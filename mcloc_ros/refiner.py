@@ -258,6 +258,9 @@ class Refiner:
         self._n = 0
         t_start = time.perf_counter()
         cache: dict = {}
+        if conf.optimizer == "align":
+            return self._refine_align(image, camera, T0, conf, scale, corr * np.outer(scale, scale), gate_inv,
+                                      t_start, cache, rng)
         st0 = conf.stages[0]
         depth_m = self._scene_depth(T0, camera.with_short_side(st0.short_side_px))
         caps = conf.start_caps()
@@ -388,6 +391,41 @@ class Refiner:
             initial_score=initial_score, converged=judged["converged"], steps=steps_run, n_candidates=self._n,
             timings=dict(self._t), particles=np.stack([b.best_pose for b in beams]), reason=judged["reason"],
             history=history, quality=judged["quality"], diagnostics=judged["diagnostics"],
+        )
+
+    def _refine_align(self, image: np.ndarray, camera: Camera, T0: np.ndarray, conf: RefinerConf,
+                      scale: np.ndarray, start_cov: np.ndarray, gate_inv: np.ndarray, t_start: float,
+                      cache: dict, rng: np.random.Generator) -> RefineResult:
+        """``optimizer: align``: Gauss-Newton on the features from several starts (align.py),
+        judged like the beams; a start's "spread" is the step still left at its result."""
+        from .align import align
+
+        out = align(self, image, camera, T0, conf, start_cov, cache, rng)
+        cam = camera.with_short_side(conf.stages[-1].short_side_px)
+        w = int(np.argmin(out["scores"]))
+        best = out["poses"][w]
+        depth, mask = out["depth"][w], out["mask"][w]
+        z = depth[mask & (depth > 0)]
+        depth_m = float(np.median(z)) if len(z) else 1.0
+        info, coverage = image_motion_information(best, depth, mask, cam.K)
+        inputs = JudgeInputs(
+            poses=out["poses"], scores=out["scores"], winner_spread_px=float(out["left_px"][w]),
+            winner_last_median=float("nan"), scale=np.asarray(scale, dtype=float), focal_px=float(cam.fx),
+            depth_m=depth_m, info=np.asarray(info, dtype=float), coverage=float(coverage),
+            prior_d2=float(_prior_d2(best[None], T0, gate_inv)[0]), ridges=None)
+        judged = judge(conf, inputs)
+        judged["diagnostics"]["judge_inputs"] = inputs.to_json()
+        self.last_trace = {"window": [], "path": [], "scale": scale, "best": list(out["poses"]),
+                           "best_scores": [float(v) for v in out["scores"]], "depth_m": depth_m, "focal_px": cam.fx}
+        self._t["total"] = time.perf_counter() - t_start
+        self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
+        judged["diagnostics"].update({"stages": out["stages"], "scene_depth_m": depth_m, "gated": 0,
+                                      "optimizer": "align"})
+        return RefineResult(
+            world_from_cam=judged["pose"], covariance=judged["cov"], score=judged["score"],
+            initial_score=out["initial_score"], converged=judged["converged"], steps=out["steps"],
+            n_candidates=self._n, timings=dict(self._t), particles=np.array(out["poses"]), reason=judged["reason"],
+            history=out["history"], quality=judged["quality"], diagnostics=judged["diagnostics"],
         )
 
 
@@ -556,6 +594,8 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
             reasons.append(f"beam {i} found a minimum as good {np.linalg.norm(r[:3]):.3f} m / "
                            f"{np.rad2deg(np.linalg.norm(r[3:])):.2f} deg away (score +{ds:.4f} <= {tol:.4f})")
     diag["beams"] = others
+    if agree < conf.min_agree:
+        reasons.append(f"only {agree} of {len(scores)} beams ended at the result (min_agree {conf.min_agree})")
     if best_score > conf.max_score:
         reasons.append(f"score {best_score:.4f} above max_score {conf.max_score}")
     # A result the start uncertainty does not allow is a run-away, not a refinement.

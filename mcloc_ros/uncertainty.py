@@ -15,25 +15,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["image_motion_information", "image_noise_covariance"]
+__all__ = ["image_motion_information", "image_noise_covariance", "pixel_jacobians"]
 
 
-def image_motion_information(world_from_cam: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray,
-                             stride: int = 4) -> tuple[np.ndarray, float]:
-    """(6, 6) mean over the image's pixels of J^T J, J (2, 6) the motion of a pixel (px) per
-    pose residual (centre offset in world coordinates, rotation vector about the world axes,
-    as :func:`geometry.pose_residuals`), from the render's depth (H, W) m and mask (H, W) at
-    ``world_from_cam`` (4, 4) with intrinsics K (3, 3), every ``stride``-th pixel; pixels
-    where the render shows nothing constrain nothing (J = 0). A pose offset r moves the image
-    by sqrt(r^T M r) px, root mean square over the image. Returns M and the share of the
-    image that shows surface (0: nothing seen, M is zero)."""
-    z = np.asarray(depth, dtype=float)[::stride, ::stride]
-    m = np.asarray(mask, dtype=bool)[::stride, ::stride] & (z > 0)
-    n, total = int(m.sum()), int(m.size)
-    if n == 0:
-        return np.zeros((6, 6)), 0.0
-    v, u = np.nonzero(m)
-    u, v, z = u * stride, v * stride, z[m]
+def pixel_jacobians(world_from_cam: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray,
+                    K: np.ndarray) -> np.ndarray:
+    """(n, 2, 6) motion of the pixels (u, v) (px, of a surface at depth z m along the optical
+    axis) per pose residual (centre offset in world coordinates, rotation vector about the
+    world axes, as :func:`geometry.pose_residuals`) of the camera ``world_from_cam`` (4, 4)
+    with intrinsics K (3, 3): a residual r moves pixel k by J[k] @ r."""
+    u, v, z = (np.asarray(a, dtype=float).reshape(-1) for a in (u, v, z))
+    n = len(z)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     x, y = (u - cx) / fx * z, (v - cy) / fy * z  # camera-frame point
     R = np.asarray(world_from_cam, dtype=float)[:3, :3]
@@ -47,7 +39,24 @@ def image_motion_information(world_from_cam: np.ndarray, depth: np.ndarray, mask
     P = np.zeros((n, 2, 3))
     P[:, 0, 0], P[:, 0, 2] = fx / z, -fx * x / z ** 2
     P[:, 1, 1], P[:, 1, 2] = fy / z, -fy * y / z ** 2
-    J = P @ dp  # (n, 2, 6)
+    return P @ dp
+
+
+def image_motion_information(world_from_cam: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray,
+                             stride: int = 4) -> tuple[np.ndarray, float]:
+    """(6, 6) mean over the image's pixels of J^T J, J (2, 6) the motion of a pixel (px) per
+    pose residual (:func:`pixel_jacobians`), from the render's depth (H, W) m and mask (H, W) at
+    ``world_from_cam`` (4, 4) with intrinsics K (3, 3), every ``stride``-th pixel; pixels
+    where the render shows nothing constrain nothing (J = 0). A pose offset r moves the image
+    by sqrt(r^T M r) px, root mean square over the image. Returns M and the share of the
+    image that shows surface (0: nothing seen, M is zero)."""
+    z = np.asarray(depth, dtype=float)[::stride, ::stride]
+    m = np.asarray(mask, dtype=bool)[::stride, ::stride] & (z > 0)
+    n, total = int(m.sum()), int(m.size)
+    if n == 0:
+        return np.zeros((6, 6)), 0.0
+    v, u = np.nonzero(m)
+    J = pixel_jacobians(world_from_cam, u * stride, v * stride, z[m], K)  # (n, 2, 6)
     M = np.einsum("nki,nkj->ij", J, J) / total
     return 0.5 * (M + M.T), n / total
 

@@ -1,0 +1,220 @@
+"""Feature-metric Gauss-Newton alignment: one render per iteration (``optimizer: align``).
+
+The beams of adaptive search (``search.ESBeam``) spend hundreds of candidates on a query,
+because they only compare scores. Near the truth the pose can be solved for instead: render
+once at the current pose, with depth; linearise the render's features about it, each feature
+cell moving with its pixel's motion per pose offset (``uncertainty.pixel_jacobians``, from the
+render's depth) times the features' image gradient; and take a damped Gauss-Newton step on
+the robust (Cauchy) feature residual to the query, with the start uncertainty as a weak prior.
+A step that raises the score is taken back and the damping grows (Levenberg-Marquardt). Each
+stage runs one level (plus its ``extra_levels``) at its resolution, deep to shallow, for at most
+``steps`` steps; a start stops early once its step moves the image less than ``stop_spread_px``.
+
+Several starts run side by side, rendered in one batch per step: the start itself and starts
+that move the first stage's image by its ``start_spread_px``. A minimum that draws them
+together is a basin; where they stall apart (a start outside the features' basin: on a flat
+stretch of the score, Gauss-Newton barely moves), they disagree, and the judge
+(``refiner.judge``, ``min_agree``) reports it. Each start is a beam there; its "spread" is the
+undamped step still left at its result. The basin is that of the features: starts within a
+few centimetres and degrees (odometry, a tracked pose). Wider starts belong to the beams.
+"""
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .geometry import Camera, apply_residuals, invert_pose, pose_residuals
+from .uncertainty import pixel_jacobians
+
+if TYPE_CHECKING:
+    from .presets import RefinerConf
+    from .refiner import Refiner
+
+__all__ = ["align"]
+
+_MIN_CELLS = 12  # fewer cells with surface than this constrain no step
+
+
+def _cells(depth: np.ndarray, mask: np.ndarray, stride: int, shape: tuple[int, int], cam: Camera):
+    """Pixel centres (u, v), depth z and a validity mask of the (h, w) feature cells of a
+    render: cells whose centre shows surface, the border cells excluded (no central gradient)."""
+    h, w = shape
+    jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+    u = np.clip(jj * stride + (stride - 1) / 2.0, 0, cam.width - 1)
+    v = np.clip(ii * stride + (stride - 1) / 2.0, 0, cam.height - 1)
+    ui, vi = np.rint(u).astype(int), np.rint(v).astype(int)
+    z = np.asarray(depth, dtype=float)[vi, ui]
+    ok = np.asarray(mask, dtype=bool)[vi, ui] & (z > 0)
+    ok[0, :] = ok[-1, :] = ok[:, 0] = ok[:, -1] = False
+    return u, v, z, ok
+
+
+def _normal_equations(feats: dict, query: dict, depth: np.ndarray, mask: np.ndarray, T: np.ndarray, cam: Camera,
+                      strides: dict[str, int]) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, int]:
+    """Gauss-Newton system of the feature residual at render pose ``T``: (H (6, 6), g (6,),
+    residual scale (weighted mean squared residual per cell), M (6, 6) image-motion
+    information over the cells, cells used). The render's features at T + d are
+    F(u - J d) ~ F(u) - grad F(u) J d, so the step d solves H d = g."""
+    H, g = np.zeros((6, 6)), np.zeros(6)
+    M = np.zeros((6, 6))
+    wr2, n_all, total = 0.0, 0, 0
+    for lv, Fq_t in query.items():
+        Fr = feats[lv][0].float().cpu().numpy()
+        Fq = Fq_t.float().cpu().numpy()
+        s = strides[lv]
+        u, v, z, ok = _cells(depth, mask, s, Fr.shape[1:], cam)
+        total += ok.size
+        iv, iu = np.nonzero(ok)
+        if len(iv) < _MIN_CELLS:
+            continue
+        J = pixel_jacobians(T, u[iv, iu], v[iv, iu], z[iv, iu], cam.K)  # (n, 2, 6) px per residual
+        gx = (Fr[:, iv, iu + 1] - Fr[:, iv, iu - 1]).T / (2.0 * s)  # (n, C) per px
+        gy = (Fr[:, iv + 1, iu] - Fr[:, iv - 1, iu]).T / (2.0 * s)
+        G = gx[:, :, None] * J[:, None, 0, :] + gy[:, :, None] * J[:, None, 1, :]  # (n, C, 6)
+        e = (Fr[:, iv, iu] - Fq[:, iv, iu]).T  # (n, C)
+        r2 = np.einsum("nc,nc->n", e, e)
+        w = 1.0 / (1.0 + r2 / (np.median(r2) + 1e-12))  # Cauchy, scale: the median residual
+        sw = np.sqrt(w)
+        Gw = (G * sw[:, None, None]).reshape(-1, 6)
+        H += Gw.T @ Gw
+        g += Gw.T @ (e * sw[:, None]).reshape(-1)
+        M += np.einsum("nki,nkj->ij", J, J)
+        wr2 += float(np.sum(w * r2))
+        n_all += len(iv)
+    scale = wr2 / n_all if n_all else 0.0
+    return H, g, scale, M / max(total, 1), n_all
+
+
+def _step(best: dict, query: dict, cam: Camera, strides: dict[str, int], T0: np.ndarray, prior_info: np.ndarray,
+          lam: float) -> tuple[np.ndarray, float] | None:
+    """The damped Gauss-Newton step from ``best`` (its features, depth and mask) and the image
+    motion (px, rms over the cells) it makes; None when too few cells constrain it."""
+    H, g, sc, M, n = _normal_equations(best["feats"], query, best["depth"], best["mask"], best["pose"], cam, strides)
+    if n < _MIN_CELLS:
+        return None
+    rp = pose_residuals(best["pose"], T0)
+    Hp = prior_info * max(sc, 1e-12)  # the prior weighs as much as one cell's residual
+    try:
+        d = np.linalg.solve(H + Hp + lam * np.diag(np.diag(H)), g - Hp @ rp)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(d)):
+        return None
+    return d, float(np.sqrt(max(d @ M @ d, 0.0)))
+
+
+def _starts(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, spread_px: float, cam: Camera,
+            rng: np.random.Generator) -> list[np.ndarray]:
+    """``T0`` and ``n - 1`` starts about it: directions drawn from the start uncertainty, each
+    scaled to move the image by ``spread_px`` (rms, at ``cam``; 0: left at one standard deviation)."""
+    starts = [T0]
+    if n <= 1:
+        return starts
+    L = np.linalg.cholesky(0.5 * (start_cov + start_cov.T))
+    M = ref._image_info(T0[None], cam)[0][0] if spread_px > 0 else None
+    for _ in range(n - 1):
+        r = L @ rng.standard_normal(6)
+        if M is not None:
+            px = float(np.sqrt(max(r @ M @ r, 0.0)))
+            if px > 0:
+                r *= spread_px / px
+        starts.append(apply_residuals(T0, r))
+    return starts
+
+
+def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, conf: "RefinerConf",
+          start_cov: np.ndarray, cache: dict, rng: np.random.Generator) -> dict[str, Any]:
+    """Align ``T0`` (4, 4) to ``image`` over ``conf.stages`` from ``conf.beams`` starts (``T0``
+    and starts that move the first stage's image by its ``start_spread_px``), rendered together
+    in one batch per step; ``start_cov`` (6, 6): the start uncertainty (the prior). Each start
+    is a beam of the judge: where they meet, the minimum attracts them. Returns per beam the
+    best pose, its score and the undamped step still left there (its image motion, px: about 0
+    at a minimum), all at the last stage; the initial pose's score there; the render's depth
+    and mask at each best pose (last stage); every stage's diagnostics and the steps run."""
+    T0 = np.asarray(T0, dtype=float)
+    prior_info = np.linalg.inv(0.5 * (start_cov + start_cov.T))
+    strides = {lv: ref.extractor.stride(lv) for st in conf.stages for lv in st.levels}
+    st0 = conf.stages[0]
+    poses = _starts(ref, T0, start_cov, max(1, int(conf.beams)), float(st0.start_spread_px),
+                    camera.with_short_side(st0.short_side_px), rng)
+    B = len(poses)
+    stages: list[dict[str, Any]] = []
+    history: list[float] = []
+    steps_run = 0
+    bests: list[dict[str, Any]] = []
+    lefts: list[float] = []
+    for si, st in enumerate(conf.stages):
+        ref._check_cancel()
+        t_stage = time.perf_counter()
+        cam = camera.with_short_side(st.short_side_px)
+        query = ref._query_features(image, cam, st.levels, cache)
+        lam = [1e-3] * B
+        bests = [{} for _ in range(B)]
+        pending = list(poses)
+        moved = [float("inf")] * B  # image motion of the step that led to each pending pose
+        active = list(range(B))
+        accepted = [0] * B
+        steps = 0
+        while active and steps < st.steps:
+            if steps:
+                ref._check_cancel()
+            t0 = time.perf_counter()
+            out = ref.renderer.render(invert_pose(np.stack([pending[k] for k in active])), cam, depth=True)
+            t1 = time.perf_counter()
+            feats = ref.extractor.extract_levels(out.rgb, tuple(query))
+            t2 = time.perf_counter()
+            ref._t["render"] += t1 - t0
+            ref._t["features"] += t2 - t1
+            ref._n += len(active)
+            steps += 1
+            still = []
+            for j, k in enumerate(active):
+                fk = {lv: f[j:j + 1] for lv, f in feats.items()}
+                score = float(sum(2.0 - 2.0 * float((fk[lv][0].float() * query[lv].float()).sum())
+                                  / (query[lv].shape[-1] * query[lv].shape[-2]) for lv in query))
+                if not np.isfinite(score):
+                    continue
+                b = bests[k]
+                if not b or score <= b["score"]:
+                    bests[k] = b = {"score": score, "pose": pending[k], "feats": fk, "depth": out.depth[j],
+                                    "mask": out.mask[j]}
+                    lam[k] = max(lam[k] / 10.0, 1e-6)
+                    accepted[k] += 1
+                    if accepted[k] > 1 and moved[k] < st.stop_spread_px and steps >= st.min_steps:
+                        continue  # settled
+                else:
+                    lam[k] *= 10.0  # the step raised the score: take it back, damp more
+                if lam[k] > 1e3:
+                    continue
+                t3 = time.perf_counter()
+                step = _step(b, query, cam, strides, T0, prior_info, lam[k])
+                ref._t["score"] += time.perf_counter() - t3
+                if step is None:
+                    continue
+                pending[k], moved[k] = apply_residuals(b["pose"], step[0]), step[1]
+                still.append(k)
+            active = still
+            if any(bests):
+                history.append(min(b["score"] for b in bests if b))
+        steps_run += steps
+        accepted = [a for a, b in zip(accepted, bests) if b]
+        bests = [b for b in bests if b]  # a start with no finite score is dropped
+        if not bests:
+            raise FloatingPointError(f"align: no finite score at stage {si} ({st.level} at {st.short_side_px} px)")
+        B = len(bests)
+        poses = [b["pose"] for b in bests]
+        lefts = []
+        for b in bests:
+            left = _step(b, query, cam, strides, T0, prior_info, 0.0)
+            lefts.append(float("inf") if left is None else left[1])
+        stages.append({"level": st.level, "short_side_px": st.short_side_px, "steps": steps,
+                       "accepted": accepted, "left_px": [round(v, 4) if np.isfinite(v) else None for v in lefts],
+                       "best_scores": [round(b["score"], 5) for b in bests],
+                       "seconds": round(time.perf_counter() - t_stage, 3)})
+    cam = camera.with_short_side(conf.stages[-1].short_side_px)
+    initial = float(ref._score(T0[None], cam, ref._query_features(image, cam, conf.stages[-1].levels, cache))[0])
+    return {"poses": np.stack(poses), "scores": np.array([b["score"] for b in bests]), "left_px": np.array(lefts),
+            "initial_score": initial, "depth": [b["depth"] for b in bests], "mask": [b["mask"] for b in bests],
+            "stages": stages, "history": history, "steps": steps_run}

@@ -1,0 +1,137 @@
+"""The Gauss-Newton aligner (``optimizer: align``) on the real renderer, real pre-trained
+features and the synthetic street scene."""
+import threading
+
+import numpy as np
+import pytest
+
+from mcloc_ros.geometry import offset_poses, pose_errors
+from mcloc_ros.presets import ConfError, get_preset
+from mcloc_ros.queries import load_image, load_queries
+from mcloc_ros.refiner import Localizer, RefineCancelled
+from mcloc_ros.uncertainty import image_motion_information, pixel_jacobians
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    from mcloc_ros.scenes import make_scene
+
+    out = tmp_path_factory.mktemp("street_align")
+    qpath = make_scene("street", out, n_queries=3, seed=11, init_trans_m=0.05, init_rot_deg=1.0)
+    return out / "mesh.glb", load_queries(qpath)
+
+
+@pytest.fixture(scope="module")
+def localizer(street):
+    loc = Localizer(street[0])
+    yield loc
+    loc.close()
+
+
+@pytest.fixture(scope="module")
+def results(street, localizer):
+    """Each query from exactly 5 cm / 1 deg (odometry-like), the align preset: (query, result)."""
+    return [(q, localizer.refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "align"))
+            for q in street[1]]
+
+
+def test_align_lands_near_the_truth_from_odometry_like_starts(results):
+    conf = get_preset("align")
+    budget = sum(s.steps for s in conf.stages)
+    for q, res in results:
+        t0, r0 = pose_errors(q.world_from_cam, q.gt_world_from_cam)
+        t1, r1 = pose_errors(res.world_from_cam, q.gt_world_from_cam)
+        assert abs(t0 - 0.05) < 1e-6 and abs(r0 - 1.0) < 1e-6
+        assert t1 < 0.5 * t0 and r1 < 0.5 * r0, (t1, r1)
+        assert res.converged, res.reason
+        assert res.score < res.initial_score
+        np.testing.assert_allclose(res.covariance, res.covariance.T)
+        assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
+        d = res.diagnostics
+        assert d["optimizer"] == "align" and [s["level"] for s in d["stages"]] == ["coarse", "mid", "fine"]
+        # at most one render per start and step, plus the start's score at the last stage: a few
+        # dozen, not the hundreds of candidates of the beams
+        assert res.steps == sum(s["steps"] for s in d["stages"]) <= budget
+        assert res.steps < res.n_candidates <= conf.beams * res.steps + 1
+        assert all(0 < a <= s["steps"] for s in d["stages"] for a in s["accepted"])
+        # the starts met: every beam ended inside the winner's ellipsoid, and the step still left
+        # at the winner moves the image by less than a pixel
+        assert res.quality == 1.0 and len(res.particles) == conf.beams
+        assert d["stages"][-1]["left_px"][d["winner"]] < conf.converge_spread_px
+
+
+def test_align_is_deterministic(results, localizer):
+    q, a = results[0]
+    b = localizer.refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "align")
+    np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
+    assert a.score == b.score and a.steps == b.steps
+
+
+def test_align_from_the_truth_stays_there(street, localizer):
+    q = street[1][1]
+    res = localizer.refine(load_image(q.image, q.camera), q.camera, q.gt_world_from_cam, "align")
+    t, r = pose_errors(res.world_from_cam, q.gt_world_from_cam)
+    assert t < 0.02 and r < 0.3, (t, r)
+    assert res.converged, res.reason
+
+
+def test_align_cancel_stops_within_a_step(street, localizer):
+    q = street[1][0]
+    ev = threading.Event()
+    ev.set()
+    refiner = localizer.refiner
+    refiner.cancel = ev
+    try:
+        with pytest.raises(RefineCancelled):
+            localizer.refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "align")
+        assert refiner._n == 0
+    finally:
+        refiner.cancel = None
+
+
+def test_starts_that_end_apart_are_not_converged(street, localizer):
+    """Extra starts put far outside the features' basin (150 px of image motion on a 160 px
+    wide first stage) do not all come back to the start's minimum: when all three must meet
+    (min_agree 3) the result is not converged and says why; with min_agree 1 the winner, from
+    the 5 cm start, is as good as before. (A start far outside the stated start uncertainty can still settle
+    in a wrong minimum that draws all starts, as with the beams: docs/RESULTS.md.)"""
+    q = street[1][0]
+    image = load_image(q.image, q.camera)
+    conf = get_preset("align").replace_flat({"stages.0.start_spread_px": 150.0, "min_agree": 3})
+    res = localizer.refine(image, q.camera, q.world_from_cam, conf)
+    assert not res.converged and "beams ended at the result (min_agree 3)" in res.reason, res.reason
+    assert res.quality < 1.0
+    alone = localizer.refine(image, q.camera, q.world_from_cam, conf.replace_flat({"min_agree": 1}))
+    assert alone.converged, alone.reason
+    t, r = pose_errors(alone.world_from_cam, q.gt_world_from_cam)
+    assert t < 0.025 and r < 0.5, (t, r)
+
+
+def test_optimizer_and_min_agree_are_checked():
+    with pytest.raises(ConfError, match="optimizer: 'newton'"):
+        get_preset("align").replace_flat({"optimizer": "newton"})
+    with pytest.raises(ConfError, match="min_agree"):
+        get_preset("align").replace_flat({"min_agree": 0})
+    assert get_preset("standalone").optimizer == "beams" and get_preset("standalone").min_agree == 1
+
+
+def test_pixel_jacobians_predict_the_motion_of_a_pose_offset():
+    """J from pixel_jacobians against the projection of the same surface points after a small
+    pose offset (centre and rotation), and image_motion_information built on it."""
+    from mcloc_ros.geometry import apply_residuals, invert_pose
+
+    K = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [0.3, -0.2, 0.1]
+    rng = np.random.default_rng(0)
+    u, v, z = rng.uniform(0, 160, 50), rng.uniform(0, 120, 50), rng.uniform(1.0, 4.0, 50)
+    X_cam = np.stack([(u - 80) / 200 * z, (v - 60) / 200 * z, z], 1)
+    X = X_cam @ T[:3, :3].T + T[:3, 3]
+    r = np.array([0.004, -0.003, 0.002, 0.001, -0.002, 0.0015])
+    T2 = apply_residuals(T, r)
+    Xc2 = (np.c_[X, np.ones(50)] @ invert_pose(T2).T)[:, :3]
+    uv2 = (Xc2 @ K.T)[:, :2] / Xc2[:, 2:]
+    J = pixel_jacobians(T, u, v, z, K)
+    np.testing.assert_allclose(np.stack([u, v], 1) + J @ r, uv2, atol=0.02)
+    M, cov = image_motion_information(T, np.full((120, 160), 2.0), np.ones((120, 160), bool), K)
+    assert cov == 1.0 and np.all(np.linalg.eigvalsh(M) > 0)
