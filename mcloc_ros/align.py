@@ -126,7 +126,7 @@ def _starts(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, sprea
 
 def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, conf: "RefinerConf",
           start_cov: np.ndarray, cache: dict, rng: np.random.Generator) -> dict[str, Any]:
-    """Align ``T0`` (4, 4) to ``image`` over ``conf.stages`` from ``conf.beams`` starts (``T0``
+    """Align ``T0`` (4, 4) to ``image`` over ``conf.stages`` from ``conf.total_beams`` starts (``T0``
     and starts that move the first stage's image by its ``start_spread_px``), rendered together
     in one batch per step; ``start_cov`` (6, 6): the start uncertainty (the prior). Each start
     is a beam of the judge: where they meet, the minimum attracts them. Returns per beam the
@@ -137,7 +137,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
     prior_info = np.linalg.inv(0.5 * (start_cov + start_cov.T))
     strides = {lv: ref.extractor.stride(lv) for st in conf.stages for lv in st.levels}
     st0 = conf.stages[0]
-    poses = _starts(ref, T0, start_cov, max(1, int(conf.beams)), float(st0.start_spread_px),
+    poses = _starts(ref, T0, start_cov, conf.total_beams, float(st0.start_spread_px),
                     camera.with_short_side(st0.short_side_px), rng)
     B = len(poses)
     stages: list[dict[str, Any]] = []
@@ -161,7 +161,8 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
             if steps:
                 ref._check_cancel()
             t0 = time.perf_counter()
-            out = ref.renderer.render(invert_pose(np.stack([pending[k] for k in active])), cam, depth=True)
+            out = ref.renderer.render(invert_pose(np.stack([pending[k] for k in active])), cam, depth=True,
+                                      max_triangles_per_px=st.map_triangles_per_px or None)
             t1 = time.perf_counter()
             feats = ref.extractor.extract_levels(out.rgb, tuple(query))
             t2 = time.perf_counter()

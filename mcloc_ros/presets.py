@@ -97,9 +97,10 @@ class RefinerConf:
 
     stages: tuple[StageConf, ...] = field(default_factory=lambda: (StageConf(),))
     optimizer: str = "beams"          # beams: adaptive search with candidates (search.py); align: Gauss-Newton on the
-                                      # features, one render per step, for starts within the features' basin
-                                      # (align.py: a stage's steps are its renders, its stop_spread_px the step's
-                                      # image motion that ends it; beams and candidates do not apply)
+                                      # features, one render per start and step, for starts within the features'
+                                      # basin (align.py: total_beams starts; stage 0's start_spread_px places the
+                                      # extra starts, a stage's stop_spread_px is the step's image motion that ends
+                                      # it; candidates and the beams' noise settings do not apply)
     beams: int = 3                    # independent beams (multi-hypothesis)
     default_trans_std_m: float = 0.5  # start uncertainty without a prior covariance (per horizontal axis)
     default_vert_std_m: float = 0.1   # ... along the up axis
@@ -164,6 +165,9 @@ class RefinerConf:
             raise ConfError(f"ridge_probes: must be an integer in [0, 32], got {self.ridge_probes!r}")
         if not 1 <= self.min_agree <= 64 or int(self.min_agree) != self.min_agree:
             raise ConfError(f"min_agree: must be an integer in [1, 64], got {self.min_agree!r}")
+        if self.min_agree > self.total_beams:
+            raise ConfError(f"min_agree: {self.min_agree} beams cannot meet with only {self.total_beams} "
+                            f"(beams {self.beams} x {len(self.start_caps())} start caps): nothing would converge")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 

@@ -112,6 +112,8 @@ def test_optimizer_and_min_agree_are_checked():
         get_preset("align").replace_flat({"optimizer": "newton"})
     with pytest.raises(ConfError, match="min_agree"):
         get_preset("align").replace_flat({"min_agree": 0})
+    with pytest.raises(ConfError, match="min_agree: 2 beams cannot meet with only 1"):
+        get_preset("align").replace_flat({"beams": 1})
     assert get_preset("standalone").optimizer == "beams" and get_preset("standalone").min_agree == 1
 
 
