@@ -203,7 +203,10 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
         accepted = [a for a, b in zip(accepted, bests) if b]
         bests = [b for b in bests if b]  # a start with no finite score is dropped
         if not bests:
-            raise FloatingPointError(f"align: no finite score at stage {si} ({st.level} at {st.short_side_px} px)")
+            from .refiner import RefineError
+
+            raise RefineError(f"align: no finite score at stage {si} ({st.level} at {st.short_side_px} px) "
+                              f"from any of its {len(poses)} starts")
         B = len(bests)
         poses = [b["pose"] for b in bests]
         lefts = []

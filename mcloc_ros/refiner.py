@@ -7,7 +7,8 @@ features in one batch and scores them in one tensor operation against the query'
 squared distance of L2-normalised descriptors (lower is better). Stages go from deep to
 shallow features; the beams stay independent, so that their agreement at the end is
 evidence. The result's covariance and ``converged`` come from the score landscape around the
-winner (``uncertainty``) and from the other beams.
+winner (``uncertainty``) and from the other beams. With ``optimizer: align`` (the ``align``
+preset) the beams are replaced by Gauss-Newton from a few starts (``align.py``), judged the same way.
 """
 from __future__ import annotations
 

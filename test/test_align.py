@@ -14,25 +14,22 @@ from mcloc_ros.uncertainty import image_motion_information, pixel_jacobians
 
 @pytest.fixture(scope="module")
 def street(tmp_path_factory):
+    """The synthetic street with 3 queries from exactly 5 cm / 1 deg (odometry-like starts) and
+    a localizer on its mesh: (localizer, queries)."""
     from mcloc_ros.scenes import make_scene
 
     out = tmp_path_factory.mktemp("street_align")
-    qpath = make_scene("street", out, n_queries=3, seed=11, init_trans_m=0.05, init_rot_deg=1.0)
-    return out / "mesh.glb", load_queries(qpath)
-
-
-@pytest.fixture(scope="module")
-def localizer(street):
-    loc = Localizer(street[0])
-    yield loc
+    queries = load_queries(make_scene("street", out, n_queries=3, seed=11, init_trans_m=0.05, init_rot_deg=1.0))
+    loc = Localizer(out / "mesh.glb")
+    yield loc, queries
     loc.close()
 
 
 @pytest.fixture(scope="module")
-def results(street, localizer):
+def results(street):
     """Each query from exactly 5 cm / 1 deg (odometry-like), the align preset: (query, result)."""
-    return [(q, localizer.refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "align"))
-            for q in street[1]]
+    loc, queries = street
+    return [(q, loc.refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "align")) for q in queries]
 
 
 def test_align_lands_near_the_truth_from_odometry_like_starts(results):
@@ -60,23 +57,25 @@ def test_align_lands_near_the_truth_from_odometry_like_starts(results):
         assert d["stages"][-1]["left_px"][d["winner"]] < conf.converge_spread_px
 
 
-def test_align_is_deterministic(results, localizer):
+def test_align_is_deterministic(results, street):
     q, a = results[0]
-    b = localizer.refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "align")
+    b = street[0].refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "align")
     np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
     assert a.score == b.score and a.steps == b.steps
 
 
-def test_align_from_the_truth_stays_there(street, localizer):
-    q = street[1][1]
+def test_align_from_the_truth_stays_there(street):
+    localizer, queries = street
+    q = queries[1]
     res = localizer.refine(load_image(q.image, q.camera), q.camera, q.gt_world_from_cam, "align")
     t, r = pose_errors(res.world_from_cam, q.gt_world_from_cam)
     assert t < 0.02 and r < 0.3, (t, r)
     assert res.converged, res.reason
 
 
-def test_align_cancel_stops_within_a_step(street, localizer):
-    q = street[1][0]
+def test_align_cancel_stops_within_a_step(street):
+    localizer, queries = street
+    q = queries[0]
     ev = threading.Event()
     ev.set()
     refiner = localizer.refiner
@@ -89,13 +88,14 @@ def test_align_cancel_stops_within_a_step(street, localizer):
         refiner.cancel = None
 
 
-def test_starts_that_end_apart_are_not_converged(street, localizer):
+def test_starts_that_end_apart_are_not_converged(street):
     """Extra starts put far outside the features' basin (150 px of image motion on a 160 px
     wide first stage) do not all come back to the start's minimum: when all three must meet
     (min_agree 3) the result is not converged and says why; with min_agree 1 the winner, from
     the 5 cm start, is as good as before. (A start far outside the stated start uncertainty can still settle
     in a wrong minimum that draws all starts, as with the beams: docs/RESULTS.md.)"""
-    q = street[1][0]
+    localizer, queries = street
+    q = queries[0]
     image = load_image(q.image, q.camera)
     conf = get_preset("align").replace_flat({"stages.0.start_spread_px": 150.0, "min_agree": 3})
     res = localizer.refine(image, q.camera, q.world_from_cam, conf)
@@ -105,6 +105,34 @@ def test_starts_that_end_apart_are_not_converged(street, localizer):
     assert alone.converged, alone.reason
     t, r = pose_errors(alone.world_from_cam, q.gt_world_from_cam)
     assert t < 0.025 and r < 0.5, (t, r)
+
+
+def test_align_on_real_photos_against_a_fused_mesh(tmp_path):
+    """SUN3D: a TSDF mesh fused from 8 of the first 10 frames, the 2 held-out photos from
+    exactly 5 cm / 1 deg off their ground truth: each ends nearer the truth in position and in
+    rotation, converged, with the truth inside its 99 % ellipsoid."""
+    from render_fixtures import fuse_sun3d
+
+    from mcloc_ros.metrics import mahalanobis_sq
+    from mcloc_ros.rgbd import list_frames
+
+    fused = fuse_sun3d(tmp_path)
+    frames = {f.name: f for f in list_frames(tmp_path / "frames")}
+    loc = Localizer(fused["ply_colour"])
+    try:
+        for i, name in enumerate(fused["info"]["held_out_frames"]):
+            f = frames[name]
+            gt = f.world_from_cam()
+            start = offset_poses(gt[None], np.random.default_rng(i), 0.05, 1.0, up="y")[0]
+            image = load_image(f.color_path, fused["camera"])
+            res = loc.refine(image, fused["camera"], start, "align", up="y")
+            t, r = pose_errors(res.world_from_cam, gt)
+            print(name, f"{100 * t:.1f} cm {r:.2f} deg", res.converged, res.reason)
+            assert t < 0.04 and r < 1.0, (name, t, r)
+            assert res.converged, res.reason
+            assert float(mahalanobis_sq(res.world_from_cam[None], gt[None], res.covariance[None])[0]) < 16.81
+    finally:
+        loc.close()
 
 
 def test_optimizer_and_min_agree_are_checked():
