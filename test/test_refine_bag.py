@@ -96,6 +96,30 @@ def test_refine_bag_outputs_and_determinism(bag, capsys):
     assert (bag["dir"] / "eval" / "metrics.json").exists()
 
 
+def test_refine_bag_tracks_with_the_align_preset(bag):
+    """``--preset-tracking align``: the tracking frames run Gauss-Newton on the features (a few
+    renders a frame), are published, and stay near the truth."""
+    from mcloc_ros.geometry import pose_errors
+
+    out = bag["dir"] / "out_align"
+    args = ["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(bag["bag"]), "--out", str(out),
+            "--preset-tracking", "align"]
+    for s in TINY:
+        if s.startswith("standalone."):
+            args += ["--set", s]
+    assert cli_main(args) == 0
+    frames = json.loads((out / "results.json").read_text())["frames"]
+    tracked = [f for f in frames[1:] if f["preset"] == "tracking"]
+    assert len(tracked) == N - 1 and all(f["status"] == "published" and f["converged"] for f in tracked), \
+        [(f["preset"], f["status"], f["reason"]) for f in frames]
+    conf_steps = 6 + 8 + 8  # the align preset's step budget: at most 3 renders a step
+    assert all(f["steps"] <= conf_steps and f["candidates"] <= 3 * conf_steps + 1 for f in tracked)
+    idx = [bag["stamps"].index(f["stamp_ns"]) for f in tracked]
+    T = np.stack([np.asarray(f["world_from_cam"]).reshape(4, 4) for f in tracked])
+    t, r = pose_errors(T, bag["poses"][idx])
+    assert float(t.max()) < 0.05 and float(r.max()) < 0.5, (t, r)
+
+
 def test_refine_bag_errors(bag, tmp_path, capsys):
     assert cli_main(["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(tmp_path / "nope"),
                      "--out", str(tmp_path / "o")]) == 2

@@ -42,6 +42,8 @@ def outcome_to_json(o: FrameOutcome) -> dict[str, Any]:
         "initial_score": float(res.initial_score) if res is not None else None,
         "converged": bool(res.converged) if res is not None else False,
         "refiner_reason": getattr(res, "reason", "") if res is not None else "",
+        "steps": int(res.steps) if res is not None else 0,
+        "candidates": int(res.n_candidates) if res is not None else 0,
         "covariance": [float(v) for v in o.covariance.reshape(-1)] if o.covariance is not None else None,
         "world_from_cam": o.world_from_cam.tolist() if o.world_from_cam is not None else None,
     }
