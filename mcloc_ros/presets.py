@@ -293,9 +293,12 @@ PRESETS: dict[str, RefinerConf] = {
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.05, default_rot_std_deg=5.0,
     ),
     # Odometry-like priors (a few cm, a degree or two) solved for instead of searched: Gauss-
-    # Newton on the features, one render per step, deep to shallow; at most 22 renders against
-    # the tracking preset's several hundred candidates (docs/RESULTS.md). Converged needs the
-    # step still left at the result to move the image by less than converge_spread_px.
+    # Newton on the features, one render per start and step, deep to shallow; 22 steps of 3
+    # starts against the tracking preset's several hundred candidates, at about its accuracy
+    # from 5 cm / 1 deg (docs/RESULTS.md). Converged needs 2 of the 3 starts to meet and the
+    # step still left at the result to move the image by less than converge_spread_px. Only for
+    # frames with odometry: from a constant-velocity prediction (decimetres off) it settled in
+    # wrong minima that drew all three starts, flagged converged, on the real TUM bag.
     "align": RefinerConf(
         optimizer="align",
         stages=(
