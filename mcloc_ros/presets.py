@@ -298,7 +298,8 @@ PRESETS: dict[str, RefinerConf] = {
     # from 5 cm / 1 deg (docs/RESULTS.md). Converged needs 2 of the 3 starts to meet and the
     # step still left at the result to move the image by less than converge_spread_px. Only for
     # frames with odometry: from a constant-velocity prediction (decimetres off) it settled in
-    # wrong minima that drew all three starts, flagged converged, on the real TUM bag.
+    # wrong minima that drew all three starts, flagged converged, on the real TUM bag; the
+    # tracker runs the beams of the tracking preset for such frames.
     "align": RefinerConf(
         optimizer="align",
         stages=(

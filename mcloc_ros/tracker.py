@@ -387,6 +387,13 @@ def planar_covariance(cov: np.ndarray, yaw_var: float, up: str | np.ndarray = "z
     return 0.5 * (out + out.T)
 
 
+def _optimizer(conf: Any) -> str:
+    """The optimizer of a preset name or RefinerConf."""
+    from .presets import get_preset
+
+    return (get_preset(conf) if isinstance(conf, str) else conf).optimizer
+
+
 def build_refiner_confs(tracking_preset: str = "tracking", standalone_preset: str = "standalone",
                         overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """{"tracking": RefinerConf, "standalone": RefinerConf} from preset names and flat keys
@@ -881,6 +888,7 @@ class Tracker:
             init = cov = None
             preset = source = None
             sweep: tuple[np.ndarray, np.ndarray] | None = None
+            beams_conf: str | None = None  # a preset that replaces the role's conf for this frame
             req = requests[-1] if requests else None
             if req is not None and req.world_from_base is not None:
                 try:
@@ -914,6 +922,12 @@ class Tracker:
                                             self.state, None, "odometry", None, prop[0], self._last_good[2].copy(),
                                             0.0, rids)
                     init, cov, preset, source = prop[0], self.tracking_start_cov(prop[2], prop[1]), "tracking", prop[1]
+                    if prop[1] != "odometry" and _optimizer(self._conf_for("tracking")) == "align":
+                        # Gauss-Newton's basin is an odometry start's: from a constant-velocity or
+                        # last-pose prediction (decimetres off) it settled in wrong minima flagged
+                        # converged on a real bag (docs/RESULTS.md). Such frames search with beams.
+                        beams_conf = "tracking"
+                        source = f"{prop[1]}; the tracking preset's beams (align needs odometry)"
                 elif prop is not None and self._state == TrackerState.LOST and c.auto_relocalize:
                     init, cov, preset, source = prop[0], self._lost_cov(), "standalone", f"auto relocalize ({prop[1]})"
             if init is None:
@@ -932,7 +946,7 @@ class Tracker:
             except Exception as e:  # noqa: BLE001 - reported, the caller keeps running
                 err = e
         if err is None:
-            res, err = self._refine(img, camera, init, preset, seed, cov)
+            res, err = self._refine(img, camera, init, preset, seed, cov, beams_conf)
         secs = self._clock() - t0
         # A tracking refinement that fails (not an error) on a frame that has its own prior_pose:
         # the frame is not given up, the standalone preset runs around that prior at once.
@@ -952,12 +966,12 @@ class Tracker:
             return self._judge(stamp_ns, res, err, "standalone", f"prior_pose (tracking failed: {why})", secs, rids)
 
     def _refine(self, img: np.ndarray, camera: Camera, init: np.ndarray, role: str, seed: int,
-                cov: np.ndarray | None) -> tuple[Any, Exception | None]:
+                cov: np.ndarray | None, conf: Any = None) -> tuple[Any, Exception | None]:
         """(result, None) or (None, the exception): a failing refinement is reported, the caller
-        keeps running."""
+        keeps running. ``conf``: a preset or conf instead of the role's."""
         try:
-            return self.localizer.refine(img, camera, init, self._conf_for(role), seed=seed, prior_cov=cov,
-                                         up=self.conf.up_axis), None
+            return self.localizer.refine(img, camera, init, self._conf_for(role) if conf is None else conf, seed=seed,
+                                         prior_cov=cov, up=self.conf.up_axis), None
         except Exception as e:  # noqa: BLE001
             return None, e
 

@@ -328,6 +328,37 @@ def test_constant_velocity_without_odometry(street):
         loc.close()
 
 
+def test_align_tracks_only_frames_with_odometry(street):
+    """With ``tracking_preset: align`` a tracking frame predicted by odometry runs Gauss-Newton;
+    one predicted without odometry (last pose, constant velocity: decimetres off on a real bag)
+    searches with the tracking preset's beams instead and says so."""
+    from mcloc_ros.refiner import Localizer
+
+    scene, cam, poses, rgb = street
+    ns = [1_000_000_000 + 200_000_000 * i for i in range(len(poses))]
+    loc = Localizer(scene)
+    try:
+        confs = build_refiner_confs("align", "standalone", {k: v for k, v in FAST.items() if k.startswith("standalone.")})
+        tr = Tracker(loc, TrackerConf(tracking_preset="align"), confs)
+        tr.add_prior(ns[0], poses[0], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
+        first = tr.process_frame(ns[0], rgb[0], cam)
+        assert first.published and first.preset == "standalone", first.reason
+        o = tr.process_frame(ns[1], rgb[1], cam)  # no odometry: the last pose
+        assert o.preset == "tracking" and o.prior_source.startswith("last_pose; the tracking preset's beams")
+        assert o.result is not None and "optimizer" not in o.result.diagnostics
+        for i in (1, 2):
+            tr.add_odom(ns[i], poses[i])
+        tr.add_odom(ns[3], poses[3])
+        o = tr.process_frame(ns[3], rgb[3], cam)
+        assert o.preset == "tracking" and o.prior_source == "odometry", o.prior_source
+        assert o.result.diagnostics["optimizer"] == "align"
+        assert o.published, o.reason
+        t, r = pose_errors(o.world_from_cam, poses[3])
+        assert t < 0.05 and r < 0.5, (t, r)
+    finally:
+        loc.close()
+
+
 # ----------------------------------------------------------------------------- node logic: frames, 2-D poses, resets
 def test_map_from_odom_is_amcls():
     # The robot is at (2, 1) heading 90 deg in map; odometry believes it is at (1, 0) heading 0.
