@@ -9,8 +9,8 @@ rescaled from the prior covariance when one is given):
     standalone  prior from image retrieval (metres, tens of degrees): deep -> mid -> fine.
     tracking    prior from odometry (centimetres to decimetres): mid -> fine, few steps.
     refine      post-processing of a good pose: about 5 fine steps.
-    align       prior from odometry or a tracked pose (centimetres, a degree or two): Gauss-Newton
-                on the features, coarse -> mid -> fine, one render per step (``optimizer: align``).
+    align       prior from odometry (centimetres, a degree or two): Gauss-Newton on the features,
+                coarse -> mid -> fine, 3 starts, one render per start and step (``optimizer: align``).
 """
 from __future__ import annotations
 
