@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .geometry import Camera, apply_residuals, invert_pose, pose_residuals
+from .refiner import RefineError, feature_distance
 from .uncertainty import pixel_jacobians
 
 if TYPE_CHECKING:
@@ -60,9 +61,8 @@ def _normal_equations(feats: dict, query: dict, depth: np.ndarray, mask: np.ndar
     H, g = np.zeros((6, 6)), np.zeros(6)
     M = np.zeros((6, 6))
     wr2, n_all, total = 0.0, 0, 0
-    for lv, Fq_t in query.items():
+    for lv, Fq in query.items():
         Fr = feats[lv][0].float().cpu().numpy()
-        Fq = Fq_t.float().cpu().numpy()
         s = strides[lv]
         u, v, z, ok = _cells(depth, mask, s, Fr.shape[1:], cam)
         total += ok.size
@@ -150,6 +150,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
         t_stage = time.perf_counter()
         cam = camera.with_short_side(st.short_side_px)
         query = ref._query_features(image, cam, st.levels, cache)
+        query_np = {lv: f.float().cpu().numpy() for lv, f in query.items()}
         lam = [1e-3] * B
         bests = [{} for _ in range(B)]
         pending = list(poses)
@@ -170,11 +171,11 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
             ref._t["features"] += t2 - t1
             ref._n += len(active)
             steps += 1
+            scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
             still = []
             for j, k in enumerate(active):
                 fk = {lv: f[j:j + 1] for lv, f in feats.items()}
-                score = float(sum(2.0 - 2.0 * float((fk[lv][0].float() * query[lv].float()).sum())
-                                  / (query[lv].shape[-1] * query[lv].shape[-2]) for lv in query))
+                score = float(scores[j])
                 if not np.isfinite(score):
                     continue
                 b = bests[k]
@@ -190,7 +191,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
                 if lam[k] > 1e3:
                     continue
                 t3 = time.perf_counter()
-                step = _step(b, query, cam, strides, T0, prior_info, lam[k])
+                step = _step(b, query_np, cam, strides, T0, prior_info, lam[k])
                 ref._t["score"] += time.perf_counter() - t3
                 if step is None:
                     continue
@@ -203,15 +204,13 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
         accepted = [a for a, b in zip(accepted, bests) if b]
         bests = [b for b in bests if b]  # a start with no finite score is dropped
         if not bests:
-            from .refiner import RefineError
-
             raise RefineError(f"align: no finite score at stage {si} ({st.level} at {st.short_side_px} px) "
                               f"from any of its {len(poses)} starts")
         B = len(bests)
         poses = [b["pose"] for b in bests]
         lefts = []
         for b in bests:
-            left = _step(b, query, cam, strides, T0, prior_info, 0.0)
+            left = _step(b, query_np, cam, strides, T0, prior_info, 0.0)
             lefts.append(float("inf") if left is None else left[1])
         stages.append({"level": st.level, "short_side_px": st.short_side_px, "steps": steps,
                        "accepted": accepted, "left_px": [round(v, 4) if np.isfinite(v) else None for v in lefts],

@@ -382,15 +382,21 @@ class Refiner:
             scale=np.asarray(scale, dtype=float), focal_px=float(cam.fx), depth_m=float(depth_m),
             info=np.asarray(info, dtype=float), coverage=float(coverage),
             prior_d2=float(_prior_d2(beams[w].best_pose[None], T0, gate_inv)[0]), ridges=ridges)
+        return self._result(conf, inputs, t_start, initial_score, steps_run, history,
+                             {"stages": stages, "scene_depth_m": depth_m, "gated": gated})
+
+    def _result(self, conf: RefinerConf, inputs: "JudgeInputs", t_start: float, initial_score: float, steps: int,
+                history: list[float], diagnostics: dict[str, Any]) -> RefineResult:
+        """Judge ``inputs`` and wrap the verdict, the timings and ``diagnostics`` into the result."""
         judged = judge(conf, inputs)
         judged["diagnostics"]["judge_inputs"] = inputs.to_json()
         self._t["total"] = time.perf_counter() - t_start
         self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
-        judged["diagnostics"].update({"stages": stages, "scene_depth_m": depth_m, "gated": gated})
+        judged["diagnostics"].update(diagnostics)
         return RefineResult(
             world_from_cam=judged["pose"], covariance=judged["cov"], score=judged["score"],
-            initial_score=initial_score, converged=judged["converged"], steps=steps_run, n_candidates=self._n,
-            timings=dict(self._t), particles=np.stack([b.best_pose for b in beams]), reason=judged["reason"],
+            initial_score=initial_score, converged=judged["converged"], steps=steps, n_candidates=self._n,
+            timings=dict(self._t), particles=np.array(inputs.poses), reason=judged["reason"],
             history=history, quality=judged["quality"], diagnostics=judged["diagnostics"],
         )
 
@@ -414,20 +420,10 @@ class Refiner:
             winner_last_median=float("nan"), scale=np.asarray(scale, dtype=float), focal_px=float(cam.fx),
             depth_m=depth_m, info=np.asarray(info, dtype=float), coverage=float(coverage),
             prior_d2=float(_prior_d2(best[None], T0, gate_inv)[0]), ridges=None)
-        judged = judge(conf, inputs)
-        judged["diagnostics"]["judge_inputs"] = inputs.to_json()
         self.last_trace = {"window": [], "path": [], "scale": scale, "best": list(out["poses"]),
                            "best_scores": [float(v) for v in out["scores"]], "depth_m": depth_m, "focal_px": cam.fx}
-        self._t["total"] = time.perf_counter() - t_start
-        self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
-        judged["diagnostics"].update({"stages": out["stages"], "scene_depth_m": depth_m, "gated": 0,
-                                      "optimizer": "align"})
-        return RefineResult(
-            world_from_cam=judged["pose"], covariance=judged["cov"], score=judged["score"],
-            initial_score=out["initial_score"], converged=judged["converged"], steps=out["steps"],
-            n_candidates=self._n, timings=dict(self._t), particles=np.array(out["poses"]), reason=judged["reason"],
-            history=out["history"], quality=judged["quality"], diagnostics=judged["diagnostics"],
-        )
+        return self._result(conf, inputs, t_start, out["initial_score"], out["steps"], out["history"],
+                            {"stages": out["stages"], "scene_depth_m": depth_m, "gated": 0, "optimizer": "align"})
 
 
 def _restart_lost_beams(beams: list[ESBeam], last_scores: np.ndarray) -> list[int]:

@@ -387,11 +387,11 @@ def planar_covariance(cov: np.ndarray, yaw_var: float, up: str | np.ndarray = "z
     return 0.5 * (out + out.T)
 
 
-def _optimizer(conf: Any) -> str:
-    """The optimizer of a preset name or RefinerConf."""
+def _as_conf(conf: Any) -> Any:
+    """The RefinerConf of a preset name or RefinerConf."""
     from .presets import get_preset
 
-    return (get_preset(conf) if isinstance(conf, str) else conf).optimizer
+    return get_preset(conf) if isinstance(conf, str) else conf
 
 
 def build_refiner_confs(tracking_preset: str = "tracking", standalone_preset: str = "standalone",
@@ -722,12 +722,10 @@ class Tracker:
         constant velocity) of the predicted ``motion``'s (cam_last_from_cam_now) length and
         turn as std: across the ground the whole length, along the up axis the move's vertical
         part, the turn about every axis; none where the pose stays where it was."""
-        from .presets import get_preset
         from .refiner import search_space
 
         c = self.conf
-        conf = self._conf_for("tracking")
-        conf = get_preset(conf) if isinstance(conf, str) else conf
+        conf = _as_conf(self._conf_for("tracking"))
         scale, _ = search_space(conf, None, geometry.up_vector(c.up_axis))
         cov = np.diag(scale ** 2)
         if self._last_good is not None:
@@ -816,7 +814,6 @@ class Tracker:
         resolution of the standalone conf's first stage, in one batch of renders, and return
         the best base pose, its covariance (yaw std one step) and a note. Needs a localizer
         with a ``refiner`` (renderer, extractor); without one the pose is returned as it is."""
-        from .presets import get_preset
         from .refiner import feature_distance, resize_image
 
         c = self.conf
@@ -824,7 +821,7 @@ class Tracker:
         ref = getattr(self.localizer, "refiner", None)
         if ref is None or not hasattr(ref, "renderer") or not hasattr(ref, "extractor"):
             return world_from_base, cov, "no yaw search (the localizer has no renderer to score with)"
-        st = (get_preset(conf) if isinstance(conf, str) else conf).stages[0]
+        st = _as_conf(conf).stages[0]
         step = math.radians(c.yaw_search_step_deg)
         half = min(math.pi, max(step, c.yaw_search_sigmas * math.sqrt(float(u @ cov[3:, 3:] @ u))))
         n = int(half // step)
@@ -922,7 +919,7 @@ class Tracker:
                                             self.state, None, "odometry", None, prop[0], self._last_good[2].copy(),
                                             0.0, rids)
                     init, cov, preset, source = prop[0], self.tracking_start_cov(prop[2], prop[1]), "tracking", prop[1]
-                    if prop[1] != "odometry" and _optimizer(self._conf_for("tracking")) == "align":
+                    if prop[1] != "odometry" and _as_conf(self._conf_for("tracking")).optimizer == "align":
                         # Gauss-Newton's basin is an odometry start's: from a constant-velocity or
                         # last-pose prediction (decimetres off) it settled in wrong minima flagged
                         # converged on a real bag (docs/RESULTS.md). Such frames search with beams.
