@@ -70,16 +70,21 @@ def _normal_equations(feats: dict, query: dict, depth: np.ndarray, mask: np.ndar
         if len(iv) < _MIN_CELLS:
             continue
         J = pixel_jacobians(T, u[iv, iu], v[iv, iu], z[iv, iu], cam.K)  # (n, 2, 6) px per residual
-        gx = (Fr[:, iv, iu + 1] - Fr[:, iv, iu - 1]).T / (2.0 * s)  # (n, C) per px
-        gy = (Fr[:, iv + 1, iu] - Fr[:, iv - 1, iu]).T / (2.0 * s)
-        G = gx[:, :, None] * J[:, None, 0, :] + gy[:, :, None] * J[:, None, 1, :]  # (n, C, 6)
-        e = (Fr[:, iv, iu] - Fq[:, iv, iu]).T  # (n, C)
-        r2 = np.einsum("nc,nc->n", e, e)
+        gx = (Fr[:, iv, iu + 1] - Fr[:, iv, iu - 1]) / (2.0 * s)  # (C, n) per px
+        gy = (Fr[:, iv + 1, iu] - Fr[:, iv - 1, iu]) / (2.0 * s)
+        e = Fr[:, iv, iu] - Fq[:, iv, iu]  # (C, n)
+        r2 = np.einsum("cn,cn->n", e, e)
         w = 1.0 / (1.0 + r2 / (np.median(r2) + 1e-12))  # Cauchy, scale: the median residual
-        sw = np.sqrt(w)
-        Gw = (G * sw[:, None, None]).reshape(-1, 6)
-        H += Gw.T @ Gw
-        g += Gw.T @ (e * sw[:, None]).reshape(-1)
+        # A cell's rows G = g_x J_u + g_y J_v (C, 6) enter only through its 2x2 structure tensor
+        # S = [g_x g_y]^T [g_x g_y] and [g_x.e, g_y.e]: H = sum w J^T S J, g = sum w J^T (g.e).
+        S = np.empty((len(iv), 2, 2))
+        S[:, 0, 0] = np.einsum("cn,cn->n", gx, gx)
+        S[:, 0, 1] = S[:, 1, 0] = np.einsum("cn,cn->n", gx, gy)
+        S[:, 1, 1] = np.einsum("cn,cn->n", gy, gy)
+        b = np.stack([np.einsum("cn,cn->n", gx, e), np.einsum("cn,cn->n", gy, e)], axis=1)  # (n, 2)
+        Jw = J * w[:, None, None]
+        H += np.einsum("nki,nkl,nlj->ij", Jw, S, J, optimize=True)
+        g += np.einsum("nki,nk->i", Jw, b)
         M += np.einsum("nki,nkj->ij", J, J)
         wr2 += float(np.sum(w * r2))
         n_all += len(iv)
@@ -91,7 +96,9 @@ def _step(best: dict, query: dict, cam: Camera, strides: dict[str, int], T0: np.
           lam: float) -> tuple[np.ndarray, float] | None:
     """The damped Gauss-Newton step from ``best`` (its features, depth and mask) and the image
     motion (px, rms over the cells) it makes; None when too few cells constrain it."""
-    H, g, sc, M, n = _normal_equations(best["feats"], query, best["depth"], best["mask"], best["pose"], cam, strides)
+    if "system" not in best:  # the linearisation at best: reused by its damped retries and its step left
+        best["system"] = _normal_equations(best["feats"], query, best["depth"], best["mask"], best["pose"], cam, strides)
+    H, g, sc, M, n = best["system"]
     if n < _MIN_CELLS:
         return None
     rp = pose_residuals(best["pose"], T0)
