@@ -8,7 +8,8 @@ render's depth) times the features' image gradient; and take a damped Gauss-Newt
 the robust (Cauchy) feature residual to the query, with the start uncertainty as a weak prior.
 A step that raises the score is taken back and the damping grows (Levenberg-Marquardt). Each
 stage runs one level (plus its ``extra_levels``) at its resolution, deep to shallow, for at most
-``steps`` steps; a start stops early once its step moves the image less than ``stop_spread_px``.
+``steps`` steps; a start stops early (after ``min_steps`` renders) once the next step it would take,
+accepted or damped after a rejection, moves the image less than ``stop_spread_px``.
 
 Several starts run side by side, rendered in one batch per step: the start itself and starts
 that move the first stage's image by its ``start_spread_px``. A minimum that draws them
@@ -161,7 +162,6 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
         lam = [1e-3] * B
         bests = [{} for _ in range(B)]
         pending = list(poses)
-        moved = [float("inf")] * B  # image motion of the step that led to each pending pose
         active = list(range(B))
         accepted = [0] * B
         steps = 0
@@ -191,8 +191,6 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
                                     "mask": out.mask[j]}
                     lam[k] = max(lam[k] / 10.0, 1e-6)
                     accepted[k] += 1
-                    if accepted[k] > 1 and moved[k] < st.stop_spread_px and steps >= st.min_steps:
-                        continue  # settled
                 else:
                     lam[k] *= 10.0  # the step raised the score: take it back, damp more
                 if lam[k] > 1e3:
@@ -200,9 +198,9 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
                 t3 = time.perf_counter()
                 step = _step(b, query_np, cam, strides, T0, prior_info, lam[k])
                 ref._t["score"] += time.perf_counter() - t3
-                if step is None:
-                    continue
-                pending[k], moved[k] = apply_residuals(b["pose"], step[0]), step[1]
+                if step is None or (step[1] < st.stop_spread_px and steps >= st.min_steps):
+                    continue  # settled: its next step would move the image less than stop_spread_px
+                pending[k] = apply_residuals(b["pose"], step[0])
                 still.append(k)
             active = still
             if any(bests):
