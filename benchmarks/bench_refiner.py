@@ -5,7 +5,8 @@ Scenes: the synthetic street and room (``mcloc make-scene``, queries from exactl
 the SUN3D fragment fused by ``mesh-from-rgbd`` at 1 cm voxels without simplification (a few
 hundred thousand triangles; fused once into ``--work``, shared with ``bench_render.py``), its
 10 held-out frames from exactly 0.3 m / 10 deg without prior covariance (recall at (5 cm,
-5 deg) / (10 cm, 5 deg)). Per scene: median translation and rotation error before and after,
+5 deg) / (10 cm, 5 deg)); ``sun3d_track``: the same frames from exactly 5 cm / 1 deg, a tracking
+frame's start (for ``--preset tracking`` or ``align``; issue 8's tracking bar). Per scene: median translation and rotation error before and after,
 recall, time per query, steps run per query, and the time per candidate split into render,
 features, score and the rest. It also measures, in the same run, one render plus one feature
 pass per candidate in isolation (same batch sizes, resolutions and levels as the preset's
@@ -13,7 +14,7 @@ stages) and prints the ratio of the refiner's cost per candidate to it. ``--no-e
 runs every stage to its full step budget (``stop_spread_px`` 0), for the accuracy with and
 without the early stop.
 
-    python benchmarks/bench_refiner.py [--scenes street room sun3d] [--n 20] [--preset standalone]
+    python benchmarks/bench_refiner.py [--scenes street room sun3d sun3d_track] [--n 20] [--preset standalone]
         [--device cpu] [--renderer batched|pyrender] [--no-early-stop] [--work runs/bench_render]
 """
 from __future__ import annotations
@@ -36,19 +37,25 @@ from mcloc_ros.queries import load_image, load_queries
 from mcloc_ros.refiner import Localizer, resize_image
 
 
+def _renders_per_beam(conf, st) -> int:
+    """Renders per beam and step: its candidates; one (with depth) per start for ``align``."""
+    return 1 if conf.optimizer == "align" else st.candidates_per_beam
+
+
 def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -> float:
     """Seconds per candidate of one render plus one feature pass, weighted like the preset."""
     r = loc.refiner
     total, count = 0.0, 0
     for si, st in enumerate(conf.stages):
         cam = camera.with_short_side(st.short_side_px)
-        n = conf.stage_beams(si) * st.candidates_per_beam
+        n = conf.stage_beams(si) * _renders_per_beam(conf, st)
         poses = invert_pose(np.broadcast_to(pose, (n, 4, 4)).copy())
         r.extractor.extract_levels(resize_image(image, cam.width, cam.height)[None], st.levels)  # warm-up
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            out = r.renderer.render(poses, cam, max_triangles_per_px=st.map_triangles_per_px or None)
+            out = r.renderer.render(poses, cam, depth=conf.optimizer == "align",
+                                    max_triangles_per_px=st.map_triangles_per_px or None)
             r.extractor.extract_levels(out.rgb, st.levels)
             times.append((time.perf_counter() - t0) / n)
         total += float(np.median(times)) * n * st.steps
@@ -58,18 +65,23 @@ def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -
 
 SYNTHETIC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0))
 REAL_THRESHOLDS = ((0.05, 5.0), (0.10, 5.0))
+# The real mesh's scenes: its held-out frames from exactly (m, deg) without prior covariance;
+# sun3d_track is a tracking frame's start (odometry-like), for the tracking presets.
+REAL_STARTS = {"sun3d": (0.3, 10.0), "sun3d_track": (0.05, 1.0)}
+SCENES = ("street", "room") + tuple(REAL_STARTS)
 
 
 def scene_queries(kind: str, n: int, workdir: Path, work: Path, sun3d_dir: Path, seed: int):
     """(mesh path, queries, recall thresholds) of a scene: synthetic ones are made in
     ``workdir``; the real one's mesh and queries are kept in ``work`` between runs."""
-    if kind == "sun3d":
+    if kind in REAL_STARTS:
         from mcloc_ros.tools.make_queries import main as make_queries
 
         mesh, _ = sun3d_mesh(work, sun3d_dir)
-        qdir = work / "sun3d" / "q_0.3_10_nc"
+        trans_m, rot_deg = REAL_STARTS[kind]
+        qdir = work / "sun3d" / f"q_{trans_m:g}_{rot_deg:g}_nc"
         if not (qdir / "queries.json").is_file():
-            make_queries(None, str(mesh) + ".json", qdir, trans_m=0.3, rot_deg=10.0, seed=seed,
+            make_queries(None, str(mesh) + ".json", qdir, trans_m=trans_m, rot_deg=rot_deg, seed=seed,
                          with_prior_covariance=False, progress=False)
         return mesh, load_queries(qdir / "queries.json")[:n], REAL_THRESHOLDS
     from mcloc_ros.scenes import make_scene
@@ -100,7 +112,7 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
         rows.append({"t0": float(t0), "r0": float(r0), "t1": float(t1), "r1": float(r1),
                      "converged": res.converged, "candidates": res.n_candidates, "steps": res.steps,
                      "stage_seconds": [st["seconds"] for st in res.diagnostics["stages"]],
-                     "stage_candidates": [len(st["best_scores"]) * c.candidates_per_beam * st["steps"]
+                     "stage_candidates": [len(st["best_scores"]) * _renders_per_beam(conf, c) * st["steps"]
                                           for st, c in zip(res.diagnostics["stages"], conf.stages)],
                      **res.timings})
     q0 = queries[0]
@@ -156,7 +168,7 @@ def print_report(r: dict) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenes", nargs="+", default=["street", "room", "sun3d"], choices=["street", "room", "sun3d"])
+    p.add_argument("--scenes", nargs="+", default=["street", "room", "sun3d"], choices=SCENES)
     p.add_argument("--n", type=int, default=20)
     p.add_argument("--preset", default="standalone")
     p.add_argument("--device", default="cpu")
