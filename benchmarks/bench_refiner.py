@@ -5,8 +5,9 @@ Scenes: the synthetic street and room (``mcloc make-scene``, queries from exactl
 the SUN3D fragment fused by ``mesh-from-rgbd`` at 1 cm voxels without simplification (a few
 hundred thousand triangles; fused once into ``--work``, shared with ``bench_render.py``), its
 10 held-out frames from exactly 0.3 m / 10 deg without prior covariance (recall at (5 cm,
-5 deg) / (10 cm, 5 deg)); ``sun3d_track``: the same frames from exactly 5 cm / 1 deg, a tracking
-frame's start (for ``--preset tracking`` or ``align``; issue 8's tracking bar). Per scene: median translation and rotation error before and after,
+5 deg) / (10 cm, 5 deg)); ``sun3d_track``: the same frames from exactly 5 cm / 1 deg, a
+tracking frame's start (for ``--preset tracking`` or ``align``; issue 8's tracking bar). Per
+scene: median translation and rotation error before and after,
 recall, time per query, steps run per query, and the time per candidate split into render,
 features, score and the rest. It also measures, in the same run, one render plus one feature
 pass per candidate in isolation (same batch sizes, resolutions and levels as the preset's
