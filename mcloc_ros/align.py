@@ -113,6 +113,12 @@ def _step(best: dict, query: dict, cam: Camera, strides: dict[str, int], T0: np.
     return d, float(np.sqrt(max(d @ M @ d, 0.0)))
 
 
+def _view(scores: np.ndarray, feats: dict, out: Any, j: int, pose: np.ndarray) -> dict[str, Any]:
+    """View ``j`` of a rendered batch as a start's candidate: its score, pose, features, depth, mask."""
+    return {"score": float(scores[j]), "pose": pose, "feats": {lv: f[j:j + 1] for lv, f in feats.items()},
+            "depth": out.depth[j], "mask": out.mask[j]}
+
+
 def _starts(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, spread_px: float, cam: Camera,
             rng: np.random.Generator) -> list[np.ndarray]:
     """``T0`` and ``n - 1`` starts about it: directions drawn from the start uncertainty, each
@@ -153,6 +159,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
     steps_run = 0
     bests: list[dict[str, Any]] = []
     lefts: list[float] = []
+    initial = float("nan")  # T0's score at the last stage
     for si, st in enumerate(conf.stages):
         ref._check_cancel()
         t_stage = time.perf_counter()
@@ -165,30 +172,40 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
         active = list(range(B))
         accepted = [0] * B
         steps = 0
+        last = si == len(conf.stages) - 1
         while active and steps < st.steps:
             if steps:
                 ref._check_cancel()
+            # The last stage's first render also scores the prior T0 (after the first stage, which
+            # starts there): the initial score of the result, and start 0 resumes from T0 where it
+            # scores better than the pose handed over (the deeper levels can pull a start off a
+            # pose that the last level prefers, e.g. one that already was right).
+            with_T0 = last and si > 0 and steps == 0
+            batch = [pending[k] for k in active] + ([T0] if with_T0 else [])
             t0 = time.perf_counter()
-            out = ref.renderer.render(invert_pose(np.stack([pending[k] for k in active])), cam, depth=True,
+            out = ref.renderer.render(invert_pose(np.stack(batch)), cam, depth=True,
                                       max_triangles_per_px=st.map_triangles_per_px or None)
             t1 = time.perf_counter()
             feats = ref.extractor.extract_levels(out.rgb, tuple(query))
             t2 = time.perf_counter()
             ref._t["render"] += t1 - t0
             ref._t["features"] += t2 - t1
-            ref._n += len(active)
-            steps += 1
+            ref._n += len(batch)
             scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
+            if last and steps == 0:
+                initial = float(scores[-1] if with_T0 else scores[0])  # stage 0 renders T0 first (_starts)
+            steps += 1
             still = []
             for j, k in enumerate(active):
-                fk = {lv: f[j:j + 1] for lv, f in feats.items()}
-                score = float(scores[j])
+                cand = _view(scores, feats, out, j, pending[k])
+                if with_T0 and k == active[0] and np.isfinite(initial) and not initial >= cand["score"]:
+                    cand = _view(scores, feats, out, len(batch) - 1, T0)
+                score = cand["score"]
                 if not np.isfinite(score):
                     continue
                 b = bests[k]
                 if not b or score <= b["score"]:
-                    bests[k] = b = {"score": score, "pose": pending[k], "feats": fk, "depth": out.depth[j],
-                                    "mask": out.mask[j]}
+                    bests[k] = b = cand
                     lam[k] = max(lam[k] / 10.0, 1e-6)
                     accepted[k] += 1
                 else:
@@ -221,8 +238,6 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
                        "accepted": accepted, "left_px": [round(v, 4) if np.isfinite(v) else None for v in lefts],
                        "best_scores": [round(b["score"], 5) for b in bests],
                        "seconds": round(time.perf_counter() - t_stage, 3)})
-    cam = camera.with_short_side(conf.stages[-1].short_side_px)
-    initial = float(ref._score(T0[None], cam, ref._query_features(image, cam, conf.stages[-1].levels, cache))[0])
     return {"poses": np.stack(poses), "scores": np.array([b["score"] for b in bests]), "left_px": np.array(lefts),
             "initial_score": initial, "depth": [b["depth"] for b in bests], "mask": [b["mask"] for b in bests],
             "stages": stages, "history": history, "steps": steps_run}
