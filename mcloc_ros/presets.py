@@ -8,7 +8,8 @@ Presets (see ALGORITHM.md; noise scales are for a prior of the stated quality an
 rescaled from the prior covariance when one is given):
     standalone  prior from image retrieval (metres, tens of degrees): deep -> mid -> fine.
     tracking    prior from odometry (centimetres to decimetres): mid -> fine, few steps.
-    refine      post-processing of a good pose: about 5 fine steps.
+    refine      post-processing of a good pose (up to about 0.1 m / 5 deg): Gauss-Newton as ``align``,
+                with a start uncertainty of 0.1 m / 5 deg.
     align       prior from odometry (centimetres, a degree or two): Gauss-Newton on the features,
                 coarse -> mid -> fine, 3 starts, one render per start and step (``optimizer: align``).
 """
@@ -246,6 +247,25 @@ def _as_bool(key: str, value: Any) -> bool:
     raise ValueError(f"{key}: expected a boolean, got {value!r}")
 
 
+# Odometry-like priors (a few cm, a degree or two) solved for instead of searched: Gauss-
+# Newton on the features, one render per start and step, deep to shallow; 22 steps of 3
+# starts against the tracking preset's several hundred candidates, at about its accuracy
+# from 5 cm / 1 deg (docs/RESULTS.md). Converged needs 2 of the 3 starts to meet and the
+# step still left at the result to move the image by less than converge_spread_px. Only for
+# frames with odometry: from a constant-velocity prediction (decimetres off) it settled in
+# wrong minima that drew all three starts, flagged converged, on the real TUM bag; the
+# tracker runs the beams of the tracking preset for such frames.
+_ALIGN = RefinerConf(
+    optimizer="align",
+    stages=(
+        StageConf(steps=6, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1, start_spread_px=8.0),
+        StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1),
+        StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
+    ),
+    beams=3, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
+    converge_spread_px=1.0, ridge_probes=0, min_agree=2,
+)
+
 PRESETS: dict[str, RefinerConf] = {
     # Prior from image retrieval: decimetres to a metre, up to tens of degrees off. Deep
     # features first for a wide basin, then mid, then fine at twice the working resolution.
@@ -277,39 +297,16 @@ PRESETS: dict[str, RefinerConf] = {
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     ),
     # Post-processing of a good pose (a structure-based localizer, a tracked pose): up to about
-    # 0.1 m / 5 deg off. At 6 + 6 steps and 2.5 deg none of 8 TUM queries from 0.1 m / 5 deg
-    # converged (the noise was still growing). Two beams, not one: a single beam cannot see a
-    # second minimum as good as its own (the ambiguity check), and with one TUM ended 20.9 cm
-    # off, farther than it started, flagged converged; with two, TUM from 0.1 m / 5 deg went
-    # from 2.9 to 1.7 cm (none converged farther) and SUN3D from 4.3 to 3.6 cm, for twice the
-    # candidates (docs/RESULTS.md).
-    "refine": RefinerConf(
-        stages=(
-            StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
-                      min_steps=3, stop_spread_px=0.75),
-            StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
-                      min_steps=3, stop_spread_px=0.75),
-        ),
-        beams=2, default_trans_std_m=0.1, default_vert_std_m=0.05, default_rot_std_deg=5.0,
-    ),
-    # Odometry-like priors (a few cm, a degree or two) solved for instead of searched: Gauss-
-    # Newton on the features, one render per start and step, deep to shallow; 22 steps of 3
-    # starts against the tracking preset's several hundred candidates, at about its accuracy
-    # from 5 cm / 1 deg (docs/RESULTS.md). Converged needs 2 of the 3 starts to meet and the
-    # step still left at the result to move the image by less than converge_spread_px. Only for
-    # frames with odometry: from a constant-velocity prediction (decimetres off) it settled in
-    # wrong minima that drew all three starts, flagged converged, on the real TUM bag; the
-    # tracker runs the beams of the tracking preset for such frames.
-    "align": RefinerConf(
-        optimizer="align",
-        stages=(
-            StageConf(steps=6, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1, start_spread_px=8.0),
-            StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1),
-            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
-        ),
-        beams=3, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
-        converge_spread_px=1.0, ridge_probes=0, min_agree=2,
-    ),
+    # 0.1 m / 5 deg off, solved for like ``align`` (Gauss-Newton on the features, 3 starts), with
+    # this start uncertainty. From exactly 0.1 m / 5 deg without prior covariance the beam search
+    # it replaced (2 beams, 15 + 15 steps of 12 candidates) ended TUM at 1.7 cm / 0.51 deg (13 of
+    # 18 converged), SUN3D at 3.6 cm / 0.81 deg (7 of 10), the synthetic street at 12.1 cm and the
+    # room at 6.5 cm (9 of 20 farther than they started); Gauss-Newton at 1.4 cm / 0.36 deg (18
+    # converged, 16 inside their 95 % ellipsoid), 2.3 cm / 0.70 deg (10, 10), 0.1 cm and 0.4 cm,
+    # none farther, in a tenth of the time (docs/RESULTS.md). Like ``align``, not for starts
+    # decimetres off.
+    "refine": dataclasses.replace(_ALIGN, default_vert_std_m=0.05, default_rot_std_deg=5.0),
+    "align": _ALIGN,
 }
 
 

@@ -20,7 +20,7 @@ def room(tmp_path_factory):
 def test_refine_writes_the_documented_results_file(room, tmp_path):
     out = tmp_path / "results.json"
     args = ["refine", "--mesh", str(room / "mesh.glb"), "--queries", str(room / "queries.json"), "--out", str(out),
-            "--preset", "refine", "--set", "stages.0.steps=3", "--set", "stages.1.steps=3"]
+            "--preset", "refine", "--set", "stages.0.steps=3", "--set", "stages.1.steps=3", "--set", "stages.2.steps=3"]
     assert cli.main(args) == 0
     data = json.loads(out.read_text())
     assert data["preset"] == "refine" and data["config"]["stages.0.steps"] == 3
@@ -35,7 +35,7 @@ def test_refine_writes_the_documented_results_file(room, tmp_path):
         C = np.array(r["covariance"]).reshape(6, 6)
         np.testing.assert_allclose(C, C.T)
         assert np.linalg.eigvalsh(C).min() > 0
-        assert isinstance(r["converged"], bool) and r["steps"] == 6 and r["seconds"] > 0  # 3 + 3: min_steps is 3
+        assert isinstance(r["converged"], bool) and r["steps"] == 9 and r["seconds"] > 0  # 3 + 3 + 3: min_steps is 3
         assert set(r["timings"]) == {"render", "features", "score", "other", "total"}
         t, rot = pose_errors(refined, q.gt_world_from_cam)
         assert r["errors"]["trans_m"] == pytest.approx(float(t))
