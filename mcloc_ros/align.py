@@ -97,12 +97,13 @@ def _step(best: dict, query: dict, cam: Camera, strides: dict[str, int], T0: np.
           lam: float) -> tuple[np.ndarray, float] | None:
     """The damped Gauss-Newton step from ``best`` (its features, depth and mask) and the image
     motion (px, rms over the cells) it makes; None when too few cells constrain it."""
-    if "system" not in best:  # the linearisation at best: reused by its damped retries and its step left
-        best["system"] = _normal_equations(best["feats"], query, best["depth"], best["mask"], best["pose"], cam, strides)
-    H, g, sc, M, n = best["system"]
+    if "system" not in best:  # the linearisation at best and its offset from the prior: reused by its
+        # damped retries and its step left
+        best["system"] = (*_normal_equations(best["feats"], query, best["depth"], best["mask"], best["pose"], cam,
+                                             strides), pose_residuals(best["pose"], T0))
+    H, g, sc, M, n, rp = best["system"]
     if n < _MIN_CELLS:
         return None
-    rp = pose_residuals(best["pose"], T0)
     Hp = prior_info * max(sc, 1e-12)  # the prior weighs as much as one cell's residual
     try:
         d = np.linalg.solve(H + Hp + lam * np.diag(np.diag(H)), g - Hp @ rp)
