@@ -38,9 +38,15 @@ from mcloc_ros.queries import load_image, load_queries
 from mcloc_ros.refiner import Localizer, resize_image
 
 
-def _renders_per_beam(conf, st) -> int:
-    """Renders per beam and step: its candidates; one (with depth) per start for ``align``."""
-    return 1 if conf.optimizer == "align" else st.candidates_per_beam
+def _solved(conf, si: int) -> bool:
+    """Whether stage ``si`` solves by Gauss-Newton (``optimizer: align``, or among ``align_stages``)."""
+    return conf.optimizer == "align" or si >= len(conf.stages) - conf.align_stages
+
+
+def _renders_per_beam(conf, si: int) -> int:
+    """Renders per beam and step of stage ``si``: its candidates; one (with depth) per start where
+    it solves by Gauss-Newton."""
+    return 1 if _solved(conf, si) else conf.stages[si].candidates_per_beam
 
 
 def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -> float:
@@ -49,13 +55,13 @@ def isolated_cost(loc: Localizer, image, camera, pose, conf, repeats: int = 3) -
     total, count = 0.0, 0
     for si, st in enumerate(conf.stages):
         cam = camera.with_short_side(st.short_side_px)
-        n = conf.stage_beams(si) * _renders_per_beam(conf, st)
+        n = conf.stage_beams(si) * _renders_per_beam(conf, si)
         poses = invert_pose(np.broadcast_to(pose, (n, 4, 4)).copy())
         r.extractor.extract_levels(resize_image(image, cam.width, cam.height)[None], st.levels)  # warm-up
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            out = r.renderer.render(poses, cam, depth=conf.optimizer == "align",
+            out = r.renderer.render(poses, cam, depth=_solved(conf, si),
                                     max_triangles_per_px=st.map_triangles_per_px or None)
             r.extractor.extract_levels(out.rgb, st.levels)
             times.append((time.perf_counter() - t0) / n)
@@ -113,8 +119,8 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
         rows.append({"t0": float(t0), "r0": float(r0), "t1": float(t1), "r1": float(r1),
                      "converged": res.converged, "candidates": res.n_candidates, "steps": res.steps,
                      "stage_seconds": [st["seconds"] for st in res.diagnostics["stages"]],
-                     "stage_candidates": [len(st["best_scores"]) * _renders_per_beam(conf, c) * st["steps"]
-                                          for st, c in zip(res.diagnostics["stages"], conf.stages)],
+                     "stage_candidates": [len(st["best_scores"]) * _renders_per_beam(conf, si) * st["steps"]
+                                          for si, st in enumerate(res.diagnostics["stages"])],
                      **res.timings})
     q0 = queries[0]
     iso = isolated_cost(loc, load_image(q0.image, q0.camera), q0.camera, q0.gt_world_from_cam, conf)

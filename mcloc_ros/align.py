@@ -140,20 +140,29 @@ def _starts(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, sprea
 
 
 def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, conf: "RefinerConf",
-          start_cov: np.ndarray, cache: dict, rng: np.random.Generator) -> dict[str, Any]:
+          start_cov: np.ndarray, cache: dict, rng: np.random.Generator, starts: list[np.ndarray] | None = None,
+          stages: tuple | None = None, score_prior: bool = True) -> dict[str, Any]:
     """Align ``T0`` (4, 4) to ``image`` over ``conf.stages`` from ``conf.total_beams`` starts (``T0``
     and starts that move the first stage's image by its ``start_spread_px``), rendered together
     in one batch per step; ``start_cov`` (6, 6): the start uncertainty (the prior). Each start
-    is a beam of the judge: where they meet, the minimum attracts them. Returns per beam the
-    best pose, its score and the undamped step still left there (its image motion, px: about 0
-    at a minimum), all at the last stage; the initial pose's score there; the render's depth
-    and mask at each best pose (last stage); every stage's diagnostics and the steps run."""
+    is a beam of the judge: where they meet, the minimum attracts them. ``starts`` and
+    ``stages``, when given, replace those (the beams' last stages, ``align_stages``: their best
+    poses); the last stage's first batch then scores T0 too, unless not ``score_prior``.
+    Returns per beam the best pose, its score and the undamped step still left there (its
+    image motion, px: about 0 at a minimum), all at the last stage; the initial pose's score
+    there; the render's depth and mask at each best pose (last stage); every stage's
+    diagnostics and the steps run."""
     T0 = np.asarray(T0, dtype=float)
     prior_info = np.linalg.inv(0.5 * (start_cov + start_cov.T))
-    strides = {lv: ref.extractor.stride(lv) for st in conf.stages for lv in st.levels}
-    st0 = conf.stages[0]
-    poses = _starts(ref, T0, start_cov, conf.total_beams, float(st0.start_spread_px),
-                    camera.with_short_side(st0.short_side_px), rng)
+    stages_in = tuple(conf.stages if stages is None else stages)
+    strides = {lv: ref.extractor.stride(lv) for st in stages_in for lv in st.levels}
+    st0 = stages_in[0]
+    if starts is None:
+        poses = _starts(ref, T0, start_cov, conf.total_beams, float(st0.start_spread_px),
+                        camera.with_short_side(st0.short_side_px), rng)
+    else:
+        poses = [np.asarray(p, dtype=float) for p in starts]
+    handed = starts is not None  # the first stage starts from poses handed over, not from T0
     B = len(poses)
     stages: list[dict[str, Any]] = []
     history: list[float] = []
@@ -161,7 +170,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
     bests: list[dict[str, Any]] = []
     lefts: list[float] = []
     initial = float("nan")  # T0's score at the last stage
-    for si, st in enumerate(conf.stages):
+    for si, st in enumerate(stages_in):
         ref._check_cancel()
         t_stage = time.perf_counter()
         cam = camera.with_short_side(st.short_side_px)
@@ -173,7 +182,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
         active = list(range(B))
         accepted = [0] * B
         steps = 0
-        last = si == len(conf.stages) - 1
+        last = si == len(stages_in) - 1
         while active and steps < st.steps:
             if steps:
                 ref._check_cancel()
@@ -181,7 +190,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
             # starts there): the initial score of the result, and start 0 resumes from T0 where it
             # scores better than the pose handed over (the deeper levels can pull a start off a
             # pose that the last level prefers, e.g. one that already was right).
-            with_T0 = last and si > 0 and steps == 0
+            with_T0 = last and (si > 0 or handed) and score_prior and steps == 0
             batch = [pending[k] for k in active] + ([T0] if with_T0 else [])
             t0 = time.perf_counter()
             out = ref.renderer.render(invert_pose(np.stack(batch)), cam, depth=True,
@@ -193,7 +202,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
             ref._t["features"] += t2 - t1
             ref._n += len(batch)
             scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
-            if last and steps == 0:
+            if last and steps == 0 and (with_T0 or not handed):
                 initial = float(scores[-1] if with_T0 else scores[0])  # stage 0 renders T0 first (_starts)
             steps += 1
             still = []

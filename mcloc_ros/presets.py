@@ -6,7 +6,8 @@ Every setting is a field of a frozen dataclass with its unit in the name; ``to_f
 
 Presets (see ALGORITHM.md; noise scales are for a prior of the stated quality and are
 rescaled from the prior covariance when one is given):
-    standalone  prior from image retrieval (metres, tens of degrees): deep -> mid -> fine.
+    standalone  prior from image retrieval (metres, tens of degrees): deep -> mid -> fine, then
+                Gauss-Newton from the fine beams' poses.
     tracking    prior from odometry (centimetres to decimetres): mid -> fine, few steps.
     refine      post-processing of a good pose (up to about 0.1 m / 5 deg): Gauss-Newton as ``align``,
                 with a start uncertainty of 0.1 m / 5 deg.
@@ -102,6 +103,10 @@ class RefinerConf:
                                       # basin (align.py: total_beams starts; stage 0's start_spread_px places the
                                       # extra starts, a stage's stop_spread_px is the step's image motion that ends
                                       # it; candidates and the beams' noise settings do not apply)
+    align_stages: int = 0             # with optimizer beams: the last this many stages solve for the pose by Gauss-
+                                      # Newton from each beam's best pose instead of searching on (as optimizer
+                                      # align: a stage's steps, min_steps and stop_spread_px read as there;
+                                      # candidates and noise settings do not apply); 0: the beams search throughout
     beams: int = 3                    # independent beams (multi-hypothesis)
     default_trans_std_m: float = 0.5  # start uncertainty without a prior covariance (per horizontal axis)
     default_vert_std_m: float = 0.1   # ... along the up axis
@@ -113,7 +118,8 @@ class RefinerConf:
                                       # cap on the first stage's starting noise, in px of image motion at its
                                       # resolution (0: uncapped, the start uncertainty's width); the success rule
                                       # widens capped noise from there ("": one uncapped group)
-    last_stage_beams: int = 0         # beams carried into the last stage: those with the lowest scores (0: all)
+    last_stage_beams: int = 0         # beams carried into the last stage the beams search (and the solved stages after
+                                      # it): those with the lowest scores (0: all)
     step_damping: float = 0.5         # damping of the noise's success-rule adaptation (smaller: faster)
     search_gate_chi2: float = 0.0     # candidates beyond this Mahalanobis distance^2 from the start under the
                                       # start uncertainty are not scored (0: no gate; 22.46: 99.9 % of 6 dof)
@@ -153,6 +159,12 @@ class RefinerConf:
                 raise ConfError(f"{name}: must be a finite value > 0, got {v!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ConfError(f"optimizer: {self.optimizer!r} is not one of {', '.join(OPTIMIZERS)}")
+        if int(self.align_stages) != self.align_stages or not 0 <= self.align_stages < len(self.stages):
+            raise ConfError(f"align_stages: must be an integer in [0, {len(self.stages) - 1}] (stages less one: the "
+                            f"first stage searches), got {self.align_stages!r}")
+        if self.align_stages and self.optimizer != "beams":
+            raise ConfError(f"align_stages: {self.align_stages} needs optimizer beams (whose stages hand it their "
+                            f"poses), got optimizer {self.optimizer!r}")
         self.start_caps()  # raises on a bad list
         if self.last_stage_beams < 0:
             raise ConfError(f"last_stage_beams: must be >= 0, got {self.last_stage_beams!r}")
@@ -194,10 +206,12 @@ class RefinerConf:
         return self.beams * len(self.start_caps())
 
     def stage_beams(self, i: int) -> int:
-        """Beams that search in stage ``i``: all of them, except that the last stage (of two or
-        more) keeps ``last_stage_beams`` when that is fewer."""
+        """Beams that search in stage ``i``: all of them, except that the last stage the beams
+        search (of two or more; the last but ``align_stages``) and the stages solved after it keep
+        ``last_stage_beams`` when that is fewer."""
         n = self.total_beams
-        if i == len(self.stages) - 1 and i > 0 and 0 < self.last_stage_beams < n:
+        last = len(self.stages) - 1 - self.align_stages
+        if i >= last and last > 0 and 0 < self.last_stage_beams < n:
             return self.last_stage_beams
         return n
 
@@ -277,12 +291,19 @@ PRESETS: dict[str, RefinerConf] = {
                       widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, image_shaped_beams=2),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
+            # Then Gauss-Newton from each fine beam's best pose (align_stages): the beams' noise
+            # settles about a minimum, the solver goes down into it. From 0.3 m / 10 deg every real
+            # query ended at the same or a lower score, SUN3D 3.2 -> 2.0 cm, TUM 1.0 -> 1.1 cm /
+            # 0.47 -> 0.41 deg, for 2-5 s a query. Solving instead of the fine beams (or the mid
+            # ones too) ended most TUM queries at higher scores: Gauss-Newton stops in the fine
+            # score's ripples that the beams' noise steps over (docs/RESULTS.md).
+            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
         ),
         # A portfolio of start widths: 3 beams at the start uncertainty's width and 3 whose noise
         # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image); the
         # 3 lowest scores go on to the fine stage. Narrow starts land TUM from 0.3 m / 10 deg,
         # wide ones SUN3D from 1 m / 30 deg; neither width alone did both (docs/RESULTS.md).
-        beams=3, start_caps_px="0,24", last_stage_beams=3,
+        beams=3, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
     # the search was still descending when its budget ended (synthetic room from 0.1 m / 2 deg:

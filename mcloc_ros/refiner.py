@@ -203,33 +203,33 @@ class Refiner:
         self._t["render"] += time.perf_counter() - t0
         return [image_motion_information(T, out.depth[k], out.mask[k], cam.K) for k, T in enumerate(world_from_cam)]
 
-    def _ridges(self, conf: RefinerConf, beams: list[ESBeam], w: int, cam: Camera, query: dict, detail: float,
-                tol: float, info: np.ndarray, scale: np.ndarray, depth_m: float) -> np.ndarray:
-        """(B,) per beam whose score is within ``tol`` of the winner ``w``'s and that ended outside
+    def _ridges(self, conf: RefinerConf, poses: np.ndarray, scores: np.ndarray, w: int, cam: Camera, query: dict,
+                detail: float, tol: float, info: np.ndarray, scale: np.ndarray, depth_m: float) -> np.ndarray:
+        """(B,) per beam (best ``poses`` (B, 4, 4), their ``scores``) whose score is within ``tol`` of
+        the winner ``w``'s and that ended outside
         the winner's 99 % ellipsoid, the highest score of ``conf.ridge_probes`` poses evenly spaced
         on the straight path (pose residuals) between the two, above the worse of the two ends:
         about 0 or below where one valley joins them, a ridge's height where two minima are apart.
         The ellipsoid is the one :func:`judge` reads (:func:`result_covariance` of the image-motion
         information ``info`` at the winner, ``scale``, ``cam.fx`` and ``depth_m``): a beam inside it
         agrees whatever its ridge, so it is not probed. nan for the winner and the beams not probed."""
-        out = np.full(len(beams), np.nan)
+        out = np.full(len(poses), np.nan)
         n = int(conf.ridge_probes)
-        win = beams[w]
-        near = [i for i, b in enumerate(beams) if i != w and b.best_score - win.best_score <= tol]
+        win, win_score = poses[w], float(scores[w])
+        near = [i for i in range(len(poses)) if i != w and scores[i] - win_score <= tol]
         if n <= 0 or not near:
             return out
         _, d2s = result_covariance(conf, np.asarray(info, dtype=float), np.asarray(scale, dtype=float),
-                                   float(cam.fx), float(depth_m), win.best_pose, [beams[i].best_pose for i in near])
+                                   float(cam.fx), float(depth_m), win, [poses[i] for i in near])
         near = [i for i, d2 in zip(near, d2s) if d2 > _CHI2_6DOF_99]
         if not near:
             return out
         ts = np.arange(1, n + 1) / (n + 1)
-        probes = np.concatenate([apply_residuals(win.best_pose, ts[:, None] * pose_residuals(beams[i].best_pose,
-                                                                                          win.best_pose)[None])
+        probes = np.concatenate([apply_residuals(win, ts[:, None] * pose_residuals(poses[i], win)[None])
                                  for i in near])
         s = self._score(probes, cam, query, detail).reshape(len(near), n)
         for k, i in enumerate(near):
-            out[i] = float(s[k].max() - max(win.best_score, beams[i].best_score))
+            out[i] = float(s[k].max() - max(win_score, float(scores[i])))
         return out
 
     # -- main loop ----------------------------------------------------------------------
@@ -291,6 +291,11 @@ class Refiner:
 
         for si, st in enumerate(conf.stages):
             self._check_cancel()
+            if si == len(conf.stages) - conf.align_stages:
+                return self._align_stages(image, camera, T0, conf, si, beams, scale, corr * np.outer(scale, scale),
+                                          gate_inv, t_start, cache, rng,
+                                          {"stages": stages, "history": history, "steps": steps_run,
+                                           "gated": gated, "depth_m": depth_m})
             t_stage = time.perf_counter()
             kept = None
             n_search = conf.stage_beams(si)
@@ -373,7 +378,8 @@ class Refiner:
         info, coverage = self._image_info(beams[w].best_pose[None], cam)[0]
         finite = cs[w][np.isfinite(cs[w])]
         last_median = float(np.median(finite)) if len(finite) else float("nan")
-        ridges = self._ridges(conf, beams, w, cam, query, conf.stages[-1].map_triangles_per_px,
+        ridges = self._ridges(conf, np.stack([b.best_pose for b in beams]), np.array([b.best_score for b in beams]),
+                              w, cam, query, conf.stages[-1].map_triangles_per_px,
                               score_tolerance(conf, beams[w].best_score, last_median), info, scale, depth_m)
         inputs = JudgeInputs(
             poses=np.stack([b.best_pose for b in beams]), scores=np.array([b.best_score for b in beams]),
@@ -409,21 +415,62 @@ class Refiner:
 
         out = align(self, image, camera, T0, conf, start_cov, cache, rng)
         cam = camera.with_short_side(conf.stages[-1].short_side_px)
+        inputs = self._align_inputs(out, cam, T0, scale, gate_inv)
+        return self._result(conf, inputs, t_start, out["initial_score"], out["steps"], out["history"],
+                            {"stages": out["stages"], "scene_depth_m": inputs.depth_m, "gated": 0,
+                             "optimizer": "align"})
+
+    def _align_stages(self, image: np.ndarray, camera: Camera, T0: np.ndarray, conf: RefinerConf, first: int,
+                      beams: list[ESBeam], scale: np.ndarray, start_cov: np.ndarray, gate_inv: np.ndarray,
+                      t_start: float, cache: dict, rng: np.random.Generator, done: dict[str, Any]) -> RefineResult:
+        """``align_stages``: stages ``first`` to the last solve for the pose by Gauss-Newton
+        (align.py, one stage at a time) from each beam's best pose instead of searching on (the
+        beams the last search stage kept: ``RefinerConf.stage_beams``). Judged like the beams, a
+        beam's "spread" being the step still left at its result, with the ridge probes between
+        results that end apart. ``done``: the beams' stages so far (their diagnostics, history,
+        steps, gated candidates, scene depth)."""
+        from .align import align
+
+        last = len(conf.stages) - 1
+        poses = [b.best_pose for b in beams]
+        stages, history, steps = list(done["stages"]), list(done["history"]), int(done["steps"])
+        for si in range(first, last + 1):
+            self._check_cancel()
+            st = conf.stages[si]
+            out = align(self, image, camera, T0, conf, start_cov, cache, rng, starts=poses, stages=(st,),
+                        score_prior=si == last)
+            poses = list(out["poses"])
+            stages.append(dict(out["stages"][0], optimizer="align"))
+            history += out["history"]
+            steps += out["steps"]
+        st = conf.stages[last]
+        cam = camera.with_short_side(st.short_side_px)
+        inputs = self._align_inputs(out, cam, T0, scale, gate_inv)
+        w = int(np.argmin(inputs.scores))
+        query = self._query_features(image, cam, st.levels, cache)
+        inputs.ridges = self._ridges(conf, inputs.poses, inputs.scores, w, cam, query, st.map_triangles_per_px,
+                                     score_tolerance(conf, float(inputs.scores[w]), float("nan")), inputs.info,
+                                     scale, inputs.depth_m)
+        return self._result(conf, inputs, t_start, out["initial_score"], steps, history,
+                            {"stages": stages, "scene_depth_m": done["depth_m"], "gated": done["gated"]})
+
+    def _align_inputs(self, out: dict[str, Any], cam: Camera, T0: np.ndarray, scale: np.ndarray,
+                      gate_inv: np.ndarray) -> "JudgeInputs":
+        """The judge's inputs from ``align``'s result at the last stage's camera ``cam`` (the image
+        term from the render's depth at the winner); also kept as ``last_trace``."""
         w = int(np.argmin(out["scores"]))
         best = out["poses"][w]
         depth, mask = out["depth"][w], out["mask"][w]
         z = depth[mask & (depth > 0)]
         depth_m = float(np.median(z)) if len(z) else 1.0
         info, coverage = image_motion_information(best, depth, mask, cam.K)
-        inputs = JudgeInputs(
+        self.last_trace = {"window": [], "path": [], "scale": scale, "best": list(out["poses"]),
+                           "best_scores": [float(v) for v in out["scores"]], "depth_m": depth_m, "focal_px": cam.fx}
+        return JudgeInputs(
             poses=out["poses"], scores=out["scores"], winner_spread_px=float(out["left_px"][w]),
             winner_last_median=float("nan"), scale=np.asarray(scale, dtype=float), focal_px=float(cam.fx),
             depth_m=depth_m, info=np.asarray(info, dtype=float), coverage=float(coverage),
             prior_d2=float(_prior_d2(best[None], T0, gate_inv)[0]), ridges=None)
-        self.last_trace = {"window": [], "path": [], "scale": scale, "best": list(out["poses"]),
-                           "best_scores": [float(v) for v in out["scores"]], "depth_m": depth_m, "focal_px": cam.fx}
-        return self._result(conf, inputs, t_start, out["initial_score"], out["steps"], out["history"],
-                            {"stages": out["stages"], "scene_depth_m": depth_m, "gated": 0, "optimizer": "align"})
 
 
 def _restart_lost_beams(beams: list[ESBeam], last_scores: np.ndarray) -> list[int]:

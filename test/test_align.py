@@ -165,3 +165,39 @@ def test_pixel_jacobians_predict_the_motion_of_a_pose_offset():
     np.testing.assert_allclose(np.stack([u, v], 1) + J @ r, uv2, atol=0.02)
     M, cov = image_motion_information(T, np.full((120, 160), 2.0), np.ones((120, 160), bool), K)
     assert cov == 1.0 and np.all(np.linalg.eigvalsh(M) > 0)
+
+
+def test_align_stages_solve_the_last_stages_from_the_beams(street):
+    """``align_stages``: the standalone preset's beams search its coarse, mid and fine stages
+    from 0.3 m / 5 deg off (cut to 6, 4 and 3 steps), and its last stage is solved by
+    Gauss-Newton from the best poses of the beams the fine stage kept (``last_stage_beams``):
+    the result lands near the truth, converged, at one render per start and step there."""
+    localizer, queries = street
+    q = queries[2]
+    start = offset_poses(q.gt_world_from_cam[None], np.random.default_rng(5), 0.3, 5.0)[0]
+    conf = get_preset("standalone").replace_flat({"stages.0.steps": 6, "stages.1.steps": 4, "stages.2.steps": 3})
+    assert conf.align_stages == 1 and [conf.stage_beams(i) for i in range(4)] == [6, 6, 3, 3]
+    res = localizer.refine(load_image(q.image, q.camera), q.camera, start, conf, seed=1)
+    t, r = pose_errors(res.world_from_cam, q.gt_world_from_cam)
+    assert t < 0.03 and r < 0.5, (t, r)
+    assert res.converged, res.reason
+    stages = res.diagnostics["stages"]
+    assert [(s["level"], s.get("optimizer", "beams")) for s in stages] == [
+        ("coarse", "beams"), ("mid", "beams"), ("fine", "beams"), ("fine", "align")]
+    assert len(stages[2]["beams_kept"]) == len(stages[3]["best_scores"]) == len(res.particles) == 3
+    # Gauss-Newton only goes down from the beams' best poses (scored at the same level and size)
+    assert res.score <= min(stages[2]["best_scores"]) + 1e-5
+    assert res.steps == sum(s["steps"] for s in stages)
+    # the beams' candidates (and their best poses scored again at each stage's start), then at
+    # most one render per start and step, the prior's score and the ridge probes
+    beams = 1 + 6 * 12 * (stages[0]["steps"] + stages[1]["steps"]) + 6 + 3 + 1 + 3 * 12 * stages[2]["steps"]
+    solved = 3 * stages[3]["steps"] + 1 + 2 * conf.ridge_probes
+    assert beams - res.diagnostics["gated"] + 3 <= res.n_candidates <= beams + solved
+    assert np.isfinite(res.initial_score) and res.score < res.initial_score
+
+
+def test_align_stages_are_checked():
+    with pytest.raises(ConfError, match=r"align_stages: must be an integer in \[0, 3\]"):
+        get_preset("standalone").replace_flat({"align_stages": 4})
+    with pytest.raises(ConfError, match="align_stages: 1 needs optimizer beams"):
+        get_preset("align").replace_flat({"align_stages": 1})

@@ -1,4 +1,6 @@
 """The refiner on the real renderer, real pre-trained features and the synthetic street scene."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -25,7 +27,10 @@ def localizer(street):
 
 
 def _quick(conf: RefinerConf) -> RefinerConf:
-    return conf.replace_flat({"stages.0.steps": 4, "stages.1.steps": 3, "stages.2.steps": 3})
+    """The beams' search of ``conf`` (its stages up to the first one it solves for:
+    ``align_stages``, tested in test_align.py), cut to 4 + 3 + 3 steps."""
+    beams = dataclasses.replace(conf, align_stages=0, stages=conf.stages[:len(conf.stages) - conf.align_stages])
+    return beams.replace_flat({"stages.0.steps": 4, "stages.1.steps": 3, "stages.2.steps": 3})
 
 
 def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):
@@ -59,7 +64,7 @@ def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):
 
 @pytest.fixture(scope="module")
 def quick_result(street, localizer):
-    """Query 0, the standalone preset cut to 4 + 3 + 3 steps, seed 3: (query, image, conf, result)."""
+    """Query 0, the standalone preset's beams cut to 4 + 3 + 3 steps, seed 3: (query, image, conf, result)."""
     q = street[1][0]
     image = load_image(q.image, q.camera)
     conf = _quick(get_preset("standalone"))
@@ -168,7 +173,6 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     then the beam joins the spread and the covariance reaches it. On the
     real renderer, the path between two poses on either side of the truth dips (no ridge); only
     beams outside the winner's ellipsoid and as good are probed."""
-    from types import SimpleNamespace
 
     from mcloc_ros.geometry import apply_residuals, pose_residuals
     from mcloc_ros.refiner import JudgeInputs, _CHI2_6DOF_99, judge, result_covariance, score_tolerance
@@ -214,21 +218,21 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     w = int(np.argmin(s_ends))
     near = apply_residuals(ends[w], np.array([0.001, 0, 0, 0, 0, 0], dtype=float))
     poses, s_all = np.concatenate([ends, near[None]]), np.append(s_ends, ref._score(near[None], cam, query))
-    beams = [SimpleNamespace(best_pose=T, best_score=float(v)) for T, v in zip(poses, s_all)]
     info = ref._image_info(ends[w][None], cam)[0][0]
     _, d2s = result_covariance(conf, info, inp.scale, cam.fx, inp.depth_m, ends[w], [ends[1 - w], near])
     assert d2s[0] > _CHI2_6DOF_99 >= d2s[1], d2s
     n0 = ref._n
-    out = ref._ridges(conf, beams, w, cam, query, 0.0, float(np.ptp(s_all)) + 1.0, info, inp.scale, inp.depth_m)
+    out = ref._ridges(conf, poses, s_all, w, cam, query, 0.0, float(np.ptp(s_all)) + 1.0, info, inp.scale,
+                      inp.depth_m)
     assert ref._n - n0 == conf.ridge_probes  # the outside beam's probes only
     assert np.isnan(out[w]) and out[1 - w] < 0.0 and np.isnan(out[2]), (out, s_all)
     # Outside but worse than the tolerance: not probed either.
     n0 = ref._n
-    tight = ref._ridges(conf, beams, w, cam, query, 0.0, 0.5 * abs(s_ends[1] - s_ends[0]), info, inp.scale,
-                        inp.depth_m)
+    tight = ref._ridges(conf, poses, s_all, w, cam, query, 0.0, 0.5 * abs(s_ends[1] - s_ends[0]), info,
+                        inp.scale, inp.depth_m)
     assert ref._n == n0 and np.isnan(tight).all()
-    assert np.isnan(ref._ridges(conf.replace_flat({"ridge_probes": 0}), beams, w, cam, query, 0.0, 1.0, info,
-                                inp.scale, inp.depth_m)).all()
+    assert np.isnan(ref._ridges(conf.replace_flat({"ridge_probes": 0}), poses, s_all, w, cam, query, 0.0, 1.0,
+                                info, inp.scale, inp.depth_m)).all()
 
 
 def test_start_widths_portfolio(quick_result, localizer):
