@@ -107,6 +107,8 @@ def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag
         if trace_dir is not None:
             tr = loc.refiner.last_trace
             w = tr["window"]
+            if not w:
+                raise SystemExit(f"--traces: {desc} query {i} has no beam search to trace (optimizer align)")
             # Each step's beams (padded with NaN where a stage kept fewer): the search's path.
             nb = max(len(x[2]) for x in tr["path"])
             pad = lambda a, shape: np.concatenate([a, np.full((nb - len(a),) + shape, np.nan)])

@@ -295,7 +295,7 @@ class Refiner:
                 return self._align_stages(image, camera, T0, conf, si, beams, scale, corr * np.outer(scale, scale),
                                           gate_inv, t_start, cache, rng,
                                           {"stages": stages, "history": history, "steps": steps_run,
-                                           "gated": gated, "depth_m": depth_m})
+                                           "gated": gated, "depth_m": depth_m, "window": window, "path": path})
             t_stage = time.perf_counter()
             kept = None
             n_search = conf.stage_beams(si)
@@ -354,7 +354,7 @@ class Refiner:
                     b.tell(c, sc)
                 steps_run += 1
                 history.append(min(b.best_score for b in beams))
-                if si == last:
+                if si == len(conf.stages) - 1 - conf.align_stages:  # the last stage searched
                     window.append((cands, cs, centres, covs))
                 spreads = [b.spread_px(cam.fx, depth_m) for b in beams]
                 path.append((si, np.stack([b.best_pose for b in beams]), np.array([b.best_score for b in beams]),
@@ -428,7 +428,8 @@ class Refiner:
         beams the last search stage kept: ``RefinerConf.stage_beams``). Judged like the beams, a
         beam's "spread" being the step still left at its result, with the ridge probes between
         results that end apart. ``done``: the beams' stages so far (their diagnostics, history,
-        steps, gated candidates, scene depth)."""
+        steps, gated candidates, scene depth, and the last searched stage's samples and the path
+        for ``last_trace``)."""
         from .align import align
 
         last = len(conf.stages) - 1
@@ -446,6 +447,7 @@ class Refiner:
         st = conf.stages[last]
         cam = camera.with_short_side(st.short_side_px)
         inputs = self._align_inputs(out, cam, T0, scale, gate_inv)
+        self.last_trace.update(window=done["window"], path=done["path"])  # the beams' search before
         w = int(np.argmin(inputs.scores))
         query = self._query_features(image, cam, st.levels, cache)
         inputs.ridges = self._ridges(conf, inputs.poses, inputs.scores, w, cam, query, st.map_triangles_per_px,

@@ -188,6 +188,8 @@ def test_align_stages_solve_the_last_stages_from_the_beams(street):
     # Gauss-Newton only goes down from the beams' best poses (scored at the same level and size)
     assert res.score <= min(stages[2]["best_scores"]) + 1e-5
     assert res.steps == sum(s["steps"] for s in stages)
+    trace = localizer.refiner.last_trace  # the fine beams' samples and the beams' path, for analysis
+    assert len(trace["window"]) == stages[2]["steps"] and len(trace["path"]) == sum(s["steps"] for s in stages[:3])
     # the beams' candidates (and their best poses scored again at each stage's start), then at
     # most one render per start and step, the prior's score and the ridge probes
     beams = 1 + 6 * 12 * (stages[0]["steps"] + stages[1]["steps"]) + 6 + 3 + 1 + 3 * 12 * stages[2]["steps"]
