@@ -40,7 +40,7 @@ from mcloc_ros.refiner import Localizer, resize_image
 
 def _solved(conf, si: int) -> bool:
     """Whether stage ``si`` solves by Gauss-Newton (``optimizer: align``, or among ``align_stages``)."""
-    return conf.optimizer == "align" or si >= len(conf.stages) - conf.align_stages
+    return conf.optimizer == "align" or si >= conf.searched_stages
 
 
 def _renders_per_beam(conf, si: int) -> int:

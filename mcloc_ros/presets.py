@@ -205,12 +205,21 @@ class RefinerConf:
         """Beams of the first stage: ``beams`` per start cap."""
         return self.beams * len(self.start_caps())
 
+    @property
+    def searched_stages(self) -> int:
+        """Stages the beams search (the first ones); the ``align_stages`` after them are solved."""
+        return len(self.stages) - self.align_stages
+
+    def beams_only(self) -> "RefinerConf":
+        """The same configuration without its solved stages: the beams' search alone."""
+        return dataclasses.replace(self, align_stages=0, stages=self.stages[:self.searched_stages])
+
     def stage_beams(self, i: int) -> int:
         """Beams that search in stage ``i``: all of them, except that the last stage the beams
         search (of two or more; the last but ``align_stages``) and the stages solved after it keep
         ``last_stage_beams`` when that is fewer."""
         n = self.total_beams
-        last = len(self.stages) - 1 - self.align_stages
+        last = self.searched_stages - 1
         if i >= last and last > 0 and 0 < self.last_stage_beams < n:
             return self.last_stage_beams
         return n

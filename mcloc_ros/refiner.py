@@ -291,7 +291,7 @@ class Refiner:
 
         for si, st in enumerate(conf.stages):
             self._check_cancel()
-            if si == len(conf.stages) - conf.align_stages:
+            if si == conf.searched_stages:
                 return self._align_stages(image, camera, T0, conf, si, beams, scale, corr * np.outer(scale, scale),
                                           gate_inv, t_start, cache, rng,
                                           {"stages": stages, "history": history, "steps": steps_run,
@@ -354,7 +354,7 @@ class Refiner:
                     b.tell(c, sc)
                 steps_run += 1
                 history.append(min(b.best_score for b in beams))
-                if si == len(conf.stages) - 1 - conf.align_stages:  # the last stage searched
+                if si == conf.searched_stages - 1:  # the last stage searched
                     window.append((cands, cs, centres, covs))
                 spreads = [b.spread_px(cam.fx, depth_m) for b in beams]
                 path.append((si, np.stack([b.best_pose for b in beams]), np.array([b.best_score for b in beams]),

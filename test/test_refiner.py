@@ -1,6 +1,4 @@
 """The refiner on the real renderer, real pre-trained features and the synthetic street scene."""
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -29,8 +27,7 @@ def localizer(street):
 def _quick(conf: RefinerConf) -> RefinerConf:
     """The beams' search of ``conf`` (its stages up to the first one it solves for:
     ``align_stages``, tested in test_align.py), cut to 4 + 3 + 3 steps."""
-    beams = dataclasses.replace(conf, align_stages=0, stages=conf.stages[:len(conf.stages) - conf.align_stages])
-    return beams.replace_flat({"stages.0.steps": 4, "stages.1.steps": 3, "stages.2.steps": 3})
+    return conf.beams_only().replace_flat({"stages.0.steps": 4, "stages.1.steps": 3, "stages.2.steps": 3})
 
 
 def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):

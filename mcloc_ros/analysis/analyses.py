@@ -2,7 +2,6 @@
 read; poses are world_from_cam (4, 4), OpenCV axes, metres; errors in metres and degrees."""
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -148,8 +147,7 @@ def bench_schedule(bc: BenchConf, beams: int | None = None) -> RefinerConf:
     mid, fine; without the stage it solves for after them, ``align_stages``: these analyses
     measure the particle filter's search) with ``bc.conv_steps`` steps and ``conv_new_per_kept``
     candidates per beam and step, at ``bc.short_side_px``."""
-    full = get_preset("standalone")
-    base = dataclasses.replace(full, align_stages=0, stages=full.stages[:len(full.stages) - full.align_stages])
+    base = get_preset("standalone").beams_only()
     upd: dict[str, Any] = {"beams": int(beams or bc.conv_beams)}
     for i, n in enumerate(bc.conv_steps):
         upd[f"stages.{i}.steps"] = int(n)
