@@ -17,6 +17,7 @@ without the early stop.
 
     python benchmarks/bench_refiner.py [--scenes street room sun3d sun3d_track] [--n 20] [--preset standalone]
         [--device cpu] [--renderer batched|pyrender] [--no-early-stop] [--work runs/bench_render]
+        [--set-key stages.0.steps=4 ...]
 """
 from __future__ import annotations
 
@@ -105,9 +106,10 @@ def without_early_stop(conf):
 
 def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed: int,
                 renderer: str = "batched", early_stop: bool = True, work: Path | None = None,
-                sun3d_dir: Path | None = None) -> dict:
+                sun3d_dir: Path | None = None, overrides: dict | None = None) -> dict:
     mesh, queries, thresholds = scene_queries(kind, n, workdir, work, sun3d_dir, seed)
-    conf = get_preset(preset) if early_stop else without_early_stop(get_preset(preset))
+    conf = get_preset(preset).replace_flat(overrides) if overrides else get_preset(preset)
+    conf = conf if early_stop else without_early_stop(conf)
     loc = Localizer(mesh, device=device, renderer=renderer)
     rows = []
     for i, q in enumerate(tqdm(queries, desc=f"{kind} {preset}", unit="query")):
@@ -131,7 +133,7 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
     n_cand = sum(r["candidates"] for r in rows)
     per_cand = {k: sum(r[k] for r in rows) / n_cand for k in ("render", "features", "score", "other", "total")}
     return {
-        "scene": kind, "preset": preset, "early_stop": early_stop, "mesh": str(mesh),
+        "scene": kind, "preset": preset, "overrides": dict(overrides or {}), "early_stop": early_stop, "mesh": str(mesh),
         "triangles": int(loc_triangles), "n": len(rows),
         "median_before": [float(np.median(t0)), float(np.median(r0))],
         "median_after": [float(np.median(t1)), float(np.median(r1))],
@@ -155,7 +157,8 @@ def bench_scene(kind: str, n: int, preset: str, device: str, workdir: Path, seed
 def print_report(r: dict) -> None:
     pc = r["per_candidate_ms"]
     stop = "early stop" if r["early_stop"] else "no early stop: every stage runs its full budget"
-    print(f"\n== {r['scene']} ({r['triangles']} triangles, {r['n']} queries, preset {r['preset']}, {stop})")
+    over = "".join(f", {k}={v}" for k, v in r["overrides"].items())
+    print(f"\n== {r['scene']} ({r['triangles']} triangles, {r['n']} queries, preset {r['preset']}{over}, {stop})")
     print(f"median error before: {r['median_before'][0]:.3f} m / {r['median_before'][1]:.2f} deg")
     print(f"median error after:  {r['median_after'][0]:.3f} m / {r['median_after'][1]:.2f} deg")
     (ta, ra), (tb, rb) = r["thresholds"]
@@ -181,6 +184,7 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--renderer", default="batched", choices=["batched", "pyrender"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set-key", action="append", default=[], help="refiner override KEY=VALUE (repeatable)")
     p.add_argument("--no-early-stop", action="store_true", help="run every stage to its full step budget")
     p.add_argument("--work", type=Path, default=Path(__file__).resolve().parents[1] / "runs" / "bench_render",
                    help="where the real mesh and its queries are kept between runs (shared with bench_render.py)")
@@ -194,7 +198,8 @@ def main() -> None:
           f"renderer {args.renderer}")
     with tempfile.TemporaryDirectory() as tmp:
         reports = [bench_scene(k, args.n, args.preset, args.device, Path(tmp), args.seed, args.renderer,
-                               early_stop=not args.no_early_stop, work=args.work, sun3d_dir=args.sun3d_dir)
+                               early_stop=not args.no_early_stop, work=args.work, sun3d_dir=args.sun3d_dir,
+                               overrides=dict(kv.split("=", 1) for kv in args.set_key))
                    for k in args.scenes]
     for r in reports:
         print_report(r)
