@@ -10,9 +10,9 @@ rescaled from the prior covariance when one is given):
                 Gauss-Newton from the fine beams' poses.
     tracking    prior from odometry (centimetres to decimetres): mid -> fine, few steps.
     refine      post-processing of a good pose (up to about 0.1 m / 5 deg): Gauss-Newton as ``align``,
-                with a start uncertainty of 0.1 m / 5 deg.
+                with a start uncertainty of 0.1 m / 5 deg, 3 starts and more steps.
     align       prior from odometry (centimetres, a degree or two): Gauss-Newton on the features,
-                coarse -> mid -> fine, 3 starts, one render per start and step (``optimizer: align``).
+                coarse -> mid -> fine, 2 starts, one render per start and step (``optimizer: align``).
 """
 from __future__ import annotations
 
@@ -271,21 +271,24 @@ def _as_bool(key: str, value: Any) -> bool:
 
 
 # Odometry-like priors (a few cm, a degree or two) solved for instead of searched: Gauss-
-# Newton on the features, one render per start and step, deep to shallow; 22 steps of 3
-# starts against the tracking preset's several hundred candidates, at about its accuracy
-# from 5 cm / 1 deg (docs/RESULTS.md). Converged needs 2 of the 3 starts to meet and the
-# step still left at the result to move the image by less than converge_spread_px. Only for
-# frames with odometry: from a constant-velocity prediction (decimetres off) it settled in
-# wrong minima that drew all three starts, flagged converged, on the real TUM bag; the
-# tracker runs the beams of the tracking preset for such frames.
+# Newton on the features, one render per start and step, deep to shallow. Two starts (the
+# prior and one that moves the first stage's image by 8 px); converged needs both to meet and
+# the step still left at the result to move the image by less than converge_spread_px. 4 + 5 + 8
+# steps at most: from 5 cm / 1 deg on the real scenes and on the real TUM bag with odometry as
+# accurate as 3 starts of 6 + 8 + 8 steps (the schedule before) in 0.7-0.8x the time, about 1 s a
+# frame on the 700k-triangle SUN3D mesh; 4 fine steps instead of 8 reached 0.9 s but cost the TUM
+# bag 0.15 deg of rotation (docs/RESULTS.md). Only for frames with odometry: from a
+# constant-velocity prediction (decimetres off) it settled in wrong minima that drew all its
+# starts, flagged converged, on the real TUM bag; the tracker runs the beams of the tracking
+# preset for such frames.
 _ALIGN = RefinerConf(
     optimizer="align",
     stages=(
-        StageConf(steps=6, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1, start_spread_px=8.0),
-        StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1),
+        StageConf(steps=4, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1, start_spread_px=8.0),
+        StageConf(steps=5, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1),
         StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
     ),
-    beams=3, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
+    beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     converge_spread_px=1.0, ridge_probes=0, min_agree=2,
 )
 
@@ -327,15 +330,23 @@ PRESETS: dict[str, RefinerConf] = {
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     ),
     # Post-processing of a good pose (a structure-based localizer, a tracked pose): up to about
-    # 0.1 m / 5 deg off, solved for like ``align`` (Gauss-Newton on the features, 3 starts), with
-    # this start uncertainty. From exactly 0.1 m / 5 deg without prior covariance the beam search
-    # it replaced (2 beams, 15 + 15 steps of 12 candidates) ended TUM at 1.7 cm / 0.51 deg (13 of
-    # 18 converged), SUN3D at 3.6 cm / 0.81 deg (7 of 10), the synthetic street at 12.1 cm and the
-    # room at 6.5 cm (9 of 20 farther than they started); Gauss-Newton at 1.4 cm / 0.36 deg (18
-    # converged, 16 inside their 95 % ellipsoid), 2.3 cm / 0.70 deg (10, 10), 0.1 cm and 0.4 cm,
-    # none farther, in a tenth of the time (docs/RESULTS.md). Like ``align``, not for starts
-    # decimetres off.
-    "refine": dataclasses.replace(_ALIGN, default_vert_std_m=0.05, default_rot_std_deg=5.0),
+    # 0.1 m / 5 deg off, solved for like ``align`` (Gauss-Newton on the features) with this start
+    # uncertainty, from 3 starts (2 must meet) and up to 6 + 8 + 8 steps: the schedule it was
+    # measured with (align's before its shorter tracking schedule). From exactly 0.1 m / 5 deg
+    # without prior covariance the beam search it replaced (2 beams, 15 + 15 steps of 12
+    # candidates) ended TUM at 1.7 cm / 0.51 deg (13 of 18 converged), SUN3D at 3.6 cm / 0.81 deg
+    # (7 of 10), the synthetic street at 12.1 cm and the room at 6.5 cm (9 of 20 farther than
+    # they started); Gauss-Newton at 1.4 cm / 0.36 deg (18 converged, 16 inside their 95 %
+    # ellipsoid), 2.3 cm / 0.70 deg (10, 10), 0.1 cm and 0.4 cm, none farther, in a tenth of the
+    # time (docs/RESULTS.md). Like ``align``, not for starts decimetres off.
+    "refine": dataclasses.replace(
+        _ALIGN, beams=3, default_vert_std_m=0.05, default_rot_std_deg=5.0,
+        stages=(
+            StageConf(steps=6, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1,
+                      start_spread_px=8.0),
+            StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1),
+            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
+        )),
     "align": _ALIGN,
 }
 

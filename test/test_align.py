@@ -90,14 +90,14 @@ def test_align_cancel_stops_within_a_step(street):
 
 def test_starts_that_end_apart_are_not_converged(street):
     """Extra starts put far outside the features' basin (150 px of image motion on a 160 px
-    wide first stage) do not all come back to the start's minimum: when all three must meet
-    (min_agree 3) the result is not converged and says why; with min_agree 1 the winner, from
+    wide first stage) do not all come back to the start's minimum: with three starts that all
+    must meet (min_agree 3) the result is not converged and says why; with min_agree 1 the winner, from
     the 5 cm start, is as good as before. (A start far outside the stated start uncertainty can still settle
     in a wrong minimum that draws all starts, as with the beams: docs/RESULTS.md.)"""
     localizer, queries = street
     q = queries[0]
     image = load_image(q.image, q.camera)
-    conf = get_preset("align").replace_flat({"stages.0.start_spread_px": 150.0, "min_agree": 3})
+    conf = get_preset("align").replace_flat({"beams": 3, "stages.0.start_spread_px": 150.0, "min_agree": 3})
     res = localizer.refine(image, q.camera, q.world_from_cam, conf)
     assert not res.converged and "beams ended at the result (min_agree 3)" in res.reason, res.reason
     assert res.quality < 1.0

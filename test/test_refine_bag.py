@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mcloc_ros.cli import main as cli_main
+from mcloc_ros.presets import get_preset
 
 N = 4
 # One beam, the last stage at 120 px and 8 candidates a step; the step budgets stay the
@@ -112,8 +113,9 @@ def test_refine_bag_tracks_with_the_align_preset(bag):
     tracked = [f for f in frames[1:] if f["preset"] == "tracking"]
     assert len(tracked) == N - 1 and all(f["status"] == "published" and f["converged"] for f in tracked), \
         [(f["preset"], f["status"], f["reason"]) for f in frames]
-    conf_steps = 6 + 8 + 8  # the align preset's step budget: at most 3 renders a step
-    assert all(f["steps"] <= conf_steps and f["candidates"] <= 3 * conf_steps + 1 for f in tracked)
+    align = get_preset("align")
+    conf_steps = sum(st.steps for st in align.stages)  # the step budget: one render per start and step
+    assert all(f["steps"] <= conf_steps and f["candidates"] <= align.beams * conf_steps + 1 for f in tracked)
     idx = [bag["stamps"].index(f["stamp_ns"]) for f in tracked]
     T = np.stack([np.asarray(f["world_from_cam"]).reshape(4, 4) for f in tracked])
     t, r = pose_errors(T, bag["poses"][idx])
