@@ -1,4 +1,5 @@
-"""Time per query against median error, one point per set of each ``bench_truth.py --json`` file.
+"""Time per query against median error, one point per set of each ``bench_truth.py --json`` file
+(or per scene of each ``bench_refiner.py --json`` file).
 
     python benchmarks/plot_time_error.py A.json[:LABEL] B.json[:LABEL] ... --out time_error.png
 
@@ -20,6 +21,12 @@ def load_points(specs: list[str]) -> list[dict]:
     for spec in specs:
         path, _, label = spec.partition(":")
         doc = json.loads(Path(path).read_text())
+        if isinstance(doc, list):  # bench_refiner.py: one report per scene
+            for rep in doc:
+                points.append({"label": label or str(rep["preset"]), "set": str(rep["scene"]),
+                               "s": float(rep["median_seconds_per_query"]),
+                               "t_cm": 100.0 * float(rep["median_after"][0]), "r_deg": float(rep["median_after"][1])})
+            continue
         name = label or str(doc.get("preset", Path(path).stem))
         for set_name, s in doc["sets"].items():
             su = s["summary"]
@@ -30,7 +37,8 @@ def load_points(specs: list[str]) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("files", nargs="+", help="bench_truth.py --json files, each optionally FILE:LABEL")
+    p.add_argument("files", nargs="+", help="bench_truth.py or bench_refiner.py --json files, each optionally "
+                   "FILE:LABEL")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--title", default="time per query against median error")
     args = p.parse_args(argv)
@@ -43,10 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     sets = sorted({q["set"] for q in points})
     colours = {name: plt.get_cmap("tab10")(i % 10) for i, name in enumerate(sets)}
     fig, ax = plt.subplots(figsize=(7, 4.5))
+    seen: dict[str, int] = {}
     for q in points:
         ax.scatter(q["s"], q["t_cm"], color=colours[q["set"]], s=36)
+        k = seen[q["set"]] = seen.get(q["set"], -1) + 1  # points of one set often lie close: labels alternate
         ax.annotate(f"{q['label']} ({q['r_deg']:.2f} deg)", (q["s"], q["t_cm"]), fontsize=7,
-                    xytext=(4, 3), textcoords="offset points")
+                    xytext=(4, 3 + 10 * (k % 3)) if k % 2 == 0 else (4, -10 - 10 * (k % 3)),
+                    textcoords="offset points")
     for name in sets:
         ax.scatter([], [], color=colours[name], label=name)
     ax.set_xscale("log")

@@ -274,13 +274,13 @@ def _as_bool(key: str, value: Any) -> bool:
 # Newton on the features, one render per start and step, deep to shallow. Two starts (the
 # prior and one that moves the first stage's image by 8 px); converged needs both to meet and
 # the step still left at the result to move the image by less than converge_spread_px. 4 + 5 + 8
-# steps at most: from 5 cm / 1 deg on the real scenes and on the real TUM bag with odometry as
-# accurate as 3 starts of 6 + 8 + 8 steps (the schedule before) in 0.7-0.8x the time, about 1 s a
-# frame on the 700k-triangle SUN3D mesh; 4 fine steps instead of 8 reached 0.9 s but cost the TUM
-# bag 0.15 deg of rotation (docs/RESULTS.md). Only for frames with odometry: from a
-# constant-velocity prediction (decimetres off) it settled in wrong minima that drew all its
-# starts, flagged converged, on the real TUM bag; the tracker runs the beams of the tracking
-# preset for such frames.
+# steps at most: from 5 cm / 1 deg on the real scenes and on the real bags with odometry within
+# 2 mm / 0.02 deg of 3 starts of 6 + 8 + 8 steps (the schedule before) in 0.6-0.75x the time,
+# about 1 s a frame on the 700k-triangle SUN3D mesh (a 2-core AMD EPYC); 4 fine steps instead
+# of 8 reached 0.9 s but cost the TUM bag 0.16 deg of rotation (docs/RESULTS.md). Only for
+# frames with odometry: from a constant-velocity prediction (decimetres off) it settled in wrong
+# minima that drew all its starts, flagged converged, on the real TUM bag; the tracker runs the
+# beams of the tracking preset for such frames.
 _ALIGN = RefinerConf(
     optimizer="align",
     stages=(
