@@ -141,6 +141,10 @@ class RefinerConf:
                                       # one valley, whose length joins the covariance
     min_agree: int = 1                # converged needs this many beams, the winner included, to end inside the
                                       # winner's 99 % ellipsoid or in one valley with it (1: the winner alone)
+    minimum_probe_px: float = 0.0     # Gauss-Newton results (align, align_stages): converged needs every pose this
+                                      # many px of image motion away along each of the 6 pose axes, both ways, to
+                                      # score above the result at the last stage (a minimum, not a stall on a flat
+                                      # stretch of the score; 12 renders; 0: no probes)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(
@@ -181,6 +185,11 @@ class RefinerConf:
         if self.min_agree > self.total_beams:
             raise ConfError(f"min_agree: {self.min_agree} beams cannot meet with only {self.total_beams} "
                             f"(beams {self.beams} x {len(self.start_caps())} start caps): nothing would converge")
+        if not 0.0 <= self.minimum_probe_px <= 64.0:
+            raise ConfError(f"minimum_probe_px: must lie in [0, 64] (px; 0: no probes), got {self.minimum_probe_px!r}")
+        if self.minimum_probe_px and self.optimizer != "align" and not self.align_stages:
+            raise ConfError(f"minimum_probe_px: {self.minimum_probe_px} needs a Gauss-Newton result (optimizer align "
+                            f"or align_stages > 0); the beams' best pose is not at a minimum's bottom")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 
@@ -289,7 +298,7 @@ _ALIGN = RefinerConf(
         StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
     ),
     beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
-    converge_spread_px=1.0, ridge_probes=0, min_agree=2,
+    converge_spread_px=1.0, ridge_probes=0, min_agree=2, minimum_probe_px=2.0,
 )
 
 PRESETS: dict[str, RefinerConf] = {

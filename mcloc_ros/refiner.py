@@ -203,6 +203,31 @@ class Refiner:
         self._t["render"] += time.perf_counter() - t0
         return [image_motion_information(T, out.depth[k], out.mask[k], cam.K) for k, T in enumerate(world_from_cam)]
 
+    def _minimum_rise(self, conf: RefinerConf, inputs: "JudgeInputs", cam: Camera, query: dict,
+                      detail: float) -> float | None:
+        """The lowest score of 12 poses about the winner (each pose axis, both ways, scaled to move the
+        image by ``conf.minimum_probe_px`` at ``cam`` by the image-motion information ``inputs.info``)
+        less the winner's own, rendered with it in one batch at the last stage's levels (``query``);
+        None when ``minimum_probe_px`` is 0."""
+        if not conf.minimum_probe_px > 0:
+            return None
+        best = np.asarray(inputs.poses[int(np.argmin(inputs.scores))], dtype=float)
+        info = np.asarray(inputs.info, dtype=float)
+        poses = [best]
+        for i in range(6):
+            px_per_unit = float(np.sqrt(max(info[i, i], 0.0)))
+            if not px_per_unit > 0:
+                continue  # an axis that moves no pixel of the map cannot be probed
+            for sign in (1.0, -1.0):
+                r = np.zeros(6)
+                r[i] = sign * conf.minimum_probe_px / px_per_unit
+                poses.append(apply_residuals(best, r))
+        if len(poses) == 1:
+            return None
+        s = self._score(np.stack(poses), cam, query, detail)
+        probes = s[1:][np.isfinite(s[1:])]  # a probe that shows no map has no score to compare
+        return float(np.min(probes) - s[0]) if np.isfinite(s[0]) and len(probes) else None
+
     def _ridges(self, conf: RefinerConf, poses: np.ndarray, scores: np.ndarray, w: int, cam: Camera, query: dict,
                 detail: float, tol: float, info: np.ndarray, scale: np.ndarray, depth_m: float) -> np.ndarray:
         """(B,) per beam (best ``poses`` (B, 4, 4), their ``scores``) whose score is within ``tol`` of
@@ -414,8 +439,11 @@ class Refiner:
         from .align import align
 
         out = align(self, image, camera, T0, conf, start_cov, cache, rng)
-        cam = camera.with_short_side(conf.stages[-1].short_side_px)
+        st = conf.stages[-1]
+        cam = camera.with_short_side(st.short_side_px)
         inputs = self._align_inputs(out, cam, T0, scale, gate_inv)
+        inputs.minimum_rise = self._minimum_rise(conf, inputs, cam, self._query_features(image, cam, st.levels, cache),
+                                                 st.map_triangles_per_px)
         return self._result(conf, inputs, t_start, out["initial_score"], out["steps"], out["history"],
                             {"stages": out["stages"], "scene_depth_m": inputs.depth_m, "gated": 0,
                              "optimizer": "align"})
@@ -453,6 +481,7 @@ class Refiner:
         inputs.ridges = self._ridges(conf, inputs.poses, inputs.scores, w, cam, query, st.map_triangles_per_px,
                                      score_tolerance(conf, float(inputs.scores[w]), float("nan")), inputs.info,
                                      scale, inputs.depth_m)
+        inputs.minimum_rise = self._minimum_rise(conf, inputs, cam, query, st.map_triangles_per_px)
         return self._result(conf, inputs, t_start, out["initial_score"], steps, history,
                             {"stages": stages, "scene_depth_m": done["depth_m"], "gated": done["gated"]})
 
@@ -553,6 +582,8 @@ class JudgeInputs:
     prior_d2: float               # the winner's Mahalanobis distance^2 from the start, start uncertainty
     ridges: np.ndarray | None = None  # (B,) per beam, the highest score probed on the straight path from the
                                       # winner to its best pose, above the worse of the two ends (nan: not probed)
+    minimum_rise: float | None = None  # Gauss-Newton results: the lowest score of the minimum probes around the
+                                       # winner less the winner's own (<= 0: not a minimum; None: not probed)
 
     def to_json(self) -> dict[str, Any]:
         return {"poses": np.asarray(self.poses, dtype=float).reshape(-1, 16).tolist(),
@@ -563,7 +594,8 @@ class JudgeInputs:
                 "depth_m": float(self.depth_m), "info": np.asarray(self.info, dtype=float).reshape(-1).tolist(),
                 "coverage": float(self.coverage), "prior_d2": float(self.prior_d2),
                 "ridges": None if self.ridges is None
-                else [None if not np.isfinite(v) else float(v) for v in self.ridges]}
+                else [None if not np.isfinite(v) else float(v) for v in self.ridges],
+                "minimum_rise": None if self.minimum_rise is None else float(self.minimum_rise)}
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> "JudgeInputs":
@@ -575,7 +607,8 @@ class JudgeInputs:
                    depth_m=float(d["depth_m"]), info=np.asarray(d["info"], dtype=float).reshape(6, 6),
                    coverage=float(d["coverage"]), prior_d2=float(d["prior_d2"]),
                    ridges=None if d.get("ridges") is None
-                   else np.array([np.nan if v is None else float(v) for v in d["ridges"]]))
+                   else np.array([np.nan if v is None else float(v) for v in d["ridges"]]),
+                   minimum_rise=None if d.get("minimum_rise") is None else float(d["minimum_rise"]))
 
 
 def score_tolerance(conf: RefinerConf, best_score: float, winner_last_median: float) -> float:
@@ -642,6 +675,14 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     diag["beams"] = others
     if agree < conf.min_agree:
         reasons.append(f"only {agree} of {len(scores)} beams ended at the result (min_agree {conf.min_agree})")
+    # A Gauss-Newton result whose neighbourhood scores lower somewhere is no minimum: from far
+    # outside its basin the solver stalls on a flat stretch of the score (tiny steps, its starts
+    # "agreeing"), and only the score around it tells (docs/RESULTS.md).
+    if conf.minimum_probe_px > 0 and inp.minimum_rise is not None:
+        diag["minimum_rise"] = inp.minimum_rise
+        if not inp.minimum_rise > 0:
+            reasons.append(f"not a minimum: a pose {conf.minimum_probe_px:g} px of image motion away scores "
+                           f"{-inp.minimum_rise:.4f} lower than the result")
     if best_score > conf.max_score:
         reasons.append(f"score {best_score:.4f} above max_score {conf.max_score}")
     # A result the start uncertainty does not allow is a run-away, not a refinement.

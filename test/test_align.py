@@ -46,10 +46,11 @@ def test_align_lands_near_the_truth_from_odometry_like_starts(results):
         assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
         d = res.diagnostics
         assert d["optimizer"] == "align" and [s["level"] for s in d["stages"]] == ["coarse", "mid", "fine"]
-        # at most one render per start and step, plus the start's score at the last stage: a few
-        # dozen, not the hundreds of candidates of the beams
+        # at most one render per start and step, plus the start's score at the last stage and the
+        # result with its 12 minimum probes: a few dozen, not the hundreds of candidates of the beams
         assert res.steps == sum(s["steps"] for s in d["stages"]) <= budget
-        assert res.steps < res.n_candidates <= conf.beams * res.steps + 1
+        assert res.steps < res.n_candidates <= conf.beams * res.steps + 1 + 13
+        assert d["minimum_rise"] > 0  # the result is a minimum: every probe 2 px away scores higher
         assert all(0 < a <= s["steps"] for s in d["stages"] for a in s["accepted"])
         # the starts met: every beam ended inside the winner's ellipsoid, and the step still left
         # at the winner moves the image by less than a pixel
@@ -107,6 +108,36 @@ def test_starts_that_end_apart_are_not_converged(street):
     assert t < 0.025 and r < 0.5, (t, r)
 
 
+def test_minimum_probes_tell_a_minimum_from_a_slope(results, street):
+    """The 12 probes 2 px of image motion about a pose (each pose axis, both ways) all score
+    higher than align's result, while about the 5 cm / 1 deg start, on the slope of the score,
+    one of them scores lower; the judge then says "not a minimum" (with nothing else against it)."""
+    from mcloc_ros.geometry import invert_pose
+    from mcloc_ros.refiner import JudgeInputs, judge
+
+    loc, _ = street
+    ref = loc.refiner
+    conf = get_preset("align")
+    st = conf.stages[-1]
+    for q, res in results:
+        cam = q.camera.with_short_side(st.short_side_px)
+        query = ref._query_features(load_image(q.image, q.camera), cam, st.levels, {})
+        rise = {}
+        for name, T in (("result", res.world_from_cam), ("start", q.world_from_cam)):
+            out = ref.renderer.render(invert_pose(T[None]), cam, depth=True)
+            info, coverage = image_motion_information(T, out.depth[0], out.mask[0], cam.K)
+            inp = JudgeInputs(poses=T[None], scores=np.zeros(1), winner_spread_px=0.0, winner_last_median=np.nan,
+                              scale=np.full(6, 0.1), focal_px=cam.fx, depth_m=5.0, info=info, coverage=coverage,
+                              prior_d2=0.0)
+            rise[name] = ref._minimum_rise(conf, inp, cam, query, st.map_triangles_per_px)
+            inp.minimum_rise = rise[name]
+            verdict = judge(conf.replace_flat({"min_agree": 1}), inp)
+            assert verdict["converged"] == (name == "result"), (name, verdict["reason"])
+        assert rise["result"] > 0 > rise["start"], rise
+        assert "not a minimum: a pose 2 px of image motion away scores" in verdict["reason"]
+    assert ref._minimum_rise(conf.replace_flat({"minimum_probe_px": 0.0}), inp, cam, query, 0.0) is None
+
+
 def test_align_on_real_photos_against_a_fused_mesh(tmp_path):
     """SUN3D: a TSDF mesh fused from 8 of the first 10 frames, the 2 held-out photos from
     exactly 5 cm / 1 deg off their ground truth: each ends nearer the truth in position and in
@@ -142,6 +173,10 @@ def test_optimizer_and_min_agree_are_checked():
         get_preset("align").replace_flat({"min_agree": 0})
     with pytest.raises(ConfError, match="min_agree: 2 beams cannot meet with only 1"):
         get_preset("align").replace_flat({"beams": 1})
+    with pytest.raises(ConfError, match="minimum_probe_px: must lie in"):
+        get_preset("align").replace_flat({"minimum_probe_px": -1.0})
+    with pytest.raises(ConfError, match="minimum_probe_px: 2.0 needs a Gauss-Newton result"):
+        get_preset("tracking").replace_flat({"minimum_probe_px": 2.0})
     assert get_preset("standalone").optimizer == "beams" and get_preset("standalone").min_agree == 1
 
 

@@ -115,7 +115,8 @@ def test_refine_bag_tracks_with_the_align_preset(bag):
         [(f["preset"], f["status"], f["reason"]) for f in frames]
     align = get_preset("align")
     conf_steps = sum(st.steps for st in align.stages)  # the step budget: one render per start and step
-    assert all(f["steps"] <= conf_steps and f["candidates"] <= align.beams * conf_steps + 1 for f in tracked)
+    probes = 13 if align.minimum_probe_px else 0  # the result and its 12 minimum probes
+    assert all(f["steps"] <= conf_steps and f["candidates"] <= align.beams * conf_steps + 1 + probes for f in tracked)
     idx = [bag["stamps"].index(f["stamp_ns"]) for f in tracked]
     T = np.stack([np.asarray(f["world_from_cam"]).reshape(4, 4) for f in tracked])
     t, r = pose_errors(T, bag["poses"][idx])
