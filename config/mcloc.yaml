@@ -111,6 +111,7 @@
     tracking.ambiguity_rel_score: 0.02  # refiner setting ambiguity_rel_score of the tracking preset (tracking)
     tracking.ridge_probes: 3  # refiner setting ridge_probes of the tracking preset (tracking)
     tracking.min_agree: 1  # refiner setting min_agree of the tracking preset (tracking)
+    tracking.minimum_probe_px: 0.0  # refiner setting minimum_probe_px of the tracking preset (tracking)
     standalone.stages.0.steps: 20  # refiner setting stages.0.steps of the standalone preset (standalone)
     standalone.stages.0.level: "coarse"  # refiner setting stages.0.level of the standalone preset (standalone)
     standalone.stages.0.extra_levels: "mid"  # refiner setting stages.0.extra_levels of the standalone preset (standalone)
@@ -180,3 +181,4 @@
     standalone.ambiguity_rel_score: 0.02  # refiner setting ambiguity_rel_score of the standalone preset (standalone)
     standalone.ridge_probes: 3  # refiner setting ridge_probes of the standalone preset (standalone)
     standalone.min_agree: 1  # refiner setting min_agree of the standalone preset (standalone)
+    standalone.minimum_probe_px: 0.0  # refiner setting minimum_probe_px of the standalone preset (standalone)
