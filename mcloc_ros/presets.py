@@ -298,7 +298,14 @@ _ALIGN = RefinerConf(
         StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
     ),
     beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
-    converge_spread_px=1.0, ridge_probes=0, min_agree=2, minimum_probe_px=2.0,
+    converge_spread_px=1.0, ridge_probes=0, min_agree=2,
+    # converged also needs the result to be a minimum: 12 probes one fine feature cell (4 px at the
+    # fine stage) away, each pose axis both ways, all score higher. From 0.3 m / 10 deg, far
+    # outside this start uncertainty, Gauss-Newton had stalled on flat stretches of the score with
+    # tiny steps and both starts agreeing: flagged converged 15-30 cm off; the probes find the
+    # lower side. At 2 px the rise at right landings was as small as 0.003 and one frame of the
+    # TUM bag was lost for a probe 0.0003 lower (docs/RESULTS.md).
+    minimum_probe_px=4.0,
 )
 
 PRESETS: dict[str, RefinerConf] = {

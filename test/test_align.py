@@ -50,7 +50,7 @@ def test_align_lands_near_the_truth_from_odometry_like_starts(results):
         # result with its 12 minimum probes: a few dozen, not the hundreds of candidates of the beams
         assert res.steps == sum(s["steps"] for s in d["stages"]) <= budget
         assert res.steps < res.n_candidates <= conf.beams * res.steps + 1 + 13
-        assert d["minimum_rise"] > 0  # the result is a minimum: every probe 2 px away scores higher
+        assert d["minimum_rise"] > 0  # the result is a minimum: every probe a feature cell away scores higher
         assert all(0 < a <= s["steps"] for s in d["stages"] for a in s["accepted"])
         # the starts met: every beam ended inside the winner's ellipsoid, and the step still left
         # at the winner moves the image by less than a pixel
@@ -109,7 +109,7 @@ def test_starts_that_end_apart_are_not_converged(street):
 
 
 def test_minimum_probes_tell_a_minimum_from_a_slope(results, street):
-    """The 12 probes 2 px of image motion about a pose (each pose axis, both ways) all score
+    """The 12 probes one fine feature cell of image motion about a pose (each pose axis, both ways) all score
     higher than align's result, while about the 5 cm / 1 deg start, on the slope of the score,
     one of them scores lower; the judge then says "not a minimum" (with nothing else against it)."""
     from mcloc_ros.geometry import invert_pose
@@ -134,7 +134,7 @@ def test_minimum_probes_tell_a_minimum_from_a_slope(results, street):
             verdict = judge(conf.replace_flat({"min_agree": 1}), inp)
             assert verdict["converged"] == (name == "result"), (name, verdict["reason"])
         assert rise["result"] > 0 > rise["start"], rise
-        assert "not a minimum: a pose 2 px of image motion away scores" in verdict["reason"]
+        assert f"not a minimum: a pose {conf.minimum_probe_px:g} px of image motion away scores" in verdict["reason"]
     assert ref._minimum_rise(conf.replace_flat({"minimum_probe_px": 0.0}), inp, cam, query, 0.0) is None
 
 
