@@ -304,7 +304,8 @@ _ALIGN = RefinerConf(
     # outside this start uncertainty, Gauss-Newton had stalled on flat stretches of the score with
     # tiny steps and both starts agreeing: flagged converged 15-30 cm off; the probes find the
     # lower side. At 2 px the rise at right landings was as small as 0.003 and one frame of the
-    # TUM bag was lost for a probe 0.0003 lower (docs/RESULTS.md).
+    # TUM bag was lost for a probe 0.0003 lower. About 0.65 s a frame on the SUN3D 1 cm mesh
+    # (docs/RESULTS.md).
     minimum_probe_px=4.0,
 )
 
