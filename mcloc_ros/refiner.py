@@ -207,7 +207,9 @@ class Refiner:
                       detail: float) -> float | None:
         """The lowest score of 12 poses about the winner (each pose axis, both ways, scaled to move the
         image by ``conf.minimum_probe_px`` at ``cam`` by the image-motion information ``inputs.info``)
-        less the winner's own, rendered with it in one batch at the last stage's levels (``query``);
+        less the winner's own, rendered with it in one batch at the last stage's levels (``query``):
+        the winner is scored again beside its probes because its stored score, from another batch,
+        differs in the last digits (up to 3e-6 measured), and the test compares against 0.
         None when ``minimum_probe_px`` is 0."""
         if not conf.minimum_probe_px > 0:
             return None
