@@ -186,3 +186,29 @@ def test_map_of_nine_rooms_costs_about_one_room(sun3d, tmp_path):
     assert np.mean(nine.mask | ~one.mask) > 0.99  # the room is all there (its levels differ a little)
     close = np.abs(nine.rgb.astype(int) - one.rgb).max(axis=-1) <= 8  # the map's levels are its own
     assert np.mean(close[one.mask]) > 0.9
+
+
+def test_baked_levels_keep_the_full_meshs_colours_under_a_tight_budget(sun3d, tmp_path):
+    """At a budget of 0.5 triangles a pixel the views draw the coarsest levels: with their own
+    averaged vertex colours they lose the map's appearance, with the full mesh's colours baked
+    into a texture (bake.py) they keep most of it. A second renderer reads the bake from the
+    cache and draws the same images."""
+    cam = sun3d["camera"].with_short_side(120)
+    views = sun3d["views"]
+    with Renderer(sun3d["ply_colour"], lod=False) as r:
+        full = r.render(views, cam, depth=True)
+    ref_edges = edges(full.depth, full.mask)
+    out = {}
+    for name, opts in (("averaged", {"lod_texture": False}), ("baked", {})):
+        with Renderer(sun3d["ply_colour"], lod_cache_dir=tmp_path, **opts) as r:
+            assert r.n_levels >= 4
+            out[name] = r.render(views, cam, max_triangles_per_px=0.5)
+            tris = r.last_stats["triangles"]
+        assert tris <= max(0.5 * cam.width * cam.height, r.level_triangles[-1]) * len(views)
+    assert any(p.name.split("_")[1] == "bake-v1" for p in tmp_path.iterdir())
+    colour = {k: agreement(full, v, ref_edges) for k, v in out.items()}
+    assert colour["baked"][0] >= 0.97 and colour["baked"][1] >= 0.99, colour
+    assert colour["baked"][0] >= colour["averaged"][0] + 0.1, colour
+    with Renderer(sun3d["ply_colour"], lod_cache_dir=tmp_path) as r:
+        again = r.render(views, cam, max_triangles_per_px=0.5)
+    np.testing.assert_array_equal(again.rgb, out["baked"].rgb)

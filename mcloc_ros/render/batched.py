@@ -30,7 +30,8 @@ from ..geometry import Camera, invert_pose
 from . import _gl, shaders
 from .base import EGL_PACKAGES, Renderer, RendererError, RenderOutput
 from .chunks import box_distances, boxes_in_frusta, choose_cell_size, frustum_planes, partition
-from .lod import build_levels, default_cache_dir
+from .bake import bake_levels, bakeable
+from .lod import build_levels, content_key, default_cache_dir
 from .meshdata import DrawGroup, draw_groups
 
 __all__ = ["BatchedRenderer"]
@@ -92,7 +93,7 @@ class _GroupGPU:
         if g.kind == "colour":
             self.buffers.append(ctx.buffer(np.concatenate([lv.colours for lv in levels]).astype("u1").tobytes()))
             content.append((self.buffers[-1], "4f1", "in_colour"))
-        elif g.kind == "texture":
+        if g.kind == "texture" or g.uv is not None:  # a texture, or a vertex-coloured group's baked atlas
             self.buffers.append(ctx.buffer(np.concatenate([lv.uv for lv in levels]).astype("f4").tobytes()))
             content.append((self.buffers[-1], "2f", "in_uv"))
         self.views = ctx.buffer(reserve=4096)
@@ -120,6 +121,9 @@ class BatchedRenderer(Renderer):
     triangles on each pixel of a surface facing the view at the chunk's nearest point.
     lod_cache: keep decimated levels on disk, in ``lod_cache_dir`` (default
     lod.default_cache_dir()).
+    lod_texture: bake the full mesh's vertex colours into a texture on the decimated levels of
+    a vertex-coloured group (bake.py), so that coarser geometry keeps the map's appearance
+    (False: the levels' own averaged vertex colours).
     chunk_size_m: edge of the map chunks' grid cells (m), doubled until chunks hold at least
     ``min_chunk_triangles`` triangles on average; small meshes are one chunk.
     pinned_memory: return rgb in page-locked (pinned) host memory (torch), so that a copy
@@ -143,6 +147,8 @@ class BatchedRenderer(Renderer):
         lod_min_triangles: int = 50_000,
         lod_cache: bool = True,
         lod_cache_dir: str | Path | None = None,
+        lod_texture: bool = True,
+        lod_texture_from: int = 1,
         chunk_size_m: float = 0.5,
         min_chunk_triangles: int = 500,
         pinned_memory: bool = False,
@@ -166,6 +172,9 @@ class BatchedRenderer(Renderer):
         groups = draw_groups(scene, self.shading)
         cache_dir = (Path(lod_cache_dir) if lod_cache_dir is not None else default_cache_dir()) if lod_cache else None
         levels = [build_levels(g, lod_min_triangles, cache_dir) if lod else [g] for g in groups]
+        if lod_texture:
+            levels = [bake_levels(lv, content_key(lv[0]), cache_dir, lod_texture_from) if bakeable(lv) else lv
+                      for lv in levels]
         cell = choose_cell_size(groups, self.bounds, chunk_size_m, min_chunk_triangles)
         self._levels, self.chunks = partition(levels, self.bounds, cell)
         self.n_levels = max(len(lv) for lv in self._levels)
@@ -207,9 +216,15 @@ class BatchedRenderer(Renderer):
         self._textures: list[Any] = []
         for per_level in self._levels:
             g = per_level[0]
-            self._gpu.append(_GroupGPU(ctx, self._program(g.kind), per_level))
+            baked = g.kind == "colour" and g.uv is not None
+            self._gpu.append(_GroupGPU(ctx, self._program("colour_texture" if baked else g.kind), per_level))
             tex = None
-            if g.kind == "texture":
+            if baked:  # bake.py: one patch per triangle, sampled inside it; no mipmaps (they would mix patches)
+                img = np.ascontiguousarray(np.flip(g.image, axis=0))
+                tex = ctx.texture((img.shape[1], img.shape[0]), 4, img.tobytes())
+                tex.filter = (self._mgl.LINEAR, self._mgl.LINEAR)
+                tex.repeat_x = tex.repeat_y = False
+            elif g.kind == "texture":
                 img = np.ascontiguousarray(np.flip(g.image, axis=0))  # OpenGL rows start at the bottom
                 tex = ctx.texture((img.shape[1], img.shape[0]), 4, img.tobytes())
                 tex.build_mipmaps()

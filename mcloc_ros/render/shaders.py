@@ -29,10 +29,12 @@ layout(std140) uniform Views {
 
 
 def vertex_shader(kind: str, max_views: int) -> str:
-    """kind: "colour" (in_colour), "texture" (in_uv) or "plain" (positions only)."""
-    attrs = {"colour": "in vec4 in_colour;\nout vec4 v_colour;\n", "texture": "in vec2 in_uv;\nout vec2 v_uv;\n",
-             "plain": ""}[kind]
-    copy = {"colour": "v_colour = in_colour;", "texture": "v_uv = in_uv;", "plain": ""}[kind]
+    """kind: "colour" (in_colour), "texture" (in_uv), "colour_texture" (both: a vertex-coloured
+    group with baked levels of detail) or "plain" (positions only)."""
+    colour, uv = "in vec4 in_colour;\nout vec4 v_colour;\n", "in vec2 in_uv;\nout vec2 v_uv;\n"
+    attrs = {"colour": colour, "texture": uv, "colour_texture": colour + uv, "plain": ""}[kind]
+    copy = {"colour": "v_colour = in_colour;", "texture": "v_uv = in_uv;",
+            "colour_texture": "v_colour = in_colour; v_uv = in_uv;", "plain": ""}[kind]
     return f"""#version 330 core
 #extension GL_ARB_shader_viewport_layer_array : require
 #define MAX_VIEWS {max_views}
@@ -98,6 +100,13 @@ out vec4 frag;
         return head + """in vec4 v_colour;
 uniform vec4 factor;
 void main() { frag = vec4(clamp((factor * v_colour).rgb, 0.0, 1.0), 1.0); }
+"""
+    if shading == "flat" and kind == "colour_texture":
+        return head + """in vec4 v_colour;
+in vec2 v_uv;
+uniform vec4 factor;
+uniform sampler2D tex;
+void main() { frag = vec4(clamp((factor * v_colour * texture(tex, v_uv)).rgb, 0.0, 1.0), 1.0); }
 """
     if shading == "flat" and kind == "texture":
         return head + """in vec2 v_uv;
