@@ -1,4 +1,5 @@
-"""Texture-baked levels of detail: the full mesh's vertex colours kept on decimated geometry.
+"""Texture-baked levels of detail: the full mesh's vertex colours kept on decimated geometry
+(unrelated to the "baked" shading of shaders.py, a fixed grey light rig).
 
 Decimation (lod.py) averages vertex colours over the vertices it merges, so a coarser level
 blurs the map's appearance, and the score reads that appearance: measured on the SUN3D mesh
