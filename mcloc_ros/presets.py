@@ -54,7 +54,8 @@ class StageConf:
     image_shaped_beams: int = 0      # at the stage start this many beams (the last ones) take the noise shape that
                                      # moves the image equally in every direction (from the render's depth at its pose)
     map_triangles_per_px: float = 0.0  # detail budget of the candidates' renders: at most about this many triangles
-                                     # per pixel of the stage's image (coarser levels of detail; 0: the renderer's rule)
+                                     # per pixel of the stage's image (coarser levels of detail, the full mesh's colours
+                                     # baked into them; 0: the renderer's distance rule). Every preset: 1.0
 
     @property
     def levels(self) -> tuple[str, ...]:
@@ -293,9 +294,10 @@ def _as_bool(key: str, value: Any) -> bool:
 _ALIGN = RefinerConf(
     optimizer="align",
     stages=(
-        StageConf(steps=4, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1, start_spread_px=8.0),
-        StageConf(steps=5, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1),
-        StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
+        StageConf(steps=4, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1, start_spread_px=8.0,
+                  map_triangles_per_px=1.0),
+        StageConf(steps=5, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1, map_triangles_per_px=1.0),
+        StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1, map_triangles_per_px=1.0),
     ),
     beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     converge_spread_px=1.0, ridge_probes=0, min_agree=2,
@@ -309,24 +311,35 @@ _ALIGN = RefinerConf(
     minimum_probe_px=4.0,
 )
 
+# Every stage of every preset renders its candidates at a detail budget of 1 triangle a pixel of
+# its image (StageConf.map_triangles_per_px): the renderer's levels of detail, with the full
+# mesh's colours baked into them (render/bake.py). Against the distance rule with averaged
+# colours (the code before), same runs: SUN3D 1 cm mesh align 0.47x, tracking 0.45x, standalone
+# 0.44x the time; TUM align 0.38x, refine 0.40x, standalone 0.38x; medians within 2 mm and
+# 0.06 deg, TUM refine 2 more of 37 flagged, one TUM standalone wrong basin (58 cm) converged
+# where the run before had flagged it by a beam as good (docs/RESULTS.md). Averaged colours at
+# that budget had cost rotation; baked ones match the full mesh's render on 88-98 % of the
+# pixels (averaged: 43-80 %).
 PRESETS: dict[str, RefinerConf] = {
     # Prior from image retrieval: decimetres to a metre, up to tens of degrees off. Deep
     # features first for a wide basin, then mid, then fine at twice the working resolution.
     "standalone": RefinerConf(
         stages=(
             StageConf(steps=20, level="coarse", extra_levels="mid", short_side_px=120, candidates_per_beam=12,
-                      min_steps=5, stop_spread_px=1.5),
+                      min_steps=5, stop_spread_px=1.5, map_triangles_per_px=1.0),
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
-                      widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, image_shaped_beams=2),
+                      widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, image_shaped_beams=2,
+                      map_triangles_per_px=1.0),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
-                      start_spread_px=16.0, min_steps=3, stop_spread_px=0.75),
+                      start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
             # Then Gauss-Newton from each fine beam's best pose (align_stages): the beams' noise
             # settles about a minimum, the solver goes down into it. From 0.3 m / 10 deg every real
             # query ended at the same or a lower score, SUN3D 3.2 -> 2.0 cm, TUM 1.0 -> 1.1 cm /
             # 0.47 -> 0.41 deg, for 2-5 s a query. Solving instead of the fine beams (or the mid
             # ones too) ended most TUM queries at higher scores: Gauss-Newton stops in the fine
             # score's ripples that the beams' noise steps over (docs/RESULTS.md).
-            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
+            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
+                      map_triangles_per_px=1.0),
         ),
         # A portfolio of start widths: 3 beams at the start uncertainty's width and 3 whose noise
         # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image); the
@@ -340,9 +353,9 @@ PRESETS: dict[str, RefinerConf] = {
     "tracking": RefinerConf(
         stages=(
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
-                      min_steps=3, stop_spread_px=0.75),
+                      min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
-                      min_steps=3, stop_spread_px=0.75),
+                      min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
         ),
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     ),
@@ -360,9 +373,11 @@ PRESETS: dict[str, RefinerConf] = {
         _ALIGN, beams=3, default_vert_std_m=0.05, default_rot_std_deg=5.0,
         stages=(
             StageConf(steps=6, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1,
-                      start_spread_px=8.0),
-            StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1),
-            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1),
+                      start_spread_px=8.0, map_triangles_per_px=1.0),
+            StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1,
+                      map_triangles_per_px=1.0),
+            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
+                      map_triangles_per_px=1.0),
         )),
     "align": _ALIGN,
 }
