@@ -123,7 +123,8 @@ class BatchedRenderer(Renderer):
     lod.default_cache_dir()).
     lod_texture: bake the full mesh's vertex colours into a texture on the decimated levels of
     a vertex-coloured group (bake.py), so that coarser geometry keeps the map's appearance
-    (False: the levels' own averaged vertex colours).
+    (False: the levels' own averaged vertex colours). lod_texture_from: the first level baked
+    (the finer ones keep their averaged colours and shared vertices).
     chunk_size_m: edge of the map chunks' grid cells (m), doubled until chunks hold at least
     ``min_chunk_triangles`` triangles on average; small meshes are one chunk.
     pinned_memory: return rgb in page-locked (pinned) host memory (torch), so that a copy
