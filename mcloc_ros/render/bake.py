@@ -20,14 +20,12 @@ by the group's content key and BAKE_VERSION.
 """
 from __future__ import annotations
 
-import os
-import tempfile
-import warnings
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from .lod import save_npz
 from .meshdata import DrawGroup
 
 __all__ = ["BAKE_VERSION", "ATLAS_WIDTH", "MAX_ATLAS_HEIGHT", "bakeable", "bake_levels"]
@@ -56,15 +54,12 @@ def _median_edge(g: DrawGroup) -> float:
     return float(np.median(e[e > 0])) if np.any(e > 0) else 1.0
 
 
-def _patch_sizes(levels: list[DrawGroup], texel_m: float) -> list[np.ndarray]:
-    """Per level of ``levels``: (F,) texels along each triangle's patch (its two edges from corner 0
-    span the patch's sides, one texel per ``texel_m``), in [2, MAX_PATCH]."""
-    out = []
-    for g in levels:
-        tri = g.positions[g.faces].astype(np.float64)
-        longest = np.maximum(np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1), np.linalg.norm(tri[:, 2] - tri[:, 0], axis=1))
-        out.append(np.clip(np.ceil(longest / texel_m) + 1, 2, MAX_PATCH).astype(np.int64))
-    return out
+def _patch_sizes(tris: np.ndarray, texel_m: float) -> np.ndarray:
+    """(N,) texels along the patch of each triangle of ``tris`` (N, 3, 3) (its two edges from
+    corner 0 span the patch's sides, one texel per ``texel_m``), in [2, MAX_PATCH]."""
+    longest = np.maximum(np.linalg.norm(tris[:, 1] - tris[:, 0], axis=1),
+                         np.linalg.norm(tris[:, 2] - tris[:, 0], axis=1))
+    return np.clip(np.ceil(longest / texel_m) + 1, 2, MAX_PATCH).astype(np.int64)
 
 
 def _pack(sizes: np.ndarray, width: int) -> tuple[np.ndarray, int]:
@@ -82,15 +77,15 @@ def _pack(sizes: np.ndarray, width: int) -> tuple[np.ndarray, int]:
     return origin, y
 
 
-def _bake(src: DrawGroup, targets: list[DrawGroup]) -> tuple[np.ndarray, list[np.ndarray], float]:
+def _bake(src: DrawGroup, targets: list[DrawGroup]) -> tuple[np.ndarray, list[np.ndarray]]:
     """(atlas (H, ATLAS_WIDTH, 4) uint8, rows bottom to top as OpenGL reads them; per target
-    its (F, 3, 2) texture coordinates; the texel size in metres), coloured from ``src``."""
+    its (F, 3, 2) texture coordinates), coloured from ``src``."""
     from scipy.spatial import cKDTree
 
+    tris = np.concatenate([g.positions[g.faces].astype(np.float64) for g in targets])  # (N, 3, 3)
     texel_m = _median_edge(src)
     while True:
-        sizes = _patch_sizes(targets, texel_m)
-        flat = np.concatenate(sizes)
+        flat = _patch_sizes(tris, texel_m)
         origin, height = _pack(flat, ATLAS_WIDTH)
         if height <= MAX_ATLAS_HEIGHT:
             break
@@ -100,7 +95,6 @@ def _bake(src: DrawGroup, targets: list[DrawGroup]) -> tuple[np.ndarray, list[np
     atlas[:_WHITE_ROWS] = 255
     tree = cKDTree(src.positions.astype(np.float64))
     colours = src.colours.astype(np.float64)
-    tris = np.concatenate([g.positions[g.faces].astype(np.float64) for g in targets])  # (N, 3, 3)
     for s in np.unique(flat):
         idx = np.flatnonzero(flat == s)
         jj, ii = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")  # texel row j, column i
@@ -123,8 +117,8 @@ def _bake(src: DrawGroup, targets: list[DrawGroup]) -> tuple[np.ndarray, list[np
     u = np.concatenate([ox + 0.5, ox + sz - 0.5, ox + 0.5], axis=1) / ATLAS_WIDTH
     v = np.concatenate([oy + 0.5, oy + 0.5, oy + sz - 0.5], axis=1) / height
     uv = np.stack([u, v], axis=2).astype(np.float32)  # (N, 3, 2)
-    bounds = np.cumsum([0] + [len(s) for s in sizes])
-    return atlas, [uv[bounds[i]:bounds[i + 1]] for i in range(len(sizes))], texel_m
+    bounds = np.cumsum([0] + [len(g.faces) for g in targets])
+    return atlas, [uv[bounds[i]:bounds[i + 1]] for i in range(len(targets))]
 
 
 def _apply(levels: list[DrawGroup], first: int, atlas: np.ndarray, uvs: list[np.ndarray]) -> list[DrawGroup]:
@@ -162,14 +156,7 @@ def bake_levels(levels: list[DrawGroup], key: str, cache_dir: Path | None,
                 return _apply(levels, first, atlas, uvs)
         except Exception:  # a partial or foreign file: bake again
             pass
-    atlas, uvs, _ = _bake(levels[0], targets)
+    atlas, uvs = _bake(levels[0], targets)
     if path is not None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-            os.close(fd)
-            np.savez(tmp, atlas=atlas, **{f"uv{k}": uv for k, uv in enumerate(uvs)})
-            os.replace(tmp, path)
-        except OSError as err:
-            warnings.warn(f"baked level-of-detail cache not written to '{path}': {err}", stacklevel=2)
+        save_npz(path, {"atlas": atlas, **{f"uv{k}": uv for k, uv in enumerate(uvs)}}, "baked level-of-detail")
     return _apply(levels, first, atlas, uvs)

@@ -220,17 +220,16 @@ class BatchedRenderer(Renderer):
             baked = g.kind == "colour" and g.uv is not None
             self._gpu.append(_GroupGPU(ctx, self._program("colour_texture" if baked else g.kind), per_level))
             tex = None
-            if baked:  # bake.py: one patch per triangle, sampled inside it; no mipmaps (they would mix patches)
-                img = np.ascontiguousarray(np.flip(g.image, axis=0))
-                tex = ctx.texture((img.shape[1], img.shape[0]), 4, img.tobytes())
-                tex.filter = (self._mgl.LINEAR, self._mgl.LINEAR)
-                tex.repeat_x = tex.repeat_y = False
-            elif g.kind == "texture":
+            if baked or g.kind == "texture":
                 img = np.ascontiguousarray(np.flip(g.image, axis=0))  # OpenGL rows start at the bottom
                 tex = ctx.texture((img.shape[1], img.shape[0]), 4, img.tobytes())
-                tex.build_mipmaps()
-                tex.filter = (self._mgl.LINEAR_MIPMAP_LINEAR, self._mgl.LINEAR)
-                tex.repeat_x = tex.repeat_y = True
+                if baked:  # bake.py: one patch per triangle, sampled inside it; no mipmaps (they would mix patches)
+                    tex.filter = (self._mgl.LINEAR, self._mgl.LINEAR)
+                    tex.repeat_x = tex.repeat_y = False
+                else:
+                    tex.build_mipmaps()
+                    tex.filter = (self._mgl.LINEAR_MIPMAP_LINEAR, self._mgl.LINEAR)
+                    tex.repeat_x = tex.repeat_y = True
             self._textures.append(tex)
         self._ubo = ctx.buffer(reserve=self.max_views * 96)
         self._cull = bool(cull_faces)

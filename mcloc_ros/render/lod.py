@@ -82,18 +82,24 @@ def _load(path: Path, group: DrawGroup) -> DrawGroup | None:
         return None
 
 
-def _save(path: Path, g: DrawGroup) -> None:
+def save_npz(path: Path, arrays: dict[str, np.ndarray], what: str = "level-of-detail") -> None:
+    """Write ``arrays`` to the cache file ``path`` atomically (readers never see half a file);
+    a failure to write only warns (the cache is an optimisation)."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {"positions": g.positions, "faces": g.faces}
-        if g.colours is not None:
-            arrays["colours"] = g.colours
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
         os.close(fd)
         np.savez(tmp, **arrays)
-        os.replace(tmp, path)  # atomic: readers never see half a file
+        os.replace(tmp, path)
     except OSError as err:
-        warnings.warn(f"level-of-detail cache not written to '{path}': {err}", stacklevel=3)
+        warnings.warn(f"{what} cache not written to '{path}': {err}", stacklevel=3)
+
+
+def _save(path: Path, g: DrawGroup) -> None:
+    arrays = {"positions": g.positions, "faces": g.faces}
+    if g.colours is not None:
+        arrays["colours"] = g.colours
+    save_npz(path, arrays)
 
 
 def build_levels(group: DrawGroup, min_triangles: int, cache_dir: Path | None) -> list[DrawGroup]:
