@@ -75,10 +75,12 @@ __all__ = [
     "is_planar",
     "complete_planar_pose",
     "ROLES",
+    "DEFAULT_TRACKING_PRESET",
     "build_refiner_confs",
 ]
 
 ROLES = ("tracking", "standalone")
+DEFAULT_TRACKING_PRESET = "align"   # the tracking role's preset (TrackerConf, the node, refine-bag)
 
 _NS = 1_000_000_000
 
@@ -153,7 +155,10 @@ class TrackerConf:
     gate_rel_floor: float = 0.5
     lost_trans_std_m: float = 1.0        # prior std when relocalizing from the propagated last pose
     lost_rot_deg: float = 10.0
-    tracking_preset: str = "tracking"
+    # Frames predicted by odometry: Gauss-Newton (align); without odometry the tracking preset's
+    # beams run instead (see process_frame). On the real bags with odometry align tracked as
+    # well as the beams in a ninth of the time (docs/RESULTS.md).
+    tracking_preset: str = DEFAULT_TRACKING_PRESET
     standalone_preset: str = "standalone"
     base_from_cam: tuple[float, ...] = tuple(np.eye(4).ravel())  # (16,) row-major
     # Motion gate (AMCL's update_min_d / update_min_a): while tracking, no refinement until the
@@ -394,7 +399,7 @@ def _as_conf(conf: Any) -> Any:
     return get_preset(conf) if isinstance(conf, str) else conf
 
 
-def build_refiner_confs(tracking_preset: str = "tracking", standalone_preset: str = "standalone",
+def build_refiner_confs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalone_preset: str = "standalone",
                         overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """{"tracking": RefinerConf, "standalone": RefinerConf} from preset names and flat keys
     prefixed by the role (``tracking.stages.0.steps``, ``standalone.beams``). Unknown roles

@@ -12,9 +12,10 @@ Three node processes (``python -m mcloc_ros.ros.node``), each driven as a robot 
   that fails, each reported on /diagnostics while the node stays up.
 * ``test_bad_parameters_...``: the parameters that used to crash the node.
 
-Refiner settings are small (one beam, 8 candidates a step, 120 px) so that a tracking frame takes a few s
-on a shared 2-core CPU (a standalone frame up to 15 s); the bag is played slowly (``RATE``)
-so that frames are not dropped while a refinement runs.
+Tracking frames run the default tracking preset (align: Gauss-Newton from odometry), its fine
+stage at the images' 120 px; the standalone preset is small (two beams, 8 candidates a step,
+120 px) so that a standalone frame takes up to 15 s on a shared 2-core CPU; the bag is played
+slowly (``RATE``) so that frames are not dropped while a refinement runs.
 """
 import importlib.util
 import math
@@ -43,11 +44,11 @@ DRIFT_DEG = 0.3        # ... and in heading (deg)
 TOLERANCE_S = 0.5      # transform_tolerance of the street node
 ROOT = Path(__file__).resolve().parents[1]
 
-# One beam (two when relocalizing), 8 candidates a step and every stage at 120 px; the step budgets stay the presets'
-# own (a stage ends early once its search has settled, and only a settled search converges).
+# Tracking: the default preset (align) with its fine stage at the images' 120 px. Relocalizing: two beams, 8 candidates
+# a step and every stage at 120 px; the step budgets stay the presets' own (a stage ends early once its search has
+# settled, and only a settled search converges).
 FAST = {
-    "tracking.beams": 1, "tracking.stages.1.short_side_px": 120,
-    "tracking.stages.0.candidates_per_beam": 8, "tracking.stages.1.candidates_per_beam": 8,
+    "tracking.stages.2.short_side_px": 120,
     "standalone.beams": 2, "standalone.stages.0.candidates_per_beam": 8, "standalone.stages.1.candidates_per_beam": 8,
     "standalone.stages.2.candidates_per_beam": 8, "standalone.stages.2.short_side_px": 120,
 }
@@ -1044,10 +1045,13 @@ def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
         assert probe.get_state() == "active"
         # The refine preset's keys replaced the tracking preset's.
         from mcloc_ros.presets import get_preset
+        from mcloc_ros.tracker import DEFAULT_TRACKING_PRESET
 
         names = probe.call(ListParameters, f"{NODE_}/list_parameters", ListParameters.Request(), 20.0).result.names
         assert {n for n in names if n.startswith("tracking.")} == {f"tracking.{k}" for k in get_preset("refine").to_flat()}
-        assert get_preset("refine").to_flat() != get_preset("tracking").to_flat()
+        # (refine and the default, align, have the same keys: the values tell them apart)
+        assert get_preset("refine").beams != get_preset(DEFAULT_TRACKING_PRESET).beams
+        assert probe.get_params(["tracking.beams"])["tracking.beams"][1] == get_preset("refine").beams
         # Run time: refiner keys are validated; configure-time parameters are refused while active.
         assert probe.set_param("tracking.stages.0.steps", 4).successful
         bad = probe.set_param("tracking.stages.0.level", "bogus")
@@ -1094,7 +1098,12 @@ def test_defaults_initial_pose_parameters_and_map_reload(world, ros_env, tmp_pat
     probe = Probe(namespace=ns)
     try:
         probe.wait_diag(lambda d: d.get("lifecycle state") == "active", 120.0, "the active node", node)
-        want = yaml.safe_load((ROOT / "config" / "mcloc.yaml").read_text())["/**/mcloc_node"]["ros__parameters"]
+        text = (ROOT / "config" / "mcloc.yaml").read_text()
+        want = yaml.safe_load(text)["/**/mcloc_node"]["ros__parameters"]
+        # The refiner keys are listed commented out (set, they would pin another preset's keys too).
+        role_lines = [ln.strip()[2:] for ln in text.splitlines() if ln.strip().startswith(("# tracking.", "# standalone."))]
+        assert role_lines and not any(k.startswith(("tracking.", "standalone.")) for k in want)
+        want.update(yaml.safe_load("\n".join(role_lines)))
         names = probe.call(ListParameters, f"{probe.fqn}/list_parameters", ListParameters.Request(), 20.0).result.names
         assert set(names) == set(want), (sorted(set(names) - set(want)), sorted(set(want) - set(names)))
         got = probe.get_params(list(names))

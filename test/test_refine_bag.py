@@ -11,7 +11,8 @@ from mcloc_ros.presets import get_preset
 N = 4
 # One beam, the last stage at 120 px and 8 candidates a step; the step budgets stay the
 # presets' own (the early stop ends a stage once the search has settled, and a result counts
-# as converged only then).
+# as converged only then). _run tracks with the beams of the tracking preset; the default
+# (align, Gauss-Newton) has its own test.
 TINY = [
     "tracking.beams=1", "tracking.stages.0.candidates_per_beam=8", "tracking.stages.1.candidates_per_beam=8",
     "tracking.stages.1.short_side_px=120",
@@ -53,7 +54,8 @@ def bag(tmp_path_factory):
 
 
 def _run(bag, out, *extra):
-    args = ["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(bag["bag"]), "--out", str(out)]
+    args = ["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(bag["bag"]), "--out", str(out),
+            "--preset-tracking", "tracking"]
     for s in TINY:
         args += ["--set", s]
     return cli_main(args + list(extra))
@@ -97,19 +99,20 @@ def test_refine_bag_outputs_and_determinism(bag, capsys):
     assert (bag["dir"] / "eval" / "metrics.json").exists()
 
 
-def test_refine_bag_tracks_with_the_align_preset(bag):
-    """``--preset-tracking align``: the tracking frames run Gauss-Newton on the features (a few
-    renders a frame), are published, and stay near the truth."""
+def test_refine_bag_tracks_with_the_align_preset_by_default(bag):
+    """Without ``--preset-tracking`` the tracking frames (odometry) run the align preset,
+    Gauss-Newton on the features (a few renders a frame), are published, and stay near the truth."""
     from mcloc_ros.geometry import pose_errors
 
     out = bag["dir"] / "out_align"
-    args = ["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(bag["bag"]), "--out", str(out),
-            "--preset-tracking", "align"]
+    args = ["refine-bag", "--mesh", str(bag["mesh"]), "--bag", str(bag["bag"]), "--out", str(out)]
     for s in TINY:
         if s.startswith("standalone."):
             args += ["--set", s]
     assert cli_main(args) == 0
-    frames = json.loads((out / "results.json").read_text())["frames"]
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["tracker"]["tracking_preset"] == "align"
+    frames = doc["frames"]
     tracked = [f for f in frames[1:] if f["preset"] == "tracking"]
     assert len(tracked) == N - 1 and all(f["status"] == "published" and f["converged"] for f in tracked), \
         [(f["preset"], f["status"], f["reason"]) for f in frames]

@@ -145,6 +145,15 @@ FAST = {
 }
 
 
+def _beams_confs(**more):
+    """FAST on the tracking preset's beams for the tracking role (its default, align, has its own
+    test: test_align_tracks_only_frames_with_odometry)."""
+    return build_refiner_confs("tracking", "standalone", {**FAST, **more})
+
+
+BEAMS = {"tracking_preset": "tracking"}
+
+
 @pytest.fixture(scope="module")
 def street():
     """A rendered street: mesh, camera, a short camera path and its images."""
@@ -171,8 +180,8 @@ def test_tracker_states_over_the_real_refiner(street):
 
     scene, cam, poses, rgb = street
     loc = Localizer(scene)
-    confs = build_refiner_confs(overrides=FAST)
-    tr = Tracker(loc, TrackerConf(), confs)
+    confs = _beams_confs()
+    tr = Tracker(loc, TrackerConf(**BEAMS), confs)
     ns = [1_000_000_000 + 200_000_000 * i for i in range(len(poses))]
     try:
         o = tr.process_frame(ns[0], rgb[0], cam)
@@ -196,7 +205,7 @@ def test_tracker_states_over_the_real_refiner(street):
         validate_covariance(o2.covariance)
         # Same seed and inputs -> the same result (determinism by stamp).
         # (the same localizer: two renderers in one thread share pyrender's EGL display)
-        again = Tracker(loc, TrackerConf(), confs)
+        again = Tracker(loc, TrackerConf(**BEAMS), confs)
         for i, s in enumerate(ns):
             again.add_odom(s, make_pose(np.eye(3), [0.02 * i, 0.0, 0.0]) @ poses[i])
         again.add_prior(ns[1] + 20_000_000, prior, np.diag([0.1] * 3 + [math.radians(5) ** 2] * 3))
@@ -209,8 +218,8 @@ def test_tracker_states_over_the_real_refiner(street):
         # cannot converge (max_score below any score) -> lost (with retry_with_prior off), then
         # the next frame relocalizes by itself with the standalone preset.
         tr.add_prior(ns[3], poses[3], np.diag([0.25] * 3 + [math.radians(5) ** 2] * 3))
-        tr.refiner_confs = build_refiner_confs(overrides={**FAST, "tracking.max_score": 1e-6})
-        tr.set_conf(TrackerConf(retry_with_prior=False))
+        tr.refiner_confs = _beams_confs(**{"tracking.max_score": 1e-6})
+        tr.set_conf(TrackerConf(retry_with_prior=False, **BEAMS))
         o3 = tr.process_frame(ns[3], rgb[3], cam)
         assert o3.preset == "tracking" and tr.stats.priors_agreeing == 1
         assert o3.status == "failed" and o3.reason.startswith("not converged") and tr.state == TrackerState.LOST
@@ -221,7 +230,7 @@ def test_tracker_states_over_the_real_refiner(street):
         # With retry_with_prior (the default) the same failure on a frame with its own prior runs
         # the standalone preset around that prior at once: the frame is published, and the failed
         # tracking attempt is not counted as a failed frame.
-        tr.set_conf(TrackerConf())
+        tr.set_conf(TrackerConf(**BEAMS))
         failed = tr.stats.failed
         tr.add_prior(ns[3] + 200_000_000, poses[3], np.diag([0.25] * 3 + [math.radians(5) ** 2] * 3))
         o = tr.process_frame(ns[3] + 200_000_000, rgb[3], cam)
@@ -271,7 +280,7 @@ def test_constant_velocity_without_odometry(street):
     ns = [1_000_000_000 + 200_000_000 * i for i in range(len(poses))]
     loc = Localizer(scene)
     try:
-        tr = Tracker(loc, TrackerConf(), build_refiner_confs(overrides=FAST))
+        tr = Tracker(loc, TrackerConf(**BEAMS), _beams_confs())
         tr.add_prior(ns[0], poses[0], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
         sources = []
         for i in range(3):
@@ -280,9 +289,9 @@ def test_constant_velocity_without_odometry(street):
             sources.append(o.prior_source)
         assert sources == ["prior_pose", "last_pose", "constant velocity"], sources
         assert tr._propagated_last(ns[2] + 1_500_000_000)[1] == "last_pose"  # beyond velocity_max_gap_s
-        tr.set_conf(TrackerConf(constant_velocity=False))
+        tr.set_conf(TrackerConf(constant_velocity=False, **BEAMS))
         assert tr._propagated_last(ns[3])[1] == "last_pose"
-        tr.set_conf(TrackerConf())
+        tr.set_conf(TrackerConf(**BEAMS))
         assert tr._propagated_last(ns[3])[1] == "constant velocity"
         # A relocalization may jump: the velocity starts again after it.
         tr.request_relocalization(poses[3], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
@@ -321,7 +330,7 @@ def test_constant_velocity_without_odometry(street):
         # A (nearly) level move widens the search across the ground, hardly along the up axis.
         level = tr.tracking_start_cov(V, "odometry") - still
         assert np.trace(level[:3, :3]) > 1e-4 and abs(u @ level[:3, :3] @ u) < 1e-3 * np.trace(level[:3, :3])
-        tr.set_conf(TrackerConf(velocity_noise_ratio=0.0))
+        tr.set_conf(TrackerConf(velocity_noise_ratio=0.0, **BEAMS))
         assert np.allclose(tr.tracking_start_cov(M, "constant velocity"), still)
         assert np.allclose(tr.tracking_start_cov(M, "last_pose"), still)
     finally:
@@ -338,8 +347,10 @@ def test_align_tracks_only_frames_with_odometry(street):
     ns = [1_000_000_000 + 200_000_000 * i for i in range(len(poses))]
     loc = Localizer(scene)
     try:
-        confs = build_refiner_confs("align", "standalone", {k: v for k, v in FAST.items() if k.startswith("standalone.")})
-        tr = Tracker(loc, TrackerConf(tracking_preset="align"), confs)
+        # The default tracking preset is align.
+        assert TrackerConf().tracking_preset == "align"
+        confs = build_refiner_confs(overrides={k: v for k, v in FAST.items() if k.startswith("standalone.")})
+        tr = Tracker(loc, TrackerConf(), confs)
         tr.add_prior(ns[0], poses[0], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
         first = tr.process_frame(ns[0], rgb[0], cam)
         assert first.published and first.preset == "standalone", first.reason

@@ -197,7 +197,7 @@ class MclocNode(LifecycleNodeMixin, Node):
 
         self._specs: dict[str, prm.ParamSpec] = {}
         self._p: dict[str, Any] = {}
-        self._role_presets = ("tracking", "standalone")
+        self._role_presets = (prm.DEFAULT_TRACKING_PRESET, "standalone")
         self._declare_all()
         self.add_pre_set_parameters_callback(self._coerce_parameters)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -232,8 +232,8 @@ class MclocNode(LifecycleNodeMixin, Node):
         from ..presets import PRESETS
 
         # A bad name is reported by validate(); meanwhile the keys of the default preset exist.
-        names = [name if isinstance(name, str) and name in PRESETS else role
-                 for role, name in (("tracking", tp), ("standalone", sp))]
+        names = [name if isinstance(name, str) and name in PRESETS else default
+                 for default, name in ((prm.DEFAULT_TRACKING_PRESET, tp), ("standalone", sp))]
         want = {s.name: s for s in prm.role_specs(names[0], names[1])}
         for name in [n for n in self._specs if prm.is_role_key(n) and n not in want]:
             del self._specs[name]

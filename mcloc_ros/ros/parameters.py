@@ -28,7 +28,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 
 from ..geometry import make_pose, pose_from_pq
 from ..presets import ConfError, get_preset, preset_names
-from ..tracker import ROLES, TrackerConf, build_refiner_confs
+from ..tracker import DEFAULT_TRACKING_PRESET, ROLES, TrackerConf, build_refiner_confs
 
 __all__ = ["NODE_NAME", "ParamError", "ParamSpec", "base_specs", "parameter_specs", "coerce", "descriptor",
            "validate", "tracker_conf", "parse_extrinsic", "DEFAULT_BASE_FROM_CAM", "params_yaml", "main"]
@@ -199,14 +199,15 @@ def base_specs() -> list[ParamSpec]:
           "pose (m)", (0.001, 1000.0), when="runtime"),
         S("lost_rot_deg", t("lost_rot_deg"), "prior rotation std when relocalizing from the propagated last pose "
           "(deg)", (0.01, 180.0), when="runtime"),
-        S("tracking_preset", t("tracking_preset"), "refiner preset for frames with an odometry prior "
-          "(its keys are the tracking.* parameters)", choices=presets),
+        S("tracking_preset", t("tracking_preset"), "refiner preset for tracking frames (its keys are the "
+          "tracking.* parameters); with align (Gauss-Newton, odometry-sized starts) a frame predicted without "
+          "odometry runs the tracking preset's beams at their defaults", choices=presets),
         S("standalone_preset", t("standalone_preset"), "refiner preset for priors, initialpose and relocalization "
           "(its keys are the standalone.* parameters)", choices=presets),
     ]
 
 
-def role_specs(tracking_preset: str = "tracking", standalone_preset: str = "standalone") -> list[ParamSpec]:
+def role_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalone_preset: str = "standalone") -> list[ParamSpec]:
     """One parameter per refiner flat key and role (``tracking.stages.0.steps``, ...), defaults
     from the presets; ConfError names an unknown preset."""
     out = []
@@ -217,7 +218,7 @@ def role_specs(tracking_preset: str = "tracking", standalone_preset: str = "stan
     return out
 
 
-def parameter_specs(tracking_preset: str = "tracking", standalone_preset: str = "standalone") -> list[ParamSpec]:
+def parameter_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalone_preset: str = "standalone") -> list[ParamSpec]:
     """Every parameter of the node: the base ones plus the refiner keys of both roles."""
     return base_specs() + role_specs(tracking_preset, standalone_preset)
 
@@ -329,7 +330,7 @@ def validate(values: Mapping[str, Any], specs: Iterable[ParamSpec]) -> tuple[dic
             parse_extrinsic(out["base_from_cam"])
         except ParamError as err:
             errors.append(str(err))
-    tp, sp = out.get("tracking_preset", "tracking"), out.get("standalone_preset", "standalone")
+    tp, sp = out.get("tracking_preset", DEFAULT_TRACKING_PRESET), out.get("standalone_preset", "standalone")
     roles = {k: v for k, v in out.items() if is_role_key(k)}
     if roles and not any("_preset'" in e for e in errors):
         try:
@@ -369,10 +370,14 @@ def params_yaml(node_name: str = NODE_NAME) -> str:
              "    use_sim_time: false  # use /clock (e.g. from 'mcloc play --clock')",
              "    start_type_description_service: true  # rclpy's type description service",
              "    # Refiner settings per role (flat keys of presets.RefinerConf). Set them in a params file",
-             "    # or with 'ros2 param set': rcl's '-p' parser rejects the numeric segment in 'stages.0'."]
+             "    # or with 'ros2 param set': rcl's '-p' parser rejects the numeric segment in 'stages.0'.",
+             "    # They are listed commented out, with the defaults of the role's default preset: uncomment",
+             "    # one to override it. (Set here, they would also override the keys of another preset named",
+             "    # by tracking_preset or standalone_preset: the values are the node's, not the preset's.)"]
     for s in parameter_specs():
         tag = {"configure": " [configure]", "start": " [start]"}.get(s.when, "")
-        lines.append(f"    {s.name}: {_yaml_value(s.default)}  #{tag} {s.description}")
+        lead = "# " if is_role_key(s.name) else ""
+        lines.append(f"    {lead}{s.name}: {_yaml_value(s.default)}  #{tag} {s.description}")
     return "\n".join(lines) + "\n"
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..render.base import BACKENDS
-from ..tracker import FrameOutcome, InputError, Tracker, TrackerConf, build_refiner_confs
+from ..tracker import DEFAULT_TRACKING_PRESET, FrameOutcome, InputError, Tracker, TrackerConf, build_refiner_confs
 
 __all__ = ["main", "outcome_to_json", "add_arguments", "run"]
 
@@ -50,7 +50,7 @@ def outcome_to_json(o: FrameOutcome) -> dict[str, Any]:
     return entry
 
 
-def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = "tracking", preset_standalone: str = "standalone",
+def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = DEFAULT_TRACKING_PRESET, preset_standalone: str = "standalone",
          device: str = "cpu", seed: int = 0, up_axis: str = "z", max_frames: int | None = None,
          overwrite: bool = False, backbone: str = "efficientnet-lite0", checkpoint: str | None = None,
          overrides: dict[str, Any] | None = None, tracker_conf: TrackerConf | None = None,
@@ -170,7 +170,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh", type=Path, required=True, help="mesh file (glb, gltf, obj, ply)")
     p.add_argument("--bag", type=Path, required=True, help="rosbag2 folder (mcap or sqlite3)")
     p.add_argument("--out", type=Path, required=True, help="output folder for poses.tum and results.json")
-    p.add_argument("--preset-tracking", default="tracking", choices=preset_names())
+    p.add_argument("--preset-tracking", default=DEFAULT_TRACKING_PRESET, choices=preset_names())
     p.add_argument("--preset-standalone", default="standalone", choices=preset_names())
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--renderer", default="batched", choices=BACKENDS,
