@@ -42,7 +42,6 @@
     tracking_uses_priors: false  # while tracking, every prior_pose runs the standalone preset around it (else only one that disagrees with the track)
     prior_gate_chi2: 16.81  # while tracking, a prior_pose disagrees when the track lies beyond this squared Mahalanobis distance (6 dof)
     auto_relocalize: true  # when lost, relocalize by itself from the odometry-propagated last pose
-    lost_after_failures: 2  # failed tracking frames in a row before the state is lost (until then each next frame tracks again from the last good pose; 1: lost at the first failure)
     retry_with_prior: true  # a tracking refinement that fails on a frame with its own prior_pose: run the standalone preset around that prior for the same frame
     odom_tolerance_s: 0.25  # odometry may end this many seconds before an image stamp (held constant)
     constant_velocity: true  # without odometry, move the track on at the velocity of the last two good poses (else it stays where it was)

@@ -25,9 +25,7 @@ Which prior a frame gets, in order:
        stamps (without odometry, at the velocity of the last two good poses when
        ``constant_velocity`` and they are at most ``velocity_max_gap_s`` apart, else where it
        was) -> tracking preset; when that fails and the frame has a prior_pose,
-       ``retry_with_prior`` runs the standalone preset around it for the same frame; a failed
-       tracking frame keeps the track, and the next frame tracks again from the last good pose,
-       until ``lost_after_failures`` have failed in a row; lost
+       ``retry_with_prior`` runs the standalone preset around it for the same frame; lost
        with ``auto_relocalize``: the same propagated pose
        with a widened covariance -> standalone; while tracking, a frame for which odometry
        says the base moved less than ``update_min_d`` (m) and ``update_min_a`` (rad) since the
@@ -120,13 +118,6 @@ class TrackerConf:
     tracking_uses_priors: bool = False
     prior_gate_chi2: float = 16.81       # chi2 (6 dof) 99 %: a prior beyond this disagrees
     auto_relocalize: bool = True         # when lost, relocalize from the propagated last pose
-    # A tracking frame that fails (not converged, gated, an error) does not lose the track at
-    # once, as AMCL's particles survive a bad update: the next frame tracks again from the last
-    # good pose moved on to its stamp (by odometry or at constant velocity; its start
-    # uncertainty grows with the motion since that pose), until this many tracking frames in a
-    # row have failed; then the state is lost (1: at the first failure). Relocalizing instead
-    # (standalone, a 1 m start) took 30-36 s a frame on the real TUM bag, tracking 1-12 s.
-    lost_after_failures: int = 2
     # A tracking refinement that fails (not converged, gated; not an exception) on a frame with
     # a prior_pose within prior_tolerance_s:
     # run the standalone preset around that prior for the same frame (instead of losing the
@@ -497,7 +488,6 @@ class Tracker:
         self._newest: dict[str, int] = {}                                   # stream -> newest stamp
         self._scores: collections.deque = collections.deque(maxlen=max(1, conf.gate_window))
         self._state = TrackerState.WAITING
-        self._tracking_failures = 0                                         # failed tracking frames in a row
         self._disabled_reason = ""
         self._running: str | None = None
         self.initial_pose_on_reset: tuple[np.ndarray, np.ndarray | None, bool] | None = None
@@ -567,7 +557,6 @@ class Tracker:
         self._last_stamp = None
         self._scores.clear()
         self._state = TrackerState.WAITING
-        self._tracking_failures = 0
         self.stats.time_jumps += int(time_jump)
         self.stats.resets += 1
         self.stats.last_reason = f"reset: {reason}"
@@ -1005,12 +994,7 @@ class Tracker:
                 self.stats.failed += 1
                 self.stats.failed_reasons[_reason_key(reason)] += 1
             self.stats.last_reason = reason
-            # A failed tracking frame keeps the track (the next frame tracks again from the last
-            # good pose) until lost_after_failures in a row; any other failure loses it.
-            self._tracking_failures = self._tracking_failures + 1 if preset == "tracking" else 0
-            if not (preset == "tracking" and self._state == TrackerState.TRACKING
-                    and self._tracking_failures < c.lost_after_failures):
-                self._state = TrackerState.LOST
+            self._state = TrackerState.LOST
             e = err.with_traceback(None) if err is not None else None  # no frames (and arrays) kept alive
             return FrameOutcome(stamp_ns, "failed", reason, self.state, preset, source, res, T, cov, secs, rids, e)
 
@@ -1049,7 +1033,6 @@ class Tracker:
         self._prev_good = None if prev is None else (prev[0], prev[1])
         self._last_good = (stamp_ns, T.copy(), cov.copy())
         self._state = TrackerState.TRACKING
-        self._tracking_failures = 0
         self.stats.published += 1
         self.stats.position_std_m, self.stats.heading_std_deg = position_heading_std(cov, c.up_axis)
         return FrameOutcome(stamp_ns, "published", "", self.state, preset, source, res, T, cov, secs, rids)

@@ -219,7 +219,7 @@ def test_tracker_states_over_the_real_refiner(street):
         # the next frame relocalizes by itself with the standalone preset.
         tr.add_prior(ns[3], poses[3], np.diag([0.25] * 3 + [math.radians(5) ** 2] * 3))
         tr.refiner_confs = _beams_confs(**{"tracking.max_score": 1e-6})
-        tr.set_conf(TrackerConf(retry_with_prior=False, lost_after_failures=1, **BEAMS))
+        tr.set_conf(TrackerConf(retry_with_prior=False, **BEAMS))
         o3 = tr.process_frame(ns[3], rgb[3], cam)
         assert o3.preset == "tracking" and tr.stats.priors_agreeing == 1
         assert o3.status == "failed" and o3.reason.startswith("not converged") and tr.state == TrackerState.LOST
@@ -255,40 +255,6 @@ def test_tracker_states_over_the_real_refiner(street):
         loc.refiner.cancel = None
         assert (o6.status, o6.reason) == ("skipped", "cancelled: refinement cancelled"), o6
         assert (tr.stats.failed, tr.state, tr.stats.processed) == (failed, state, processed)
-    finally:
-        loc.close()
-
-
-def test_a_failed_tracking_frame_keeps_the_track(street):
-    """One failed tracking frame (here: max_score below any score) does not lose the track: the
-    next frame tracks again from the last good pose, moved on by odometry (lost_after_failures 2,
-    the default); the second failure in a row loses it, and the next frame relocalizes."""
-    from mcloc_ros.refiner import Localizer
-
-    scene, cam, poses, rgb = street
-    ns = [1_000_000_000 + 200_000_000 * i for i in range(len(poses))]
-    loc = Localizer(scene)
-    try:
-        assert TrackerConf().lost_after_failures == 2
-        tr = Tracker(loc, TrackerConf(retry_with_prior=False, **BEAMS), _beams_confs())
-        for i, s in enumerate(ns):
-            tr.add_odom(s, make_pose(np.eye(3), [0.02 * i, 0.0, 0.0]) @ poses[i])
-        tr.add_prior(ns[0], poses[0], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
-        o0 = tr.process_frame(ns[0], rgb[0], cam)
-        assert o0.published and o0.preset == "standalone", o0.reason
-        tr.refiner_confs = _beams_confs(**{"tracking.max_score": 1e-6})
-        o1 = tr.process_frame(ns[1], rgb[1], cam)
-        assert (o1.status, o1.preset, o1.prior_source) == ("failed", "tracking", "odometry"), o1.reason
-        assert o1.reason.startswith("not converged") and tr.state == TrackerState.TRACKING
-        o2 = tr.process_frame(ns[2], rgb[2], cam)  # from frame 0's pose, moved by odometry over two frames
-        assert (o2.status, o2.preset, o2.prior_source) == ("failed", "tracking", "odometry"), o2.reason
-        assert tr.state == TrackerState.LOST and tr.stats.failed == 2
-        tr.refiner_confs = _beams_confs()
-        o3 = tr.process_frame(ns[3], rgb[3], cam)
-        assert o3.preset == "standalone" and o3.prior_source.startswith("auto relocalize"), o3.prior_source
-        assert o3.published and tr.state == TrackerState.TRACKING, o3.reason
-        t3, r3 = pose_errors(o3.world_from_cam, poses[3])
-        assert t3 < 0.25 and r3 < 2.5
     finally:
         loc.close()
 

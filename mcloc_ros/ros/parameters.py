@@ -151,9 +151,6 @@ def base_specs() -> list[ParamSpec]:
           "this squared Mahalanobis distance (6 dof)", (0.0, 1e9), when="runtime"),
         S("auto_relocalize", t("auto_relocalize"), "when lost, relocalize by itself from the odometry-propagated "
           "last pose", when="runtime"),
-        S("lost_after_failures", t("lost_after_failures"), "failed tracking frames in a row before the state is "
-          "lost (until then each next frame tracks again from the last good pose; 1: lost at the first failure)",
-          (1, 1000), when="runtime"),
         S("retry_with_prior", t("retry_with_prior"), "a tracking refinement that fails on a frame with its own "
           "prior_pose: run the standalone preset around that prior for the same frame", when="runtime"),
         S("odom_tolerance_s", t("odom_tolerance_s"), "odometry may end this many seconds before an image stamp "
