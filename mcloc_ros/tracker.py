@@ -157,7 +157,7 @@ class TrackerConf:
     lost_rot_deg: float = 10.0
     # Frames predicted by odometry: Gauss-Newton (align); without odometry the tracking preset's
     # beams run instead (see process_frame). On the real bags with odometry align tracked as
-    # well as the beams in a ninth of the time (docs/RESULTS.md).
+    # well as the beams in about a tenth of the time (docs/RESULTS.md).
     tracking_preset: str = DEFAULT_TRACKING_PRESET
     standalone_preset: str = "standalone"
     base_from_cam: tuple[float, ...] = tuple(np.eye(4).ravel())  # (16,) row-major

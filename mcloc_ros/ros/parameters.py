@@ -207,7 +207,8 @@ def base_specs() -> list[ParamSpec]:
     ]
 
 
-def role_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalone_preset: str = "standalone") -> list[ParamSpec]:
+def role_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET,
+               standalone_preset: str = "standalone") -> list[ParamSpec]:
     """One parameter per refiner flat key and role (``tracking.stages.0.steps``, ...), defaults
     from the presets; ConfError names an unknown preset."""
     out = []
@@ -218,7 +219,8 @@ def role_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalone_preset
     return out
 
 
-def parameter_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalone_preset: str = "standalone") -> list[ParamSpec]:
+def parameter_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET,
+                    standalone_preset: str = "standalone") -> list[ParamSpec]:
     """Every parameter of the node: the base ones plus the refiner keys of both roles."""
     return base_specs() + role_specs(tracking_preset, standalone_preset)
 

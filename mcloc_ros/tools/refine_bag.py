@@ -50,7 +50,8 @@ def outcome_to_json(o: FrameOutcome) -> dict[str, Any]:
     return entry
 
 
-def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = DEFAULT_TRACKING_PRESET, preset_standalone: str = "standalone",
+def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = DEFAULT_TRACKING_PRESET,
+         preset_standalone: str = "standalone",
          device: str = "cpu", seed: int = 0, up_axis: str = "z", max_frames: int | None = None,
          overwrite: bool = False, backbone: str = "efficientnet-lite0", checkpoint: str | None = None,
          overrides: dict[str, Any] | None = None, tracker_conf: TrackerConf | None = None,
