@@ -62,9 +62,9 @@ from ..geometry import invert_pose, make_pose, pose_from_pq, pose_to_pq
 from ..presets import ConfError
 from ..refiner import Localizer
 from ..render import MeshLoadError, RendererError, load_mesh
-from ..tracker import (FrameOutcome, InputError, Tracker, TrackerState, base_to_cam, build_refiner_confs,
-                       cam_to_base, floor_covariance, is_planar, map_from_odom, rotation_about, validate_covariance,
-                       validate_pose)
+from ..tracker import (DEFAULT_TRACKING_PRESET, FrameOutcome, InputError, Tracker, TrackerState, base_to_cam,
+                       build_refiner_confs, cam_to_base, floor_covariance, is_planar, map_from_odom, rotation_about,
+                       validate_covariance, validate_pose)
 from . import conversions as cv
 from . import parameters as prm
 from .frames import Tf
@@ -197,7 +197,7 @@ class MclocNode(LifecycleNodeMixin, Node):
 
         self._specs: dict[str, prm.ParamSpec] = {}
         self._p: dict[str, Any] = {}
-        self._role_presets = (prm.DEFAULT_TRACKING_PRESET, "standalone")
+        self._role_presets = (DEFAULT_TRACKING_PRESET, "standalone")
         self._declare_all()
         self.add_pre_set_parameters_callback(self._coerce_parameters)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -233,7 +233,7 @@ class MclocNode(LifecycleNodeMixin, Node):
 
         # A bad name is reported by validate(); meanwhile the keys of the default preset exist.
         names = [name if isinstance(name, str) and name in PRESETS else default
-                 for default, name in ((prm.DEFAULT_TRACKING_PRESET, tp), ("standalone", sp))]
+                 for default, name in ((DEFAULT_TRACKING_PRESET, tp), ("standalone", sp))]
         want = {s.name: s for s in prm.role_specs(names[0], names[1])}
         for name in [n for n in self._specs if prm.is_role_key(n) and n not in want]:
             del self._specs[name]
