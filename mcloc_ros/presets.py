@@ -51,6 +51,9 @@ class StageConf:
     start_spread_px: float = 0.0     # ... and at least this image motion at the stage start (px, this stage's resolution)
     min_steps: int = 3               # steps before the early stop may end the stage
     stop_spread_px: float = 0.0      # early stop when every beam's noise moves the image less than this (0: off)
+    beams_kept: int = 0              # at the stage start only this many beams go on: those with the lowest scores
+                                     # of the stage before (0: all of them; stages the beams search, after the
+                                     # first; RefinerConf.last_stage_beams prunes the last one too)
     image_shaped_beams: int = 0      # at the stage start this many beams (the last ones) take the noise shape that
                                      # moves the image equally in every direction (from the render's depth at its pose)
     map_triangles_per_px: float = 0.0  # detail budget of the candidates' renders: at most about this many triangles
@@ -72,6 +75,8 @@ class StageConf:
             if LEVELS.index(v) < LEVELS.index(self.level):
                 raise ConfError(f"{where}.extra_levels: {v!r} is deeper than the stage's level {self.level!r} "
                                 "(only shallower levels come from the same pass)")
+        if int(self.beams_kept) < 0:
+            raise ConfError(f"{where}.beams_kept: must be >= 0, got {self.beams_kept!r}")
         if int(self.image_shaped_beams) < 0:
             raise ConfError(f"{where}.image_shaped_beams: must be >= 0, got {self.image_shaped_beams!r}")
         for name in ("steps", "short_side_px", "min_steps"):
@@ -225,10 +230,14 @@ class RefinerConf:
         return dataclasses.replace(self, align_stages=0, stages=self.stages[:self.searched_stages])
 
     def stage_beams(self, i: int) -> int:
-        """Beams that search in stage ``i``: all of them, except that the last stage the beams
-        search (of two or more; the last but ``align_stages``) and the stages solved after it keep
-        ``last_stage_beams`` when that is fewer."""
+        """Beams that search in stage ``i``: all of them, less those pruned at the start of a
+        later stage up to ``i`` (``StageConf.beams_kept``, not in the first stage), and the last
+        stage the beams search (of two or more; the last but ``align_stages``) and the stages
+        solved after it keep ``last_stage_beams`` when that is fewer."""
         n = self.total_beams
+        for st in self.stages[1:min(i, self.searched_stages - 1) + 1]:
+            if 0 < st.beams_kept < n:
+                n = st.beams_kept
         last = self.searched_stages - 1
         if i >= last and last > 0 and 0 < self.last_stage_beams < n:
             return self.last_stage_beams

@@ -327,9 +327,9 @@ class Refiner:
             kept = None
             n_search = conf.stage_beams(si)
             if n_search < len(beams):
-                # Only the beams with the lowest scores of the last stage but one go on (its
-                # level and resolution score every beam alike): the portfolio's other widths
-                # have had their chance, and the last stage is the costliest per step.
+                # Only the beams with the lowest scores of the stage before go on (its level and
+                # resolution score every beam alike): the other beams have had their chance, and
+                # the later stages cost more per step.
                 kept = sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")[:n_search])
                 beams = [beams[i] for i in kept]
             cam = camera.with_short_side(st.short_side_px)

@@ -245,7 +245,7 @@ def test_start_widths_portfolio(quick_result, localizer):
     assert len(free) == conf.beams and max(free) - min(free) < 1e-2 and free[0] > 2.0, free
     assert all(len(st["start_spread_px"]) == conf.beams for st in a.diagnostics["stages"])  # every stage reports it
     cap = 0.5 * free[0]
-    port = one.replace_flat({"start_caps_px": f"0, {cap}", "last_stage_beams": conf.beams})
+    port = one.replace_flat({"start_caps_px": f"0, {cap}", "last_stage_beams": conf.beams, "stages.1.beams_kept": 0})
     assert port.start_caps() == (0.0, cap) and port.total_beams == 2 * conf.beams
     b = localizer.refine(image, q.camera, q.world_from_cam, port, seed=3)
     st = b.diagnostics["stages"]
@@ -269,6 +269,29 @@ def test_start_widths_portfolio(quick_result, localizer):
     for bad in (-1, 33):
         with pytest.raises(ConfError, match=f"ridge_probes: must be an integer in \\[0, 32\\], got {bad}"):
             conf.replace_flat({"ridge_probes": bad})
+
+
+def test_beams_kept_prunes_at_a_stage_start(quick_result, localizer):
+    """``stages.N.beams_kept``: at stage N's start only the beams with the lowest scores of the
+    stage before go on (the costlier later stages search fewer), and ``last_stage_beams`` prunes
+    the last stage further; a bad count is an error naming it."""
+    q, image, conf, _ = quick_result
+    n = conf.total_beams
+    k = n // 2
+    pruned = conf.replace_flat({"stages.1.beams_kept": k, "last_stage_beams": 0})
+    assert [pruned.stage_beams(i) for i in range(3)] == [n, k, k]
+    assert [pruned.replace_flat({"last_stage_beams": 2}).stage_beams(i) for i in range(3)] == [n, k, 2]
+    assert pruned.replace_flat({"stages.1.beams_kept": n + 1}).stage_beams(1) == n  # more than there are: all
+    res = localizer.refine(image, q.camera, q.world_from_cam, pruned, seed=3)
+    st = res.diagnostics["stages"]
+    assert [len(s["best_scores"]) for s in st] == [n, k, k]
+    kept = st[1]["beams_kept"]
+    assert kept == sorted(kept) and len(set(kept)) == k
+    assert max(st[0]["best_scores"][i] for i in kept) <= min(
+        v for i, v in enumerate(st[0]["best_scores"]) if i not in kept)
+    assert res.particles.shape == (k, 4, 4)
+    with pytest.raises(ConfError, match="stages.1.beams_kept: must be >= 0, got -1"):
+        conf.replace_flat({"stages.1.beams_kept": -1})
 
 
 class _SetAfter:
