@@ -338,7 +338,7 @@ PRESETS: dict[str, RefinerConf] = {
                       min_steps=5, stop_spread_px=1.5, map_triangles_per_px=1.0),
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
                       widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, image_shaped_beams=2,
-                      map_triangles_per_px=1.0),
+                      map_triangles_per_px=1.0, beams_kept=6),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
             # Then Gauss-Newton from each fine beam's best pose (align_stages): the beams' noise
@@ -350,11 +350,14 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
                       map_triangles_per_px=1.0),
         ),
-        # A portfolio of start widths: 3 beams at the start uncertainty's width and 3 whose noise
+        # A portfolio of start widths: 6 beams at the start uncertainty's width and 6 whose noise
         # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image); the
-        # 3 lowest scores go on to the fine stage. Narrow starts land TUM from 0.3 m / 10 deg,
-        # wide ones SUN3D from 1 m / 30 deg; neither width alone did both (docs/RESULTS.md).
-        beams=3, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
+        # 6 lowest scores go on to the mid stage, the 3 lowest of those to the fine stage. Narrow
+        # starts land TUM from 0.3 m / 10 deg, wide ones SUN3D from 1 m / 30 deg; neither width
+        # alone did both. From 1 m / 30 deg a TUM query lands when one beam of the coarse stage
+        # finds the truth's basin (mostly exactly one did): 12 coarse beams instead of 6 took TUM
+        # from 46 % to 57 % within (10 cm, 5 deg), for about 1.3x the time (docs/RESULTS.md).
+        beams=6, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
     # the search was still descending when its budget ended (synthetic room from 0.1 m / 2 deg:

@@ -211,7 +211,7 @@ def test_align_stages_solve_the_last_stages_from_the_beams(street):
     q = queries[2]
     start = offset_poses(q.gt_world_from_cam[None], np.random.default_rng(5), 0.3, 5.0)[0]
     conf = get_preset("standalone").replace_flat({"stages.0.steps": 6, "stages.1.steps": 4, "stages.2.steps": 3})
-    assert conf.align_stages == 1 and [conf.stage_beams(i) for i in range(4)] == [6, 6, 3, 3]
+    assert conf.align_stages == 1 and [conf.stage_beams(i) for i in range(4)] == [12, 6, 3, 3]
     res = localizer.refine(load_image(q.image, q.camera), q.camera, start, conf, seed=1)
     t, r = pose_errors(res.world_from_cam, q.gt_world_from_cam)
     assert t < 0.03 and r < 0.5, (t, r)
@@ -227,7 +227,8 @@ def test_align_stages_solve_the_last_stages_from_the_beams(street):
     assert len(trace["window"]) == stages[2]["steps"] and len(trace["path"]) == sum(s["steps"] for s in stages[:3])
     # the beams' candidates (and their best poses scored again at each stage's start), then at
     # most one render per start and step, the prior's score and the ridge probes
-    beams = 1 + 6 * 12 * (stages[0]["steps"] + stages[1]["steps"]) + 6 + 3 + 1 + 3 * 12 * stages[2]["steps"]
+    nb = [conf.stage_beams(i) for i in range(3)]
+    beams = 1 + nb[1] + nb[2] + 1 + 12 * sum(n * s["steps"] for n, s in zip(nb, stages[:3]))
     solved = 3 * stages[3]["steps"] + 1 + 2 * conf.ridge_probes
     assert beams - res.diagnostics["gated"] + 3 <= res.n_candidates <= beams + solved
     assert np.isfinite(res.initial_score) and res.score < res.initial_score
