@@ -154,10 +154,13 @@ def test_saved_judge_inputs_judge_the_result_again(quick_result):
     np.testing.assert_allclose(again["cov"], first.covariance, rtol=1e-12, atol=1e-15)
     assert (again["converged"], again["reason"], again["quality"]) == (first.converged, first.reason, first.quality)
     assert again["score"] == first.score
-    # A wider image term: a covariance at least as wide along every direction, and wider overall.
+    # A wider image term: that term grows with it, and the covariance is at least as wide along
+    # every direction and wider overall (how much wider depends on the beams' term beside it).
     wide = judge(conf.replace_flat({"cov_image_sigma_deg": 4 * conf.cov_image_sigma_deg}), inp)
+    img = [r["diagnostics"]["cov_terms"]["image"]["std_m"] for r in (again, wide)]
+    assert img[1] > 2.0 * img[0], img
     assert np.linalg.eigvalsh(wide["cov"] - again["cov"]).min() > -1e-12
-    assert np.trace(wide["cov"][:3, :3]) > 1.5 * np.trace(again["cov"][:3, :3])
+    assert np.trace(wide["cov"][:3, :3]) > np.trace(again["cov"][:3, :3]) + 0.5 * (img[1] ** 2 - img[0] ** 2)
     # A stricter bar on the winner's noise: not converged, and the reason says why.
     strict = judge(conf.replace_flat({"converge_spread_px": 0.5 * inp.winner_spread_px}), inp)
     assert not strict["converged"] and "still searching" in strict["reason"]
