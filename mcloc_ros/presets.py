@@ -356,7 +356,8 @@ PRESETS: dict[str, RefinerConf] = {
         # starts land TUM from 0.3 m / 10 deg, wide ones SUN3D from 1 m / 30 deg; neither width
         # alone did both. From 1 m / 30 deg a TUM query lands when one beam of the coarse stage
         # finds the truth's basin (mostly exactly one did): 12 coarse beams instead of 6 took TUM
-        # from 46 % to 57 % within (10 cm, 5 deg), for about 1.3x the time (docs/RESULTS.md).
+        # from 46 % to 57 % within (10 cm, 5 deg) (seed 1: 43 to 51 %), for about 1.3x the time
+        # (docs/RESULTS.md).
         beams=6, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
