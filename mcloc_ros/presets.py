@@ -54,6 +54,8 @@ class StageConf:
     beams_kept: int = 0              # at the stage start only this many beams go on: those with the lowest scores
                                      # of the stage before (0: all of them; stages the beams search, after the
                                      # first; RefinerConf.last_stage_beams prunes the last one too)
+    prune_at_step: int = 0           # before this step of the stage (0: never) only ``prune_to_beams`` beams go on:
+    prune_to_beams: int = 0          # those with the lowest scores so far (successive halving within a stage)
     image_shaped_beams: int = 0      # at the stage start this many beams (the last ones) take the noise shape that
                                      # moves the image equally in every direction (from the render's depth at its pose)
     map_triangles_per_px: float = 0.0  # detail budget of the candidates' renders: at most about this many triangles
@@ -77,6 +79,12 @@ class StageConf:
                                 "(only shallower levels come from the same pass)")
         if int(self.beams_kept) < 0:
             raise ConfError(f"{where}.beams_kept: must be >= 0, got {self.beams_kept!r}")
+        for name in ("prune_at_step", "prune_to_beams"):
+            if int(getattr(self, name)) < 0:
+                raise ConfError(f"{where}.{name}: must be >= 0, got {getattr(self, name)!r}")
+        if self.prune_at_step > 0 and self.prune_to_beams < 1:
+            raise ConfError(f"{where}.prune_to_beams: must be >= 1 when prune_at_step is set "
+                            f"({self.prune_at_step}), got {self.prune_to_beams!r}")
         if int(self.image_shaped_beams) < 0:
             raise ConfError(f"{where}.image_shaped_beams: must be >= 0, got {self.image_shaped_beams!r}")
         for name in ("steps", "short_side_px", "min_steps"):
@@ -230,14 +238,17 @@ class RefinerConf:
         return dataclasses.replace(self, align_stages=0, stages=self.stages[:self.searched_stages])
 
     def stage_beams(self, i: int) -> int:
-        """Beams that search in stage ``i``: all of them, less those pruned at the start of a
-        later stage up to ``i`` (``StageConf.beams_kept``, not in the first stage), and the last
-        stage the beams search (of two or more; the last but ``align_stages``) and the stages
-        solved after it keep ``last_stage_beams`` when that is fewer."""
+        """Beams that search in stage ``i`` from its start: all of them, less those pruned at the
+        start of a later stage up to ``i`` (``StageConf.beams_kept``, not in the first stage) or
+        within an earlier stage (``prune_at_step``, when that stage runs that many steps), and the
+        last stage the beams search (of two or more; the last but ``align_stages``) and the
+        stages solved after it keep ``last_stage_beams`` when that is fewer."""
         n = self.total_beams
-        for st in self.stages[1:min(i, self.searched_stages - 1) + 1]:
-            if 0 < st.beams_kept < n:
+        for j, st in enumerate(self.stages[:min(i, self.searched_stages - 1) + 1]):
+            if j > 0 and 0 < st.beams_kept < n:
                 n = st.beams_kept
+            if j < i and 0 < st.prune_at_step < st.steps and 0 < st.prune_to_beams < n:
+                n = st.prune_to_beams
         last = self.searched_stages - 1
         if i >= last and last > 0 and 0 < self.last_stage_beams < n:
             return self.last_stage_beams

@@ -363,8 +363,16 @@ class Refiner:
                     if i in infos:
                         b.cap_noise(conf.sigma_max)
             start_spreads = [b.spread_px(cam.fx, depth_m) for b in beams]
+            pruned = None
             for step in range(st.steps):
                 self._check_cancel()
+                if 0 < st.prune_at_step == step and st.prune_to_beams < len(beams):
+                    # Successive halving: the beams that have found the least so far stop here,
+                    # and the stage's remaining steps go to the others.
+                    keep = sorted(int(i) for i in np.argsort([b.best_score for b in beams],
+                                                             kind="stable")[:st.prune_to_beams])
+                    beams = [beams[i] for i in keep]
+                    pruned = {"step": step, "beams_kept": keep}
                 centres = np.stack([b.best_pose for b in beams])
                 covs = np.stack([b.sampling_cov() for b in beams])
                 cands = np.stack([b.ask() for b in beams])  # (B, lam, 4, 4)
@@ -395,6 +403,8 @@ class Refiner:
                            "seconds": round(time.perf_counter() - t_stage, 3)})
             if kept is not None:
                 stages[-1]["beams_kept"] = kept
+            if pruned is not None:
+                stages[-1]["pruned"] = pruned
             if si < last and conf.restart_lost_beams:
                 stages[-1]["restarted"] = _restart_lost_beams(beams, cs)
 

@@ -297,6 +297,36 @@ def test_beams_kept_prunes_at_a_stage_start(quick_result, localizer):
         conf.replace_flat({"stages.1.beams_kept": -1})
 
 
+def test_prune_at_step_halves_the_beams_within_a_stage(quick_result, localizer):
+    """``stages.N.prune_at_step`` / ``prune_to_beams``: before that step of the stage only the
+    beams with the lowest scores so far search on (successive halving), and the later stages
+    count from them; a stage that ends before the step prunes nothing; a step without a count
+    is an error naming it."""
+    q, image, conf, _ = quick_result
+    n = conf.total_beams
+    k = n // 2
+    pruned = conf.replace_flat({"stages.0.prune_at_step": 2, "stages.0.prune_to_beams": k,
+                                "stages.1.beams_kept": 0, "last_stage_beams": 0})
+    assert [pruned.stage_beams(i) for i in range(3)] == [n, k, k]
+    assert pruned.replace_flat({"stages.0.prune_at_step": 4}).stage_beams(1) == n  # 4 steps: indices 0-3
+    res = localizer.refine(image, q.camera, q.world_from_cam, pruned, seed=3)
+    st = res.diagnostics["stages"]
+    assert st[0]["pruned"]["step"] == 2 and [len(s["best_scores"]) for s in st] == [k, k, k]
+    kept = st[0]["pruned"]["beams_kept"]
+    assert kept == sorted(kept) and len(set(kept)) == k
+    path = localizer.refiner.last_trace["path"]  # per step: stage, beams' best poses, scores, spreads
+    assert [len(p[2]) for p in path[:4]] == [n, n, k, k]
+    before = path[1][2]  # each beam's best score after steps 0 and 1
+    assert max(before[i] for i in kept) <= min(v for i, v in enumerate(before) if i not in kept)
+    # A kept beam carries on from where it was: its best can only improve.
+    assert np.all(path[2][2] <= before[kept])
+    assert "pruned" not in st[1] and res.particles.shape == (k, 4, 4)
+    with pytest.raises(ConfError, match=r"stages.0.prune_to_beams: must be >= 1 when prune_at_step is set \(2\)"):
+        conf.replace_flat({"stages.0.prune_at_step": 2})
+    with pytest.raises(ConfError, match="stages.0.prune_at_step: must be >= 0, got -1"):
+        conf.replace_flat({"stages.0.prune_at_step": -1})
+
+
 class _SetAfter:
     """An event that reads as set from its ``n``-th check on (the refiner checks before every step)."""
 
