@@ -213,7 +213,7 @@
     # standalone.converge_spread_px: 2.0  # refiner setting converge_spread_px of the standalone preset (standalone)
     # standalone.max_prior_chi2: 22.46  # refiner setting max_prior_chi2 of the standalone preset (standalone)
     # standalone.max_score: 4.0  # refiner setting max_score of the standalone preset (standalone)
-    # standalone.ambiguity_rel_score: 0.02  # refiner setting ambiguity_rel_score of the standalone preset (standalone)
+    # standalone.ambiguity_rel_score: 0.06  # refiner setting ambiguity_rel_score of the standalone preset (standalone)
     # standalone.ridge_probes: 3  # refiner setting ridge_probes of the standalone preset (standalone)
     # standalone.min_agree: 1  # refiner setting min_agree of the standalone preset (standalone)
     # standalone.minimum_probe_px: 0.0  # refiner setting minimum_probe_px of the standalone preset (standalone)

@@ -370,6 +370,13 @@ PRESETS: dict[str, RefinerConf] = {
         # from 46 % to 57 % within (10 cm, 5 deg) (seed 1: 43 to 51 %), for about 1.3x the time
         # (docs/RESULTS.md).
         beams=6, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
+        # A result is vouched for only when it beats every other beam's minimum by more than
+        # 6 % of its score (or one valley joins them). On the real scenes a landing in the
+        # truth's basin beat the other basins the beams found by 5-30 %, a wrong minimum by
+        # 0.5-7 %: from 1 m / 30 deg on TUM (two seeds) this flags 12 of 16 and 14 of 18 failures
+        # instead of 8 and 10, and 3 of 33 right landings from 0.3 m / 10 deg that beat another
+        # minimum by less (docs/RESULTS.md).
+        ambiguity_rel_score=0.06,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
     # the search was still descending when its budget ended (synthetic room from 0.1 m / 2 deg:

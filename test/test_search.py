@@ -192,7 +192,8 @@ def test_judge_calls_two_minima_within_the_score_ripple_ambiguous():
     far = apply_residuals(TRUTH, np.array([0.4, 0.0, 0.0, 0.0, 0.0, np.deg2rad(20.0)]))
     beams = [ESBeam(T, SCALE, np.eye(6), 0.01, 12, np.random.default_rng(0)) for T in (TRUTH, far)]
     last = np.full((2, 12), 1.0 + 1e-4)  # the winner's candidates barely worse: a tiny noise tolerance
-    for gap, ambiguous in ((0.015, True), (0.05, False)):  # the other minimum 1.5 % / 5 % worse
+    rel = conf.ambiguity_rel_score
+    for gap, ambiguous in ((0.75 * rel, True), (2.5 * rel, False)):  # the other minimum just within / well beyond
         beams[0].best_score, beams[1].best_score = 1.0, 1.0 + gap
         inp = JudgeInputs(poses=np.stack([b.best_pose for b in beams]), scores=np.array([b.best_score for b in beams]),
                           winner_spread_px=beams[0].spread_px(cam.fx, 3.0), winner_last_median=float(np.median(last[0])),
