@@ -240,7 +240,8 @@ class RefinerConf:
     def stage_beams(self, i: int) -> int:
         """Beams that search in stage ``i`` from its start: all of them, less those pruned at the
         start of a later stage up to ``i`` (``StageConf.beams_kept``, not in the first stage) or
-        within an earlier stage (``prune_at_step``, when that stage runs that many steps), and the
+        within an earlier stage (``prune_at_step``, when its ``steps`` reach that step; after an
+        early stop before it, the next stage's start prunes to this count), and the
         last stage the beams search (of two or more; the last but ``align_stages``) and the
         stages solved after it keep ``last_stage_beams`` when that is fewer."""
         n = self.total_beams
@@ -346,7 +347,7 @@ PRESETS: dict[str, RefinerConf] = {
     "standalone": RefinerConf(
         stages=(
             StageConf(steps=20, level="coarse", extra_levels="mid", short_side_px=120, candidates_per_beam=12,
-                      min_steps=5, stop_spread_px=1.5, map_triangles_per_px=1.0),
+                      min_steps=5, stop_spread_px=1.5, map_triangles_per_px=1.0, prune_at_step=8, prune_to_beams=12),
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
                       widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, image_shaped_beams=2,
                       map_triangles_per_px=1.0, beams_kept=6),
@@ -361,21 +362,22 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
                       map_triangles_per_px=1.0),
         ),
-        # A portfolio of start widths: 6 beams at the start uncertainty's width and 6 whose noise
-        # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image); the
-        # 6 lowest scores go on to the mid stage, the 3 lowest of those to the fine stage. Narrow
-        # starts land TUM from 0.3 m / 10 deg, wide ones SUN3D from 1 m / 30 deg; neither width
-        # alone did both. From 1 m / 30 deg a TUM query lands when one beam of the coarse stage
-        # finds the truth's basin (mostly exactly one did): 12 coarse beams instead of 6 took TUM
-        # from 46 % to 57 % within (10 cm, 5 deg) (seed 1: 43 to 51 %), for about 1.3x the time
-        # (docs/RESULTS.md).
-        beams=6, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
-        # A result is vouched for only when it beats every other beam's minimum by more than
-        # 6 % of its score (or one valley joins them). On the real scenes a landing in the
-        # truth's basin beat the other basins the beams found by 5-30 %, a wrong minimum by
-        # 0.5-7 %: from 1 m / 30 deg on TUM (two seeds) this flags 12 of 16 and 14 of 18 failures
-        # instead of 8 and 10, and 3 of 33 right landings from 0.3 m / 10 deg that beat another
-        # minimum by less (docs/RESULTS.md).
+        # A portfolio of start widths: 12 beams at the start uncertainty's width and 12 whose noise
+        # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image). After
+        # 8 coarse steps the 12 lowest scores search on (successive halving), then the 6 lowest
+        # go on to the mid stage and the 3 lowest of those to the fine stage. Narrow starts land
+        # TUM from 0.3 m / 10 deg, wide ones SUN3D from 1 m / 30 deg; neither width alone did
+        # both. From 1 m / 30 deg a TUM query lands when one beam of the coarse stage finds the
+        # truth's basin (mostly exactly one did): 12 coarse beams instead of 6 took TUM from 46 %
+        # to 57 % within (10 cm, 5 deg) (seed 1: 43 to 51 %), 24 halved to 12 after 8 steps to
+        # 68 % (docs/RESULTS.md).
+        beams=12, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
+        # A result is vouched for only when it beats every other beam's minimum outside its
+        # ellipsoid by more than 6 % of its score (or one valley joins them). Judged again on
+        # TUM's rows from 1 m / 30 deg (two seeds, 12 coarse beams), this flagged 12 of 16 and 14
+        # of 18 failures instead of 8 and 10; from 0.3 m / 10 deg it cost 3 of 33 right landings
+        # (another minimum a few cm away, behind a ridge, less than 6 % worse); SUN3D's verdicts
+        # and both real bags did not change (docs/RESULTS.md).
         ambiguity_rel_score=0.06,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps

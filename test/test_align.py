@@ -211,7 +211,7 @@ def test_align_stages_solve_the_last_stages_from_the_beams(street):
     q = queries[2]
     start = offset_poses(q.gt_world_from_cam[None], np.random.default_rng(5), 0.3, 5.0)[0]
     conf = get_preset("standalone").replace_flat({"stages.0.steps": 6, "stages.1.steps": 4, "stages.2.steps": 3})
-    assert conf.align_stages == 1 and [conf.stage_beams(i) for i in range(4)] == [12, 6, 3, 3]
+    assert conf.align_stages == 1 and [conf.stage_beams(i) for i in range(4)] == [24, 6, 3, 3]
     res = localizer.refine(load_image(q.image, q.camera), q.camera, start, conf, seed=1)
     t, r = pose_errors(res.world_from_cam, q.gt_world_from_cam)
     assert t < 0.03 and r < 0.5, (t, r)
