@@ -241,7 +241,7 @@ def test_start_widths_portfolio(quick_result, localizer):
     and last_stage_beams carries only the lowest-scoring beams into the last stage; a cap above
     the spread changes nothing."""
     q, image, conf, _ = quick_result
-    one = conf.replace_flat({"start_caps_px": "", "last_stage_beams": 0})
+    one = conf.replace_flat({"start_caps_px": "", "last_stage_beams": 0, "stages.1.beams_kept": 0})
     assert one.start_caps() == (0.0,) and one.total_beams == conf.beams
     a = localizer.refine(image, q.camera, q.world_from_cam, one, seed=3)
     free = a.diagnostics["stages"][0]["start_spread_px"]
@@ -322,7 +322,7 @@ def test_prune_at_step_halves_the_beams_within_a_stage(quick_result, localizer):
     assert np.all(path[2][2] <= before[kept])
     assert "pruned" not in st[1] and res.particles.shape == (k, 4, 4)
     with pytest.raises(ConfError, match=r"stages.0.prune_to_beams: must be >= 1 when prune_at_step is set \(2\)"):
-        conf.replace_flat({"stages.0.prune_at_step": 2})
+        conf.replace_flat({"stages.0.prune_at_step": 2, "stages.0.prune_to_beams": 0})
     with pytest.raises(ConfError, match="stages.0.prune_at_step: must be >= 0, got -1"):
         conf.replace_flat({"stages.0.prune_at_step": -1})
 
