@@ -330,7 +330,7 @@ class Refiner:
                 # Only the beams with the lowest scores of the stage before go on (its level and
                 # resolution score every beam alike): the other beams have had their chance, and
                 # the later stages cost more per step.
-                kept = sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")[:n_search])
+                kept = _lowest_beams(beams, n_search)
                 beams = [beams[i] for i in kept]
             cam = camera.with_short_side(st.short_side_px)
             query = self._query_features(image, cam, st.levels, cache)
@@ -369,8 +369,7 @@ class Refiner:
                 if 0 < st.prune_at_step == step and st.prune_to_beams < len(beams):
                     # Successive halving: the beams that have found the least so far stop here,
                     # and the stage's remaining steps go to the others.
-                    keep = sorted(int(i) for i in np.argsort([b.best_score for b in beams],
-                                                             kind="stable")[:st.prune_to_beams])
+                    keep = _lowest_beams(beams, st.prune_to_beams)
                     beams = [beams[i] for i in keep]
                     pruned = {"step": step, "beams_kept": keep}
                 centres = np.stack([b.best_pose for b in beams])
@@ -514,6 +513,11 @@ class Refiner:
             winner_last_median=float("nan"), scale=np.asarray(scale, dtype=float), focal_px=float(cam.fx),
             depth_m=depth_m, info=np.asarray(info, dtype=float), coverage=float(coverage),
             prior_d2=float(_prior_d2(best[None], T0, gate_inv)[0]), ridges=None)
+
+
+def _lowest_beams(beams: list[ESBeam], n: int) -> list[int]:
+    """Indices (ascending) of the ``n`` beams with the lowest best scores (ties: the earlier)."""
+    return sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")[:n])
 
 
 def _restart_lost_beams(beams: list[ESBeam], last_scores: np.ndarray) -> list[int]:
