@@ -120,13 +120,17 @@ def test_play_in_process(small_bag: tuple[Path, bagio.Sequence], rate: float) ->
         be = rec.got[f"{topic}#be"]
         assert len(be) >= N_FRAMES // 2
         assert [_stamp(m) for _, m in be] == sorted(_stamp(m) for _, m in be)
-    # Timing, loosely: the playback takes about span / rate, never much less.
-    arrival = ims[-1][0] - ims[0][0]
+    # Timing, loosely: the playback takes about span / rate, never much less. The subscriber
+    # side is measured from the first publish, not from the first image received: a loaded
+    # machine can delay the receiving executor (it then delivers the first images in a burst),
+    # but no delay can make the last image arrive before its scheduled time.
+    assert stats.first_publish_monotonic_s is not None
+    arrival = ims[-1][0] - stats.first_publish_monotonic_s
     assert stats.wall_s >= 0.8 * span_s / rate
     assert arrival >= 0.8 * span_s / rate
     assert stats.wall_s < span_s / rate + 2.0
-    print(f"rate {rate}: span {span_s:.3f} s -> wall {stats.wall_s:.3f} s, image arrivals over "
-          f"{arrival:.3f} s, max lateness {1e3 * stats.max_late_s:.1f} ms")
+    print(f"rate {rate}: span {span_s:.3f} s -> wall {stats.wall_s:.3f} s, last image "
+          f"{arrival:.3f} s after the first publish, max lateness {1e3 * stats.max_late_s:.1f} ms")
 
 
 def test_topics_offset_and_loop(small_bag: tuple[Path, bagio.Sequence]) -> None:

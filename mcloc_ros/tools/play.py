@@ -45,7 +45,8 @@ CLOCK_TOPIC = "/clock"
 class PlayStats:
     """What a play run did: per-topic counts, wall time from the first to the last publish (s),
     bag time span played (s), the worst publish lateness against the schedule (s), completed
-    loops, /clock messages sent."""
+    loops, /clock messages sent, and when the first message went out (``time.monotonic()``,
+    None if nothing was published): a subscriber's receive times can be compared with it."""
 
     counts: dict[str, int] = field(default_factory=dict)
     wall_s: float = 0.0
@@ -54,6 +55,7 @@ class PlayStats:
     loops: int = 0
     interrupted: bool = False
     clock_msgs: int = 0
+    first_publish_monotonic_s: float | None = None
 
     @property
     def n_published(self) -> int:
@@ -198,6 +200,7 @@ def main(
                 pubs[msg.topic].publish(msg.data)
                 if t_wall0 is None:
                     t_wall0 = time.monotonic()
+                    stats.first_publish_monotonic_s = t_wall0
                 stats.max_late_s = max(stats.max_late_s, time.monotonic() - target)
                 stats.counts[msg.topic] += 1
                 stats.wall_s = time.monotonic() - t_wall0
