@@ -19,12 +19,16 @@ evidence for "score wrong" vs "search wrong").
 error's direction (one column per set; crosses: flagged not converged). Files of runs before
 the rows carried their covariance give the square root of the covariance block's trace
 instead, and the title says so.
+
+``--json`` is rewritten after every query (atomically): a set still running, or a run that was
+stopped, has ``"complete": false`` and its finished rows, without a summary.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +81,9 @@ def diagnose(loc: Localizer, image, camera, found, gt, conf) -> dict:
 
 
 def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag: bool, desc: str,
-            trace_dir: Path | None = None, only: list[int] | None = None) -> list[dict]:
+            trace_dir: Path | None = None, only: list[int] | None = None,
+            on_row: Callable[[list[dict]], None] | None = None) -> list[dict]:
+    """One row per query; ``on_row(rows_so_far)`` after each (to save partial results)."""
     queries = list(enumerate(load_queries(qpath)))[: n or None]
     if only:
         queries = [(i, q) for i, q in queries if i in only]
@@ -122,7 +128,17 @@ def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag
                                 path_scores=np.stack([pad(x[2], ()) for x in tr["path"]]),
                                 path_spread_px=np.stack([pad(x[3], ()) for x in tr["path"]]))
         rows.append(row)
+        if on_row is not None:
+            on_row(rows)
     return rows
+
+
+def write_json(path: Path, doc: dict) -> None:
+    """Write atomically (a killed run leaves the previous complete file, never half of one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    tmp.replace(path)
 
 
 def sigma_groups(sets: dict) -> tuple[dict, bool]:
@@ -195,9 +211,17 @@ def main() -> None:
         if args.traces:
             args.traces.mkdir(parents=True, exist_ok=True)
         only = [int(v) for v in args.only.split(",")] if args.only else None
-        rows = run_set(loc, Path(qpath), conf, args.n, args.seed, args.diagnose, name, args.traces, only)
+
+        def save_partial(rows: list[dict], name: str = name) -> None:
+            # Rows as they come: a run stopped half-way still leaves its finished queries.
+            report["sets"][name] = {"complete": False, "rows": rows}
+            if args.json:
+                write_json(args.json, report)
+
+        rows = run_set(loc, Path(qpath), conf, args.n, args.seed, args.diagnose, name, args.traces, only,
+                       on_row=save_partial)
         s = summarize(rows)
-        report["sets"][name] = {"summary": s, "rows": rows}
+        report["sets"][name] = {"summary": s, "rows": rows, "complete": True}
         print(f"{name:28s} med {100 * s['median_t_m']:5.1f} cm {s['median_r_deg']:5.2f} deg | R5 {s['recall_5cm_5deg']:4.0%}"
               f" R10 {s['recall_10cm_5deg']:4.0%} | conv {s['converged']:2d}/{s['n']} fail {s['failures']} "
               f"(flagged {s['failures_flagged']}) farther {s['converged_farther']} | calib conv "
@@ -211,8 +235,7 @@ def main() -> None:
     for loc in locs.values():
         loc.close()
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=1))
+        write_json(args.json, report)
     if args.plot:
         plot(report["sets"], args.plot, f"bench_truth, preset {args.preset}")
 
