@@ -273,6 +273,18 @@ def test_bad_inputs_raise_naming_the_value(backend):
         Renderer(42, backend=backend)
 
 
+def test_batched_render_larger_than_the_gl_texture_limit_names_it():
+    # Its layered targets are GL textures: a render wider than GL_MAX_TEXTURE_SIZE is refused
+    # with the size and the limit, and the renderer keeps working at a size it can draw.
+    with Renderer(trimesh.creation.box(), backend="batched") as r:
+        limit = r.max_texture_px
+        assert limit is not None and limit >= 1024
+        wide = Camera(200.0, 200.0, 80.0, 4.0, limit + 1, 8)
+        with pytest.raises(RendererError, match=rf"{limit + 1}x8 px .*GL_MAX_TEXTURE_SIZE {limit}"):
+            r.render(_front_view()[None], wide)
+        assert r.render(_front_view()[None], CAM).mask.any()
+
+
 def test_baked_shading_is_grey_view_independent_and_matches_lit_silhouette(tmp_path, backend):
     cube = trimesh.creation.box((1.0, 1.0, 1.0))
     cube.apply_translation([0.0, 1.0, 1.0])

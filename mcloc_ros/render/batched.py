@@ -211,6 +211,9 @@ class BatchedRenderer(Renderer):
                                 f"GL_ARB_shader_viewport_layer_array, got {ctx.info['GL_VERSION']}: "
                                 "use backend='pyrender'")
         self.max_layers = int(ctx.info.get("GL_MAX_ARRAY_TEXTURE_LAYERS", 256))
+        # The render targets and the mesh's textures are GL textures: say which is too big
+        # instead of failing later on an opaque GL error.
+        self.max_texture_px = int(ctx.info.get("GL_MAX_TEXTURE_SIZE", 0)) or None
         self.max_views = MAX_VIEWS_PER_DRAW
         self._progs: dict[str, Any] = {}
         self._gpu: list[_GroupGPU] = []
@@ -222,6 +225,9 @@ class BatchedRenderer(Renderer):
             tex = None
             if baked or g.kind == "texture":
                 img = np.ascontiguousarray(np.flip(g.image, axis=0))  # OpenGL rows start at the bottom
+                if self.max_texture_px is not None and max(img.shape[:2]) > self.max_texture_px:
+                    raise RendererError(f"the mesh's texture is {img.shape[1]}x{img.shape[0]} px, larger than "
+                                        f"this OpenGL's GL_MAX_TEXTURE_SIZE {self.max_texture_px}: downscale it")
                 tex = ctx.texture((img.shape[1], img.shape[0]), 4, img.tobytes())
                 if baked:  # bake.py: one patch per triangle, sampled inside it; no mipmaps (they would mix patches)
                     tex.filter = (self._mgl.LINEAR, self._mgl.LINEAR)
@@ -324,6 +330,9 @@ class BatchedRenderer(Renderer):
     # -- rendering --------------------------------------------------------------------------------
     def _render(self, T: np.ndarray, camera: Camera, depth: bool, max_triangles_per_px: float | None) -> RenderOutput:
         w, h = int(camera.width), int(camera.height)
+        if self.max_texture_px is not None and max(w, h) > self.max_texture_px:
+            raise RendererError(f"a {w}x{h} px render is larger than this OpenGL's GL_MAX_TEXTURE_SIZE "
+                                f"{self.max_texture_px}")
         n = T.shape[0]
         per_draw = max(1, min(self.max_views, self.max_layers, MAX_PIXELS_PER_DRAW // (w * h)))
         rgb = self._alloc_rgb((n, h, w, 3))
