@@ -370,7 +370,7 @@ PRESETS: dict[str, RefinerConf] = {
         # both. From 1 m / 30 deg a TUM query lands when one beam of the coarse stage finds the
         # truth's basin (mostly exactly one did): 12 coarse beams instead of 6 took TUM from 46 %
         # to 57 % within (10 cm, 5 deg) (seed 1: 43 to 51 %), 24 halved to 12 after 8 steps to
-        # 68 % (docs/RESULTS.md).
+        # 68 % (seed 1: 76 %) (docs/RESULTS.md).
         beams=12, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
         # A result is vouched for only when it beats every other beam's minimum outside its
         # ellipsoid by more than 6 % of its score (or one valley joins them). Judged again on
