@@ -150,6 +150,11 @@ class RefinerConf:
     ambiguity_rel_score: float = 0.02  # another beam's minimum outside the winner's ellipsoid whose score is within
                                       # this share of the winner's is as good (the score's ripples along real paths
                                       # reach about 2 %): the result is ambiguous, not converged
+    join_minima_within_m: float = 0.0   # ... unless it lies this close to the winner (position, m) ...
+    join_minima_within_deg: float = 0.0  # ... and this close (rotation, deg): then the minimum joins the covariance's
+                                      # spread (which then reaches it) instead of making the result ambiguous (0:
+                                      # never, the default: on TUM from 1 m it also published a wrong landing whose
+                                      # rival lay 3 cm away in the same wrong basin, docs/RESULTS.md)
     ridge_probes: int = 3             # ... unless no ridge parts them: poses probed on the straight path between
                                       # the two (0: none); a path where no probe scores worse than the worse end is
                                       # one valley, whose length joins the covariance
@@ -187,6 +192,10 @@ class RefinerConf:
         if self.last_stage_beams < 0:
             raise ConfError(f"last_stage_beams: must be >= 0, got {self.last_stage_beams!r}")
         for name in ("search_gate_chi2", "max_prior_chi2"):
+            v = getattr(self, name)
+            if not 0.0 <= v < 1e6:
+                raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")
+        for name in ("join_minima_within_m", "join_minima_within_deg"):
             v = getattr(self, name)
             if not 0.0 <= v < 1e6:
                 raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")

@@ -635,6 +635,15 @@ def score_tolerance(conf: RefinerConf, best_score: float, winner_last_median: fl
     return max(tol, conf.ambiguity_rel_score * best_score)
 
 
+def _within_join(conf: RefinerConf, pose: np.ndarray, best: np.ndarray) -> bool:
+    """Whether ``pose`` lies within ``join_minima_within_m`` and ``_deg`` of ``best`` (both > 0)."""
+    if not (conf.join_minima_within_m > 0 and conf.join_minima_within_deg > 0):
+        return False
+    r = pose_residuals(pose, best)
+    return bool(np.linalg.norm(r[:3]) <= conf.join_minima_within_m
+                and np.rad2deg(np.linalg.norm(r[3:])) <= conf.join_minima_within_deg)
+
+
 def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     """Winner, covariance, converged, reason and quality of the beams at the end of the last
     stage (``inp``). Not converged when: the map covers too little of the image at the
@@ -670,20 +679,28 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     ridges = (np.full(len(scores), np.nan) if inp.ridges is None or conf.ridge_probes <= 0
               else np.asarray(inp.ridges, dtype=float))
     valley = [bool(np.isfinite(ridges[i]) and ridges[i] <= 0.0 and scores[i] - best_score <= tol) for i in rest]
+    # An as-good minimum close to the winner (within join_minima_within_m and _deg; off by
+    # default) joins the spread, so that the covariance reaches it, as a valley's beam does:
+    # if one of the two is the truth, the result lies that close to it. On TUM's real bag such
+    # pairs lay 3-5 cm / 2-4 deg apart, both on the truth; but two beams can also end 3 cm apart
+    # in one wrong basin, and then the join publishes the wrong landing (docs/RESULTS.md).
+    near = [_within_join(conf, inp.poses[i], best) and scores[i] - best_score <= tol for i in rest]
+    joined = [v or n for v, n in zip(valley, near)]
     terms: dict[str, np.ndarray] = {}
     cov, d2s = result_covariance(conf, inp.info, inp.scale, inp.focal_px, inp.depth_m, best,
-                                 [inp.poses[i] for i in rest], terms, joined=valley)
+                                 [inp.poses[i] for i in rest], terms, joined=joined)
     # Each part's largest std (position m, rotation deg): which part sets the covariance's size.
     diag["cov_terms"] = {name: {"std_m": float(np.sqrt(max(np.linalg.eigvalsh(C[:3, :3]).max(), 0.0))),
                                 "std_deg": float(np.rad2deg(np.sqrt(max(np.linalg.eigvalsh(C[3:, 3:]).max(), 0.0))))}
                          for name, C in terms.items()}
     agree, others = 1, []
-    for i, d2, joined in zip(rest, d2s, valley):
+    for i, d2, in_valley, close, joins in zip(rest, d2s, valley, near, joined):
         r = pose_residuals(inp.poses[i], best)
         ds = float(scores[i] - best_score)
         others.append({"d2": d2, "dscore": ds, "ridge": None if not np.isfinite(ridges[i]) else float(ridges[i]),
-                       "one_valley": joined and d2 > _CHI2_6DOF_99})
-        if d2 <= _CHI2_6DOF_99 or joined:
+                       "one_valley": in_valley and d2 > _CHI2_6DOF_99,
+                       "joined_near": close and not in_valley and d2 > _CHI2_6DOF_99})
+        if d2 <= _CHI2_6DOF_99 or joins:
             agree += 1
         elif ds <= tol:
             reasons.append(f"beam {i} found a minimum as good {np.linalg.norm(r[:3]):.3f} m / "

@@ -202,3 +202,50 @@ def test_judge_calls_two_minima_within_the_score_ripple_ambiguous():
         assert j["diagnostics"]["score_tolerance"] == pytest.approx(conf.ambiguity_rel_score)
         assert ("found a minimum as good" in j["reason"]) is ambiguous, j["reason"]
         assert j["converged"] is (not ambiguous)
+
+
+def test_an_as_good_minimum_close_to_the_winner_joins_the_covariance_when_asked():
+    """join_minima_within_m / _deg: another beam's as-good minimum that close to the winner
+    joins the covariance's spread (which then reaches it) instead of making the result
+    ambiguous; a farther one, or one outside either bound, stays an ambiguity; a near beam
+    worse than the tolerance changes nothing; 0 (the presets' default) never joins."""
+    from mcloc_ros.geometry import Camera
+    from mcloc_ros.presets import ConfError, get_preset
+    from mcloc_ros.refiner import JudgeInputs, _CHI2_6DOF_99, judge
+
+    base = get_preset("standalone")
+    assert base.join_minima_within_m == 0.0 and base.join_minima_within_deg == 0.0
+    on = base.replace_flat({"join_minima_within_m": 0.1, "join_minima_within_deg": 5.0})
+    cam = Camera(270.0, 270.0, 159.5, 119.5, 320, 240)
+    K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1]])
+    M, coverage = image_motion_information(TRUTH, np.full((240, 320), 3.0), np.ones((240, 320), bool), K)
+    rel = base.ambiguity_rel_score
+
+    def verdict(conf, offset, gap):
+        other = apply_residuals(TRUTH, np.asarray(offset, dtype=float))
+        inp = JudgeInputs(poses=np.stack([TRUTH, other]), scores=np.array([1.0, 1.0 + gap]), winner_spread_px=0.1,
+                          winner_last_median=1.0 + 1e-4, scale=SCALE, focal_px=cam.fx, depth_m=3.0, info=M,
+                          coverage=coverage, prior_d2=0.0)
+        return judge(conf, inp), pose_residuals(other, TRUTH)
+
+    near = [0.04, -0.02, 0.0, 0.0, 0.0, np.deg2rad(2.0)]  # 4.5 cm / 2 deg: outside the winner's 99 % ellipsoid
+    off, r = verdict(base, near, 0.5 * rel)
+    assert not off["converged"] and "found a minimum as good 0.045 m" in off["reason"], off["reason"]
+    assert r @ np.linalg.solve(off["cov"], r) > _CHI2_6DOF_99
+    joined, _ = verdict(on, near, 0.5 * rel)
+    assert joined["converged"], joined["reason"]
+    assert joined["quality"] == 1.0 and joined["diagnostics"]["beams"][0]["joined_near"]
+    assert r @ np.linalg.solve(joined["cov"], r) < _CHI2_6DOF_99  # the covariance reaches the other minimum
+    assert np.linalg.eigvalsh(joined["cov"] - off["cov"]).min() > -1e-12
+    # Outside either bound: still ambiguous.
+    for far in ([0.0, 0.12, 0.0, 0.0, 0.0, 0.0], [0.0, 0.02, 0.0, 0.0, 0.0, np.deg2rad(6.0)]):
+        j, _ = verdict(on, far, 0.5 * rel)
+        assert not j["converged"] and "found a minimum as good" in j["reason"], far
+        assert not j["diagnostics"]["beams"][0]["joined_near"]
+    # Near but clearly worse: not an ambiguity, and not joined either (the covariance is the same).
+    worse_on, _ = verdict(on, near, 2.5 * rel)
+    worse_off, _ = verdict(base, near, 2.5 * rel)
+    assert worse_on["converged"] and not worse_on["diagnostics"]["beams"][0]["joined_near"]
+    np.testing.assert_array_equal(worse_on["cov"], worse_off["cov"])
+    with pytest.raises(ConfError, match="join_minima_within_deg"):
+        base.replace_flat({"join_minima_within_deg": -1.0})
