@@ -400,6 +400,14 @@ PRESETS: dict[str, RefinerConf] = {
                       min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
         ),
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
+        # A track's frames start within centimetres of the truth: a second as-good minimum a few cm
+        # away is how loose the pose is there, not another place. Within 10 cm / 5 deg (the scale at
+        # which a result counts as right) it joins the covariance instead of losing the frame. On
+        # the real TUM bag without odometry (the frames this preset runs), 33 -> 36 of 37 frames
+        # published, 36 / 36 inside their 95 % ellipsoid; the lost frames had had such rivals 3-5 cm
+        # / 2-4 deg away, and their results were 1.3-1.5 cm off. Not in the standalone preset: from
+        # 1 m / 30 deg two beams also ended 3 cm apart in one wrong basin (docs/RESULTS.md).
+        join_minima_within_m=0.1, join_minima_within_deg=5.0,
     ),
     # Post-processing of a good pose (a structure-based localizer, a tracked pose): up to about
     # 0.1 m / 5 deg off, solved for like ``align`` (Gauss-Newton on the features) with this start
