@@ -191,11 +191,7 @@ class RefinerConf:
         self.start_caps()  # raises on a bad list
         if self.last_stage_beams < 0:
             raise ConfError(f"last_stage_beams: must be >= 0, got {self.last_stage_beams!r}")
-        for name in ("search_gate_chi2", "max_prior_chi2"):
-            v = getattr(self, name)
-            if not 0.0 <= v < 1e6:
-                raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")
-        for name in ("join_minima_within_m", "join_minima_within_deg"):
+        for name in ("search_gate_chi2", "max_prior_chi2", "join_minima_within_m", "join_minima_within_deg"):
             v = getattr(self, name)
             if not 0.0 <= v < 1e6:
                 raise ConfError(f"{name}: must be a finite value >= 0, got {v!r}")
@@ -404,8 +400,8 @@ PRESETS: dict[str, RefinerConf] = {
         # away is how loose the pose is there, not another place. Within 10 cm / 5 deg (the scale at
         # which a result counts as right) it joins the covariance instead of losing the frame. On
         # the real TUM bag without odometry (the frames this preset runs), 33 -> 36 of 37 frames
-        # published, 36 / 36 inside their 95 % ellipsoid; the lost frames had had such rivals 3-5 cm
-        # / 2-4 deg away, and their results were 1.3-1.5 cm off. Not in the standalone preset: from
+        # published, 36 / 36 inside their 95 % ellipsoid; the lost frames had had such rivals 2.6-5.2
+        # cm / 1.8-3.6 deg away, and three of their four results were 1.3-1.5 cm off. Not in the standalone preset: from
         # 1 m / 30 deg two beams also ended 3 cm apart in one wrong basin (docs/RESULTS.md).
         join_minima_within_m=0.1, join_minima_within_deg=5.0,
     ),

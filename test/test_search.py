@@ -208,7 +208,8 @@ def test_an_as_good_minimum_close_to_the_winner_joins_the_covariance_when_asked(
     """join_minima_within_m / _deg: another beam's as-good minimum that close to the winner
     joins the covariance's spread (which then reaches it) instead of making the result
     ambiguous; a farther one, or one outside either bound, stays an ambiguity; a near beam
-    worse than the tolerance changes nothing; 0 (the presets' default) never joins."""
+    worse than the tolerance changes nothing; 0 (the default, and the standalone preset's) never
+    joins."""
     from mcloc_ros.geometry import Camera
     from mcloc_ros.presets import ConfError, get_preset
     from mcloc_ros.refiner import JudgeInputs, _CHI2_6DOF_99, judge
