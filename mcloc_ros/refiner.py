@@ -682,8 +682,9 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     # An as-good minimum close to the winner (within join_minima_within_m and _deg; off by
     # default) joins the spread, so that the covariance reaches it, as a valley's beam does:
     # if one of the two is the truth, the result lies that close to it. On TUM's real bag such
-    # pairs lay 2.6-5.2 cm / 1.8-3.6 deg apart, the results mostly 1.3-1.5 cm off; but two beams can also end 3 cm apart
-    # in one wrong basin, and then the join publishes the wrong landing (docs/RESULTS.md).
+    # pairs lay 2.6-5.2 cm / 1.8-3.6 deg apart, the results mostly 1.3-1.5 cm off; but two
+    # beams can also end 3 cm apart in one wrong basin, and then the join publishes the wrong
+    # landing (docs/RESULTS.md).
     near = [_within_join(conf, inp.poses[i], best) and scores[i] - best_score <= tol for i in rest]
     joined = [v or n for v, n in zip(valley, near)]
     terms: dict[str, np.ndarray] = {}
