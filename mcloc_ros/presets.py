@@ -401,7 +401,9 @@ PRESETS: dict[str, RefinerConf] = {
         # which a result counts as right) it joins the covariance instead of losing the frame. On
         # the real TUM bag without odometry (the frames this preset runs), 33 -> 36 of 37 frames
         # published, 36 / 36 inside their 95 % ellipsoid; the lost frames had had such rivals 2.6-5.2
-        # cm / 1.8-3.6 deg away, and three of their four results were 1.3-1.5 cm off. Not in the standalone preset: from
+        # cm / 1.8-3.6 deg away, and three of their four results were 1.3-1.5 cm off. A second seed
+        # lost frames another way (34 -> 33: still searching); 67 -> 69 of 74 over both, within a
+        # bag's run-to-run spread. Not in the standalone preset: from
         # 1 m / 30 deg two beams also ended 3 cm apart in one wrong basin (docs/RESULTS.md).
         join_minima_within_m=0.1, join_minima_within_deg=5.0,
     ),
