@@ -635,11 +635,11 @@ def score_tolerance(conf: RefinerConf, best_score: float, winner_last_median: fl
     return max(tol, conf.ambiguity_rel_score * best_score)
 
 
-def _within_join(conf: RefinerConf, pose: np.ndarray, best: np.ndarray) -> bool:
-    """Whether ``pose`` lies within ``join_minima_within_m`` and ``_deg`` of ``best`` (both > 0)."""
+def _within_join(conf: RefinerConf, r: np.ndarray) -> bool:
+    """Whether a pose's residuals ``r`` (6,) about the winner lie within ``join_minima_within_m``
+    and ``_deg`` (both > 0)."""
     if not (conf.join_minima_within_m > 0 and conf.join_minima_within_deg > 0):
         return False
-    r = pose_residuals(pose, best)
     return bool(np.linalg.norm(r[:3]) <= conf.join_minima_within_m
                 and np.rad2deg(np.linalg.norm(r[3:])) <= conf.join_minima_within_deg)
 
@@ -685,7 +685,8 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     # pairs lay 2.6-5.2 cm / 1.8-3.6 deg apart, the results mostly 1.3-1.5 cm off; but two
     # beams can also end 3 cm apart in one wrong basin, and then the join publishes the wrong
     # landing (docs/RESULTS.md).
-    near = [_within_join(conf, inp.poses[i], best) and scores[i] - best_score <= tol for i in rest]
+    res = [pose_residuals(inp.poses[i], best) for i in rest]
+    near = [_within_join(conf, r) and scores[i] - best_score <= tol for i, r in zip(rest, res)]
     joined = [v or n for v, n in zip(valley, near)]
     terms: dict[str, np.ndarray] = {}
     cov, d2s = result_covariance(conf, inp.info, inp.scale, inp.focal_px, inp.depth_m, best,
@@ -695,8 +696,7 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
                                 "std_deg": float(np.rad2deg(np.sqrt(max(np.linalg.eigvalsh(C[3:, 3:]).max(), 0.0))))}
                          for name, C in terms.items()}
     agree, others = 1, []
-    for i, d2, in_valley, close, joins in zip(rest, d2s, valley, near, joined):
-        r = pose_residuals(inp.poses[i], best)
+    for i, r, d2, in_valley, close, joins in zip(rest, res, d2s, valley, near, joined):
         ds = float(scores[i] - best_score)
         others.append({"d2": d2, "dscore": ds, "ridge": None if not np.isfinite(ridges[i]) else float(ridges[i]),
                        "one_valley": in_valley and d2 > _CHI2_6DOF_99,

@@ -181,7 +181,6 @@ def main(
 
             total = sum(s.count for s in info.values())
             bar = tqdm(total=None if loop else total, unit="msg", desc=f"play {bag.name}")
-        t_wall0: float | None = None  # first publish
         while not stop.is_set():
             t_loop0 = time.monotonic()
             first_ns: int | None = None
@@ -198,12 +197,11 @@ def main(
                     break
                 publish_clock(msg.timestamp_ns)
                 pubs[msg.topic].publish(msg.data)
-                if t_wall0 is None:
-                    t_wall0 = time.monotonic()
-                    stats.first_publish_monotonic_s = t_wall0
+                if stats.first_publish_monotonic_s is None:
+                    stats.first_publish_monotonic_s = time.monotonic()
                 stats.max_late_s = max(stats.max_late_s, time.monotonic() - target)
                 stats.counts[msg.topic] += 1
-                stats.wall_s = time.monotonic() - t_wall0
+                stats.wall_s = time.monotonic() - stats.first_publish_monotonic_s
                 last_ns = msg.timestamp_ns
                 if bar is not None:
                     bar.update(1)
