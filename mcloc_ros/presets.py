@@ -8,7 +8,8 @@ Presets (see ALGORITHM.md; noise scales are for a prior of the stated quality an
 rescaled from the prior covariance when one is given):
     standalone  prior from image retrieval (metres, tens of degrees): deep -> mid -> fine, then
                 Gauss-Newton from the fine beams' poses.
-    tracking    prior from odometry (centimetres to decimetres): mid -> fine, few steps.
+    tracking    prior from odometry or constant velocity (centimetres to decimetres): mid -> fine,
+                few steps, then Gauss-Newton from the fine beams' poses.
     refine      post-processing of a good pose (up to about 0.1 m / 5 deg): Gauss-Newton as ``align``,
                 with a start uncertainty of 0.1 m / 5 deg, 3 starts and more steps.
     align       prior from odometry (centimetres, a degree or two): Gauss-Newton on the features,
@@ -394,7 +395,16 @@ PRESETS: dict[str, RefinerConf] = {
                       min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
+            # Then Gauss-Newton from each beam's best pose, as in the standalone preset. Ended on the
+            # fine beams' budget, three frames of the real TUM bag (seed 1) were lost as still
+            # searching (noise 2.9-3.6 px > converge_spread_px) though their beams were in the right
+            # basin: solved, they end 0.3-1.1 cm off at lower scores. TUM bag 36 -> 37 and 33 -> 37
+            # of 37 published (seeds 0, 1), 89 % and 95 % inside their 95 % ellipsoid; SUN3D's bag
+            # unchanged; tracking frames 1.15-1.25x the time (docs/RESULTS.md).
+            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
+                      map_triangles_per_px=1.0),
         ),
+        align_stages=1,
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
         # A track's frames start within centimetres of the truth: a second as-good minimum a few cm
         # away is how loose the pose is there, not another place. Within 10 cm / 5 deg (the scale at
@@ -402,9 +412,10 @@ PRESETS: dict[str, RefinerConf] = {
         # the real TUM bag without odometry (the frames this preset runs), 33 -> 36 of 37 frames
         # published, 36 / 36 inside their 95 % ellipsoid; the lost frames had had such rivals 2.6-5.2
         # cm / 1.8-3.6 deg away, and three of their four results were 1.3-1.5 cm off. A second seed
-        # lost frames another way (34 -> 33: still searching); 67 -> 69 of 74 over both, within a
-        # bag's run-to-run spread. Not in the standalone preset: from
-        # 1 m / 30 deg two beams also ended 3 cm apart in one wrong basin (docs/RESULTS.md).
+        # lost frames another way (34 -> 33: still searching, which the Gauss-Newton stage above
+        # fixed); 67 -> 69 of 74 over both, within a bag's run-to-run spread. Not in the standalone
+        # preset: from 1 m / 30 deg two beams also ended 3 cm apart in one wrong basin
+        # (docs/RESULTS.md).
         join_minima_within_m=0.1, join_minima_within_deg=5.0,
     ),
     # Post-processing of a good pose (a structure-based localizer, a tracked pose): up to about

@@ -176,7 +176,7 @@ def test_optimizer_and_min_agree_are_checked():
     with pytest.raises(ConfError, match="minimum_probe_px: must lie in"):
         get_preset("align").replace_flat({"minimum_probe_px": -1.0})
     with pytest.raises(ConfError, match="minimum_probe_px: 2.0 needs a Gauss-Newton result"):
-        get_preset("tracking").replace_flat({"minimum_probe_px": 2.0})
+        get_preset("tracking").replace_flat({"align_stages": 0, "minimum_probe_px": 2.0})
     assert get_preset("standalone").optimizer == "beams" and get_preset("standalone").min_agree == 1
 
 

@@ -15,7 +15,7 @@ N = 4
 # (align, Gauss-Newton) has its own test.
 TINY = [
     "tracking.beams=1", "tracking.stages.0.candidates_per_beam=8", "tracking.stages.1.candidates_per_beam=8",
-    "tracking.stages.1.short_side_px=120",
+    "tracking.stages.1.short_side_px=120", "tracking.stages.2.short_side_px=120",
     "standalone.beams=1", "standalone.stages.0.candidates_per_beam=8", "standalone.stages.1.candidates_per_beam=8",
     "standalone.stages.2.candidates_per_beam=8", "standalone.stages.2.short_side_px=120",
 ]

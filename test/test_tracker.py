@@ -140,7 +140,7 @@ FAST = {
     "standalone.beams": 2, "standalone.stages.2.short_side_px": 120,
     "standalone.stages.0.candidates_per_beam": 8, "standalone.stages.1.candidates_per_beam": 8,
     "standalone.stages.2.candidates_per_beam": 8,
-    "tracking.beams": 1, "tracking.stages.1.short_side_px": 120,
+    "tracking.beams": 1, "tracking.stages.1.short_side_px": 120, "tracking.stages.2.short_side_px": 120,
     "tracking.stages.0.candidates_per_beam": 8, "tracking.stages.1.candidates_per_beam": 8,
 }
 
