@@ -686,7 +686,7 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
     # beams can also end 3 cm apart in one wrong basin, and then the join publishes the wrong
     # landing (docs/RESULTS.md).
     res = [pose_residuals(inp.poses[i], best) for i in rest]
-    near = [_within_join(conf, r) and scores[i] - best_score <= tol for i, r in zip(rest, res)]
+    near = [bool(_within_join(conf, r) and scores[i] - best_score <= tol) for i, r in zip(rest, res)]
     joined = [v or n for v, n in zip(valley, near)]
     terms: dict[str, np.ndarray] = {}
     cov, d2s = result_covariance(conf, inp.info, inp.scale, inp.focal_px, inp.depth_m, best,

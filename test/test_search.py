@@ -1,4 +1,6 @@
 """The beams' evolution strategy and the landscape fit, on analytic score functions."""
+import json
+
 import numpy as np
 import pytest
 
@@ -248,5 +250,9 @@ def test_an_as_good_minimum_close_to_the_winner_joins_the_covariance_when_asked(
     worse_off, _ = verdict(base, near, 2.5 * rel)
     assert worse_on["converged"] and not worse_on["diagnostics"]["beams"][0]["joined_near"]
     np.testing.assert_array_equal(worse_on["cov"], worse_off["cov"])
+    # The diagnostics go into results files as they are: plain JSON types (a numpy bool there
+    # once made every results file of such a frame unwritable).
+    for v in (joined, worse_on, off):
+        json.dumps(v["diagnostics"])
     with pytest.raises(ConfError, match="join_minima_within_deg"):
         base.replace_flat({"join_minima_within_deg": -1.0})
