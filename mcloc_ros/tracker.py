@@ -76,11 +76,17 @@ __all__ = [
     "complete_planar_pose",
     "ROLES",
     "DEFAULT_TRACKING_PRESET",
+    "TRACKING_BEAMS_PRESET",
     "build_refiner_confs",
 ]
 
-ROLES = ("tracking", "standalone")
+# The refiner's roles: "tracking" (frames while tracking), "standalone" (priors, initial poses,
+# relocalization) and "tracking_beams" (a tracking frame predicted without odometry while the
+# tracking role solves with Gauss-Newton, whose basin is an odometry start's: it searches with
+# the beams of the ``tracking`` preset instead; that preset is fixed, its keys can be set).
+ROLES = ("tracking", "standalone", "tracking_beams")
 DEFAULT_TRACKING_PRESET = "align"   # the tracking role's preset (TrackerConf, the node, refine-bag)
+TRACKING_BEAMS_PRESET = "tracking"  # the tracking_beams role's preset
 
 _NS = 1_000_000_000
 
@@ -401,8 +407,9 @@ def _as_conf(conf: Any) -> Any:
 
 def build_refiner_confs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalone_preset: str = "standalone",
                         overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """{"tracking": RefinerConf, "standalone": RefinerConf} from preset names and flat keys
-    prefixed by the role (``tracking.stages.0.steps``, ``standalone.beams``). Unknown roles
+    """{role: RefinerConf} for every role of ``ROLES`` from the preset names (the tracking_beams
+    role's is ``TRACKING_BEAMS_PRESET``) and flat keys prefixed by the role
+    (``tracking.stages.0.steps``, ``standalone.beams``, ``tracking_beams.beams``). Unknown roles
     or keys raise ``presets.ConfError`` naming them."""
     from .presets import ConfError, get_preset
 
@@ -412,7 +419,7 @@ def build_refiner_confs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalo
         if not sep or role not in per_role:
             raise ConfError(f"refiner override {key!r}: expected '<role>.<flat key>' with role in {ROLES}")
         per_role[role][rest] = value
-    names = {"tracking": tracking_preset, "standalone": standalone_preset}
+    names = {"tracking": tracking_preset, "standalone": standalone_preset, "tracking_beams": TRACKING_BEAMS_PRESET}
     return {r: get_preset(names[r]).replace_flat(per_role[r]) for r in ROLES}
 
 
@@ -462,9 +469,9 @@ def _rotation_angle(R: np.ndarray) -> float:
 class Tracker:
     """Stateful per-frame localization over a :class:`LocalizerLike`.
 
-    ``refiner_confs`` maps the roles "tracking" and "standalone" to refiner configurations
-    (``RefinerConf``, see :func:`build_refiner_confs`); a role missing there is passed to
-    ``localizer.refine`` as the preset name of ``conf.tracking_preset`` / ``standalone_preset``.
+    ``refiner_confs`` maps the roles (``ROLES``) to refiner configurations (``RefinerConf``, see
+    :func:`build_refiner_confs`); a role missing there is passed to ``localizer.refine`` as the
+    preset name of ``conf.tracking_preset`` / ``standalone_preset`` / ``TRACKING_BEAMS_PRESET``.
     Thread-safe: inputs may be added from other threads while ``process_frame`` runs.
     ``initial_pose_on_reset``: (world_from_base, covariance, planar) requested again after a
     reset (the node's configured initial pose), or None.
@@ -862,6 +869,8 @@ class Tracker:
         return self.refiner_confs.get(role, self._preset_name(role))
 
     def _preset_name(self, role: str) -> str:
+        if role == "tracking_beams":
+            return TRACKING_BEAMS_PRESET
         return self.conf.tracking_preset if role == "tracking" else self.conf.standalone_preset
 
     def process_frame(self, stamp_ns: int, image: np.ndarray, camera: Camera) -> FrameOutcome:
@@ -927,8 +936,9 @@ class Tracker:
                     if prop[1] != "odometry" and _as_conf(self._conf_for("tracking")).optimizer == "align":
                         # Gauss-Newton's basin is an odometry start's: from a constant-velocity or
                         # last-pose prediction (decimetres off) it settled in wrong minima flagged
-                        # converged on a real bag (docs/RESULTS.md). Such frames search with beams.
-                        beams_conf = "tracking"
+                        # converged on a real bag (docs/RESULTS.md). Such frames search with beams
+                        # (the tracking_beams role: the tracking preset and its tracking_beams.* keys).
+                        beams_conf = self._conf_for("tracking_beams")
                         source = f"{prop[1]}; the tracking preset's beams (align needs odometry)"
                 elif prop is not None and self._state == TrackerState.LOST and c.auto_relocalize:
                     init, cov, preset, source = prop[0], self._lost_cov(), "standalone", f"auto relocalize ({prop[1]})"

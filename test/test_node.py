@@ -1052,6 +1052,12 @@ def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
         # (refine and the default, align, have the same keys: the values tell them apart)
         assert get_preset("refine").beams != get_preset(DEFAULT_TRACKING_PRESET).beams
         assert probe.get_params(["tracking.beams"])["tracking.beams"][1] == get_preset("refine").beams
+        # The beams of frames without odometry keep the tracking preset's keys, whatever tracking_preset is.
+        assert {n for n in names if n.startswith("tracking_beams.")} == {
+            f"tracking_beams.{k}" for k in get_preset("tracking").to_flat()}
+        assert probe.set_param("tracking_beams.beams", 1).successful
+        bad = probe.set_param("tracking_beams.beams", 0)
+        assert not bad.successful and "beams" in bad.reason
         # Run time: refiner keys are validated; configure-time parameters are refused while active.
         assert probe.set_param("tracking.stages.0.steps", 4).successful
         bad = probe.set_param("tracking.stages.0.level", "bogus")
@@ -1101,8 +1107,10 @@ def test_defaults_initial_pose_parameters_and_map_reload(world, ros_env, tmp_pat
         text = (ROOT / "config" / "mcloc.yaml").read_text()
         want = yaml.safe_load(text)["/**/mcloc_node"]["ros__parameters"]
         # The refiner keys are listed commented out (set, they would pin another preset's keys too).
-        role_lines = [ln.strip()[2:] for ln in text.splitlines() if ln.strip().startswith(("# tracking.", "# standalone."))]
-        assert role_lines and not any(k.startswith(("tracking.", "standalone.")) for k in want)
+        roles = ("tracking.", "standalone.", "tracking_beams.")
+        role_lines = [ln.strip()[2:] for ln in text.splitlines()
+                      if ln.strip().startswith(tuple("# " + r for r in roles))]
+        assert role_lines and not any(k.startswith(roles) for k in want)
         want.update(yaml.safe_load("\n".join(role_lines)))
         names = probe.call(ListParameters, f"{probe.fqn}/list_parameters", ListParameters.Request(), 20.0).result.names
         assert set(names) == set(want), (sorted(set(names) - set(want)), sorted(set(want) - set(names)))

@@ -125,6 +125,13 @@ def test_odometry_lookup_interpolates_and_holds():
 def test_build_refiner_confs_roles():
     confs = build_refiner_confs("tracking", "standalone", {"tracking.stages.0.steps": 3, "standalone.beams": 1})
     assert confs["tracking"].stages[0].steps == 3 and confs["standalone"].beams == 1
+    # The beams that a frame without odometry runs while the tracking role is align: always the
+    # tracking preset, with their own keys.
+    confs = build_refiner_confs("align", "standalone", {"tracking_beams.beams": 1})
+    assert confs["tracking"].optimizer == "align" and confs["tracking_beams"].beams == 1
+    from mcloc_ros.presets import get_preset
+
+    assert confs["tracking_beams"].stages == get_preset("tracking").stages
     from mcloc_ros.presets import ConfError
 
     with pytest.raises(ConfError, match="nope"):
@@ -340,7 +347,8 @@ def test_constant_velocity_without_odometry(street):
 def test_align_tracks_only_frames_with_odometry(street):
     """With ``tracking_preset: align`` a tracking frame predicted by odometry runs Gauss-Newton;
     one predicted without odometry (last pose, constant velocity: decimetres off on a real bag)
-    searches with the tracking preset's beams instead and says so."""
+    searches with the tracking preset's beams instead and says so, with the tracking_beams
+    role's keys (one beam here, against the preset's two)."""
     from mcloc_ros.refiner import Localizer
 
     scene, cam, poses, rgb = street
@@ -349,7 +357,10 @@ def test_align_tracks_only_frames_with_odometry(street):
     try:
         # The default tracking preset is align.
         assert TrackerConf().tracking_preset == "align"
-        confs = build_refiner_confs(overrides={k: v for k, v in FAST.items() if k.startswith("standalone.")})
+        beams = {"tracking_beams.beams": 1, "tracking_beams.stages.1.short_side_px": 120,
+                 "tracking_beams.stages.2.short_side_px": 120}
+        confs = build_refiner_confs(overrides={**{k: v for k, v in FAST.items() if k.startswith("standalone.")},
+                                               **beams})
         tr = Tracker(loc, TrackerConf(), confs)
         tr.add_prior(ns[0], poses[0], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
         first = tr.process_frame(ns[0], rgb[0], cam)
@@ -357,6 +368,7 @@ def test_align_tracks_only_frames_with_odometry(street):
         o = tr.process_frame(ns[1], rgb[1], cam)  # no odometry: the last pose
         assert o.preset == "tracking" and o.prior_source.startswith("last_pose; the tracking preset's beams")
         assert o.result is not None and "optimizer" not in o.result.diagnostics
+        assert len(o.result.particles) == 1  # tracking_beams.beams
         for i in (1, 2):
             tr.add_odom(ns[i], poses[i])
         tr.add_odom(ns[3], poses[3])

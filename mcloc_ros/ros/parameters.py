@@ -28,7 +28,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 
 from ..geometry import make_pose, pose_from_pq
 from ..presets import ConfError, get_preset, preset_names
-from ..tracker import DEFAULT_TRACKING_PRESET, ROLES, TrackerConf, build_refiner_confs
+from ..tracker import DEFAULT_TRACKING_PRESET, ROLES, TRACKING_BEAMS_PRESET, TrackerConf, build_refiner_confs
 
 __all__ = ["NODE_NAME", "ParamError", "ParamSpec", "base_specs", "parameter_specs", "coerce", "descriptor",
            "validate", "tracker_conf", "parse_extrinsic", "DEFAULT_BASE_FROM_CAM", "params_yaml", "main"]
@@ -201,7 +201,8 @@ def base_specs() -> list[ParamSpec]:
           "(deg)", (0.01, 180.0), when="runtime"),
         S("tracking_preset", t("tracking_preset"), "refiner preset for tracking frames (its keys are the "
           "tracking.* parameters); with align (Gauss-Newton, odometry-sized starts) a frame predicted without "
-          "odometry runs the tracking preset's beams at their defaults", choices=presets),
+          "odometry runs the tracking preset's beams (their keys are the tracking_beams.* parameters)",
+          choices=presets),
         S("standalone_preset", t("standalone_preset"), "refiner preset for priors, initialpose and relocalization "
           "(its keys are the standalone.* parameters)", choices=presets),
     ]
@@ -212,16 +213,18 @@ def role_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET,
     """One parameter per refiner flat key and role (``tracking.stages.0.steps``, ...), defaults
     from the presets; ConfError names an unknown preset."""
     out = []
-    for role, name in (("tracking", tracking_preset), ("standalone", standalone_preset)):
+    for role, name in (("tracking", tracking_preset), ("standalone", standalone_preset),
+                       ("tracking_beams", TRACKING_BEAMS_PRESET)):
+        what = (f"the {role} preset ({name})" if role != "tracking_beams" else
+                f"the {name} preset (frames without odometry while tracking_preset is align)")
         for key, value in get_preset(name).to_flat().items():
-            out.append(ParamSpec(f"{role}.{key}", value, f"refiner setting {key} of the {role} preset ({name})",
-                                 when="runtime"))
+            out.append(ParamSpec(f"{role}.{key}", value, f"refiner setting {key} of {what}", when="runtime"))
     return out
 
 
 def parameter_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET,
                     standalone_preset: str = "standalone") -> list[ParamSpec]:
-    """Every parameter of the node: the base ones plus the refiner keys of both roles."""
+    """Every parameter of the node: the base ones plus the refiner keys of every role."""
     return base_specs() + role_specs(tracking_preset, standalone_preset)
 
 

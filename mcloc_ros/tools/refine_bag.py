@@ -58,7 +58,7 @@ def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = DEFAULT_TRACKI
          progress: bool = True, renderer: str = "batched") -> dict[str, Any]:
     """Run the tracker over ``bag``; writes OUT/poses.tum, OUT/results.json, OUT/refine_bag.png
     and returns the results.json content. ``overrides``: flat refiner keys prefixed by role
-    (``tracking.stages.0.steps``)."""
+    (``tracking.stages.0.steps``, ``tracking_beams.beams``; ``tracker.ROLES``)."""
     from tqdm import tqdm
 
     from ..bagio import read_sequence
@@ -189,7 +189,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prior-gate-chi2", type=float, default=TrackerConf.prior_gate_chi2,
                    help="a prior disagrees with the track beyond this squared Mahalanobis distance")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="ROLE.KEY=VALUE",
-                   help="override a refiner setting, e.g. tracking.stages.0.steps=4 or standalone.beams=2")
+                   help="override a refiner setting, e.g. tracking.stages.0.steps=4 or standalone.beams=2; "
+                        "ROLE: tracking, standalone, or tracking_beams (the tracking preset's beams that "
+                        "a frame without odometry runs while the tracking preset is align)")
     p.add_argument("--overwrite", action="store_true")
 
 
