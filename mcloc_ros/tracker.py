@@ -899,7 +899,7 @@ class Tracker:
             init = cov = None
             preset = source = None
             sweep: tuple[np.ndarray, np.ndarray] | None = None
-            beams_conf: str | None = None  # a preset that replaces the role's conf for this frame
+            beams_conf: Any = None  # a preset name or conf that replaces the role's conf for this frame
             req = requests[-1] if requests else None
             if req is not None and req.world_from_base is not None:
                 try:
