@@ -318,13 +318,18 @@ def _as_bool(key: str, value: Any) -> bool:
 # frames with odometry: from a constant-velocity prediction (decimetres off) it settled in wrong
 # minima that drew all its starts, flagged converged, on the real TUM bag; the tracker runs the
 # beams of the tracking preset for such frames.
+# Gauss-Newton's fine stage: up to 8 steps at the fine level @240 px. align's last stage, and the
+# stage that the standalone and tracking presets solve after their beams (align_stages) and the
+# refine preset ends with.
+_SOLVED_FINE = StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
+                         map_triangles_per_px=1.0)
 _ALIGN = RefinerConf(
     optimizer="align",
     stages=(
         StageConf(steps=4, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1, start_spread_px=8.0,
                   map_triangles_per_px=1.0),
         StageConf(steps=5, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1, map_triangles_per_px=1.0),
-        StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1, map_triangles_per_px=1.0),
+        _SOLVED_FINE,
     ),
     beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     converge_spread_px=1.0, ridge_probes=0, min_agree=2,
@@ -365,8 +370,7 @@ PRESETS: dict[str, RefinerConf] = {
             # 0.47 -> 0.41 deg, for 2-5 s a query. Solving instead of the fine beams (or the mid
             # ones too) ended most TUM queries at higher scores: Gauss-Newton stops in the fine
             # score's ripples that the beams' noise steps over (docs/RESULTS.md).
-            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
-                      map_triangles_per_px=1.0),
+            _SOLVED_FINE,
         ),
         # A portfolio of start widths: 12 beams at the start uncertainty's width and 12 whose noise
         # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image). After
@@ -401,8 +405,7 @@ PRESETS: dict[str, RefinerConf] = {
             # basin: solved, they end 0.3-1.1 cm off at lower scores. TUM bag 36 -> 37 and 33 -> 37
             # of 37 published (seeds 0, 1), 89 % and 95 % inside their 95 % ellipsoid; SUN3D's bag
             # unchanged; tracking frames 1.15-1.25x the time (docs/RESULTS.md).
-            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
-                      map_triangles_per_px=1.0),
+            _SOLVED_FINE,
         ),
         align_stages=1,
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
@@ -435,8 +438,7 @@ PRESETS: dict[str, RefinerConf] = {
                       start_spread_px=8.0, map_triangles_per_px=1.0),
             StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1,
                       map_triangles_per_px=1.0),
-            StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
-                      map_triangles_per_px=1.0),
+            _SOLVED_FINE,
         )),
     "align": _ALIGN,
 }
