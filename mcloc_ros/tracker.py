@@ -77,6 +77,7 @@ __all__ = [
     "ROLES",
     "DEFAULT_TRACKING_PRESET",
     "TRACKING_BEAMS_PRESET",
+    "role_presets",
     "build_refiner_confs",
 ]
 
@@ -405,6 +406,12 @@ def _as_conf(conf: Any) -> Any:
     return get_preset(conf) if isinstance(conf, str) else conf
 
 
+def role_presets(tracking_preset: str = DEFAULT_TRACKING_PRESET,
+                 standalone_preset: str = "standalone") -> dict[str, str]:
+    """Role -> preset name, for every role of ``ROLES`` (tracking_beams: ``TRACKING_BEAMS_PRESET``)."""
+    return {"tracking": tracking_preset, "standalone": standalone_preset, "tracking_beams": TRACKING_BEAMS_PRESET}
+
+
 def build_refiner_confs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalone_preset: str = "standalone",
                         overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """{role: RefinerConf} for every role of ``ROLES`` from the preset names (the tracking_beams
@@ -419,7 +426,7 @@ def build_refiner_confs(tracking_preset: str = DEFAULT_TRACKING_PRESET, standalo
         if not sep or role not in per_role:
             raise ConfError(f"refiner override {key!r}: expected '<role>.<flat key>' with role in {ROLES}")
         per_role[role][rest] = value
-    names = {"tracking": tracking_preset, "standalone": standalone_preset, "tracking_beams": TRACKING_BEAMS_PRESET}
+    names = role_presets(tracking_preset, standalone_preset)
     return {r: get_preset(names[r]).replace_flat(per_role[r]) for r in ROLES}
 
 
@@ -869,9 +876,7 @@ class Tracker:
         return self.refiner_confs.get(role, self._preset_name(role))
 
     def _preset_name(self, role: str) -> str:
-        if role == "tracking_beams":
-            return TRACKING_BEAMS_PRESET
-        return self.conf.tracking_preset if role == "tracking" else self.conf.standalone_preset
+        return role_presets(self.conf.tracking_preset, self.conf.standalone_preset)[role]
 
     def process_frame(self, stamp_ns: int, image: np.ndarray, camera: Camera) -> FrameOutcome:
         """Localize one (H, W, 3) uint8 RGB image taken at ``stamp_ns`` with ``camera``."""

@@ -1107,7 +1107,9 @@ def test_defaults_initial_pose_parameters_and_map_reload(world, ros_env, tmp_pat
         text = (ROOT / "config" / "mcloc.yaml").read_text()
         want = yaml.safe_load(text)["/**/mcloc_node"]["ros__parameters"]
         # The refiner keys are listed commented out (set, they would pin another preset's keys too).
-        roles = ("tracking.", "standalone.", "tracking_beams.")
+        from mcloc_ros.tracker import ROLES
+
+        roles = tuple(r + "." for r in ROLES)
         role_lines = [ln.strip()[2:] for ln in text.splitlines()
                       if ln.strip().startswith(tuple("# " + r for r in roles))]
         assert role_lines and not any(k.startswith(roles) for k in want)

@@ -129,10 +129,9 @@ def test_build_refiner_confs_roles():
     # tracking preset, with their own keys.
     confs = build_refiner_confs("align", "standalone", {"tracking_beams.beams": 1})
     assert confs["tracking"].optimizer == "align" and confs["tracking_beams"].beams == 1
-    from mcloc_ros.presets import get_preset
+    from mcloc_ros.presets import ConfError, get_preset
 
     assert confs["tracking_beams"].stages == get_preset("tracking").stages
-    from mcloc_ros.presets import ConfError
 
     with pytest.raises(ConfError, match="nope"):
         build_refiner_confs(overrides={"nope.beams": 1})

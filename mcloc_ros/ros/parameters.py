@@ -28,7 +28,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 
 from ..geometry import make_pose, pose_from_pq
 from ..presets import ConfError, get_preset, preset_names
-from ..tracker import DEFAULT_TRACKING_PRESET, ROLES, TRACKING_BEAMS_PRESET, TrackerConf, build_refiner_confs
+from ..tracker import DEFAULT_TRACKING_PRESET, ROLES, TrackerConf, build_refiner_confs, role_presets
 
 __all__ = ["NODE_NAME", "ParamError", "ParamSpec", "base_specs", "parameter_specs", "coerce", "descriptor",
            "validate", "tracker_conf", "parse_extrinsic", "DEFAULT_BASE_FROM_CAM", "params_yaml", "main"]
@@ -213,8 +213,7 @@ def role_specs(tracking_preset: str = DEFAULT_TRACKING_PRESET,
     """One parameter per refiner flat key and role (``tracking.stages.0.steps``, ...), defaults
     from the presets; ConfError names an unknown preset."""
     out = []
-    for role, name in (("tracking", tracking_preset), ("standalone", standalone_preset),
-                       ("tracking_beams", TRACKING_BEAMS_PRESET)):
+    for role, name in role_presets(tracking_preset, standalone_preset).items():
         what = (f"the {role} preset ({name})" if role != "tracking_beams" else
                 f"the {name} preset (frames without odometry while tracking_preset is align)")
         for key, value in get_preset(name).to_flat().items():
