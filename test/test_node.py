@@ -187,16 +187,16 @@ class NodeProcess:
             raise AssertionError("no VmRSS")
         return v
 
-    def stop(self, timeout: float = 60.0) -> int:
+    def stop(self, timeout: float = 60.0, sig: int = signal.SIGINT) -> int:
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+            self.proc.send_signal(sig)
             try:
                 self.proc.wait(timeout)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(10)
                 self.log.close()
-                raise AssertionError(f"node did not exit within {timeout} s of SIGINT:\n{self.tail()}")
+                raise AssertionError(f"node did not exit within {timeout} s of {signal.Signals(sig).name}:\n{self.tail()}")
         self.log.close()
         return self.proc.returncode
 
@@ -1071,7 +1071,7 @@ def test_bad_parameters_are_reported_not_raised(world, ros_env, tmp_path):
         assert node.alive()
     finally:
         probe.close()
-        rc = node.stop()
+        rc = node.stop(sig=signal.SIGTERM)  # as a process manager stops it: the same orderly stop as Ctrl-C
     text = node.text()
     assert rc == 0, text
     assert "Traceback" not in text and "Exception" not in text, text

@@ -32,6 +32,7 @@ import faulthandler
 import gc
 import math
 import os
+import signal
 import sys
 import tempfile
 import threading
@@ -53,6 +54,7 @@ from rclpy.lifecycle import LifecycleNodeMixin, LifecycleState, TransitionCallba
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_srvs.srv import Trigger
@@ -458,14 +460,19 @@ class MclocNode(LifecycleNodeMixin, Node):
                                                 callback_group=MutuallyExclusiveCallbackGroup()))
         self._tf = Tf(self)
 
+    def cancel_work(self) -> None:
+        """Ask the worker to stop, at once: a refinement in progress is cancelled at its next
+        step (through the refiner's cancel event). Returns without waiting."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+
     def _teardown(self, join_timeout_s: float = 300.0) -> None:
         """Stop the worker (a refinement in progress is cancelled at its next step, through the
         refiner's cancel event), destroy what configure made, free memory (idempotent)."""
         self._active = False
         self._configured = False
-        self._stop.set()
-        with self._cond:
-            self._cond.notify_all()
+        self.cancel_work()
         w = self._worker
         if w is not None and w.is_alive() and w is not threading.current_thread():
             w.join(timeout=join_timeout_s)
@@ -1152,11 +1159,26 @@ def main(args: list[str] | None = None) -> int:
     faulthandler.enable()
     _fix_mmap_threshold()
     try:
-        rclpy.init(args=argv)
+        # SIGINT and SIGTERM are handled below, not by rclpy: its handler shuts the context down at
+        # once, from a thread of its own, under a running refinement, the executor's threads and
+        # the node's DDS entities. A Ctrl-C in a refinement then ended in SIGSEGV in a thread with
+        # no Python frame (rc -11; the worker was in the feature network, the main thread in
+        # executor.shutdown), twice in the node tests. Here a signal only asks for the stop, which
+        # runs in order: the refinement is cancelled, the executor stops, the node destroys its
+        # entities, and the context is shut down last.
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as err:  # noqa: BLE001 - rcl's argument / YAML parser: a message, not a traceback
         print(f"mcloc_node: cannot parse the ROS arguments: {err}\n(note: a YAML list must not mix integers and "
               f"floats; write 0.0, not 0)", file=sys.stderr)
         return 2
+    stop_requested = threading.Event()
+
+    def _on_signal(signum: int, frame: Any) -> None:
+        if stop_requested.is_set():  # a second Ctrl-C: leave at once
+            os._exit(128 + signum)
+        stop_requested.set()
+
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     executor = None
     try:
@@ -1170,11 +1192,13 @@ def main(args: list[str] | None = None) -> int:
             timer = node.create_timer(0.0, _autostart, callback_group=MutuallyExclusiveCallbackGroup())
         spin = threading.Thread(target=_spin, args=(executor,), name="mcloc-executor", daemon=True)
         spin.start()
-        while spin.is_alive() and not node.finalized.wait(0.2):
+        while spin.is_alive() and not node.finalized.is_set() and not stop_requested.wait(0.2):
             pass
     except KeyboardInterrupt:
         pass
     finally:
+        if node is not None:
+            node.cancel_work()  # the refinement stops at its next step while the executor shuts down
         if executor is not None:
             executor.shutdown(timeout_sec=5.0)
         worker = node._worker if node is not None else None
@@ -1188,6 +1212,8 @@ def main(args: list[str] | None = None) -> int:
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(0)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 
@@ -1197,9 +1223,10 @@ def _spin(executor: MultiThreadedExecutor) -> None:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        # Ctrl-C shuts the context down from rclpy's signal handler; an executor caught between
-        # its shutdown check and building its wait set raises RCLError ("the given context is not
-        # valid"; seen once at the end of a 10-minute soak). That is the shutdown, not a fault.
+        # A context shut down under the executor, caught between its shutdown check and building
+        # its wait set, raises RCLError ("the given context is not valid"; seen once at the end of
+        # a 10-minute soak, when rclpy's signal handler still shut it down). That is the shutdown,
+        # not a fault.
         if executor.context.ok():
             raise
 
