@@ -57,6 +57,9 @@ class StageConf:
                                      # first; RefinerConf.last_stage_beams prunes the last one too)
     prune_at_step: int = 0           # before this step of the stage (0: never) only ``prune_to_beams`` beams go on:
     prune_to_beams: int = 0          # those with the lowest scores so far (successive halving within a stage)
+    merge_within_px: float = 0.0     # at the stage start (after the first) a beam whose best pose moves the image less
+                                     # than this from a better beam's (px, this stage's resolution) stops: one hypothesis
+                                     # is searched once (0: never; among the beams that beams_kept / last_stage_beams kept)
     image_shaped_beams: int = 0      # at the stage start this many beams (the last ones) take the noise shape that
                                      # moves the image equally in every direction (from the render's depth at its pose)
     map_triangles_per_px: float = 0.0  # detail budget of the candidates' renders: at most about this many triangles
@@ -93,7 +96,7 @@ class StageConf:
                 raise ConfError(f"{where}.{name}: must be >= 1, got {getattr(self, name)!r}")
         if int(self.candidates_per_beam) < 4:
             raise ConfError(f"{where}.candidates_per_beam: must be >= 4, got {self.candidates_per_beam!r}")
-        for name in ("widen_factor", "start_spread_px", "stop_spread_px", "map_triangles_per_px"):
+        for name in ("widen_factor", "start_spread_px", "stop_spread_px", "map_triangles_per_px", "merge_within_px"):
             v = float(getattr(self, name))
             if not (v >= 0.0 and v < 1e6):
                 raise ConfError(f"{where}.{name}: must be a finite value >= 0, got {v!r}")
@@ -173,6 +176,9 @@ class RefinerConf:
             raise ConfError("stages: at least one stage is needed")
         for i, s in enumerate(self.stages):
             s.validate(f"stages.{i}")
+        if self.stages[0].merge_within_px:
+            raise ConfError(f"stages.0.merge_within_px: {self.stages[0].merge_within_px!r}, but the first stage's beams "
+                            "all start at the prior (only the later stages' starts merge beams; 0 there)")
         if self.beams < 1:
             raise ConfError(f"beams: must be >= 1, got {self.beams!r}")
         for name in ("default_trans_std_m", "default_vert_std_m", "default_rot_std_deg", "min_prior_trans_std_m",

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import (Camera, apply_residuals, invert_pose, pose_residuals, up_vector, validate_covariance,
-                       validate_pose)
+from .geometry import (Camera, apply_residuals, invert_pose, pose_errors, pose_residuals, up_vector,
+                       validate_covariance, validate_pose)
 from .presets import RefinerConf, get_preset
 from .search import ESBeam
 from .uncertainty import image_motion_information, image_noise_covariance
@@ -332,6 +332,14 @@ class Refiner:
                 # the later stages cost more per step.
                 kept = _lowest_beams(beams, n_search)
                 beams = [beams[i] for i in kept]
+            merged = None
+            if si > 0 and st.merge_within_px > 0 and len(beams) > 1:
+                # Beams that reached one pose are one hypothesis: it is searched once, by the
+                # beam with the lower score, and the stage's steps cost less.
+                keep = _distinct_beams(beams, st.merge_within_px, camera.with_short_side(st.short_side_px).fx, depth_m)
+                if len(keep) < len(beams):
+                    merged = {"beams_kept": keep, "of": len(beams)}
+                    beams = [beams[i] for i in keep]
             cam = camera.with_short_side(st.short_side_px)
             query = self._query_features(image, cam, st.levels, cache)
             # Re-score every beam's best pose at this level and resolution (and the initial pose
@@ -345,7 +353,8 @@ class Refiner:
             # The last ``image_shaped_beams`` beams of each group take the image's shape: a portfolio,
             # since which shape descends better depends on the scene (RESULTS.md); the lowest score wins.
             group = conf.beams if len(beams) > conf.beams else len(beams)
-            shaped = [i for i in range(len(beams)) if i % group >= group - st.image_shaped_beams]
+            n_shaped = st.image_shaped_beams if merged is None else min(st.image_shaped_beams, group - 1)
+            shaped = [i for i in range(len(beams)) if i % group >= group - n_shaped]  # (merged: one keeps its shape)
             infos = {i: m for i, (m, _) in zip(shaped, self._image_info(
                 np.stack([beams[i].best_pose for i in shaped]), cam))} if shaped else {}
             for i, b in enumerate(beams):
@@ -402,6 +411,8 @@ class Refiner:
                            "seconds": round(time.perf_counter() - t_stage, 3)})
             if kept is not None:
                 stages[-1]["beams_kept"] = kept
+            if merged is not None:
+                stages[-1]["merged"] = merged
             if pruned is not None:
                 stages[-1]["pruned"] = pruned
             if si < last and conf.restart_lost_beams:
@@ -518,6 +529,21 @@ class Refiner:
 def _lowest_beams(beams: list[ESBeam], n: int) -> list[int]:
     """Indices (ascending) of the ``n`` beams with the lowest best scores (ties: the earlier)."""
     return sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")[:n])
+
+
+def _distinct_beams(beams: list[ESBeam], within_px: float, focal_px: float, depth_m: float) -> list[int]:
+    """Indices (ascending) of the beams left when, from the lowest best score up, a beam whose
+    best pose moves the image less than ``within_px`` from a kept beam's (focal x (angle +
+    centre distance / scene depth), as :meth:`ESBeam.spread_px` measures noise) is dropped."""
+    poses = np.stack([b.best_pose for b in beams])
+    kept: list[int] = []
+    for i in np.argsort([b.best_score for b in beams], kind="stable"):
+        if kept:
+            dt, dr = pose_errors(poses[kept], poses[i][None])
+            if np.min(focal_px * (np.deg2rad(dr) + dt / max(float(depth_m), 1e-3))) < within_px:
+                continue
+        kept.append(int(i))
+    return sorted(kept)
 
 
 def _restart_lost_beams(beams: list[ESBeam], last_scores: np.ndarray) -> list[int]:

@@ -327,6 +327,51 @@ def test_prune_at_step_halves_the_beams_within_a_stage(quick_result, localizer):
         conf.replace_flat({"stages.0.prune_at_step": -1})
 
 
+def test_merge_within_px_searches_one_pose_once(quick_result, localizer):
+    """``stages.N.merge_within_px``: at stage N's start, from the lowest score up, a beam whose
+    best pose moves the image less than that (px at the stage's resolution) from a kept beam's
+    stops; the rest search on unchanged. Checked against the beams' poses at the end of stage 0
+    with the image motion computed here; a bad value is an error naming it."""
+    q, image, conf, _ = quick_result
+    n = conf.total_beams
+    base = conf.replace_flat({"last_stage_beams": 0, "stages.1.beams_kept": 0})
+    plain = localizer.refine(image, q.camera, q.world_from_cam, base, seed=3)
+    path = localizer.refiner.last_trace["path"]
+    depth = localizer.refiner.last_trace["depth_m"]
+    end0 = [p for p in path if p[0] == 0][-1]  # stage 0's last step: each beam's best pose and score
+    poses, scores = end0[1], end0[2]
+    fx = q.camera.with_short_side(conf.stages[1].short_side_px).fx
+    dt, dr = pose_errors(poses[:, None], poses[None, :])
+    motion = fx * (np.deg2rad(dr) + dt / depth)  # (n, n) px
+    within = float(np.median(motion[np.triu_indices(n, 1)]))
+    want = []
+    for i in np.argsort(scores, kind="stable"):
+        if all(motion[i, j] >= within for j in want):
+            want.append(int(i))
+    want = sorted(want)
+    assert 1 < len(want) < n, (len(want), n)  # the median motion merges some beams, not all
+    res = localizer.refine(image, q.camera, q.world_from_cam, base.replace_flat({"stages.1.merge_within_px": within}),
+                           seed=3)
+    st = res.diagnostics["stages"]
+    assert st[0]["best_scores"] == plain.diagnostics["stages"][0]["best_scores"]  # stage 0 as before
+    assert st[1]["merged"] == {"beams_kept": want, "of": n}
+    assert [len(s["best_scores"]) for s in st] == [n, len(want), len(want)]
+    assert res.particles.shape == (len(want), 4, 4) and "merged" not in st[2]
+    # Everything within the distance of the best: one beam; nothing within: none merged, as before.
+    one = localizer.refine(image, q.camera, q.world_from_cam, base.replace_flat({"stages.1.merge_within_px": 1e5}),
+                           seed=3)
+    assert one.diagnostics["stages"][1]["merged"]["beams_kept"] == [int(np.argmin(scores))]
+    assert one.particles.shape == (1, 4, 4)
+    none = localizer.refine(image, q.camera, q.world_from_cam, base.replace_flat({"stages.1.merge_within_px": 1e-6}),
+                            seed=3)
+    assert "merged" not in none.diagnostics["stages"][1]
+    assert np.array_equal(none.world_from_cam, plain.world_from_cam)
+    with pytest.raises(ConfError, match="stages.1.merge_within_px: must be a finite value >= 0, got -1.0"):
+        conf.replace_flat({"stages.1.merge_within_px": -1.0})
+    with pytest.raises(ConfError, match="stages.0.merge_within_px: 4.0, but the first stage's beams all start"):
+        conf.replace_flat({"stages.0.merge_within_px": 4.0})
+
+
 class _SetAfter:
     """An event that reads as set from its ``n``-th check on (the refiner checks before every step)."""
 
