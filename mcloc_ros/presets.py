@@ -57,9 +57,10 @@ class StageConf:
                                      # first; RefinerConf.last_stage_beams prunes the last one too)
     prune_at_step: int = 0           # before this step of the stage (0: never) only ``prune_to_beams`` beams go on:
     prune_to_beams: int = 0          # those with the lowest scores so far (successive halving within a stage)
-    merge_within_px: float = 0.0     # at the stage start (after the first) a beam whose best pose moves the image less
-                                     # than this from a better beam's (px, this stage's resolution) stops: one hypothesis
-                                     # is searched once (0: never; among the beams that beams_kept / last_stage_beams kept)
+    merge_within_px: float = 0.0     # at the stage start (after the first) a beam whose best pose moves the image
+                                     # less than this from a better beam's (px, this stage's resolution) stops: one
+                                     # hypothesis is searched once (0: never; among the beams that beams_kept and
+                                     # last_stage_beams kept)
     image_shaped_beams: int = 0      # at the stage start this many beams (the last ones) take the noise shape that
                                      # moves the image equally in every direction (from the render's depth at its pose)
     map_triangles_per_px: float = 0.0  # detail budget of the candidates' renders: at most about this many triangles
@@ -177,8 +178,8 @@ class RefinerConf:
         for i, s in enumerate(self.stages):
             s.validate(f"stages.{i}")
         if self.stages[0].merge_within_px:
-            raise ConfError(f"stages.0.merge_within_px: {self.stages[0].merge_within_px!r}, but the first stage's beams "
-                            "all start at the prior (only the later stages' starts merge beams; 0 there)")
+            raise ConfError(f"stages.0.merge_within_px: {self.stages[0].merge_within_px!r}, but the first stage's "
+                            "beams all start at the prior (only the later stages' starts merge beams; 0 there)")
         if self.beams < 1:
             raise ConfError(f"beams: must be >= 1, got {self.beams!r}")
         for name in ("default_trans_std_m", "default_vert_std_m", "default_rot_std_deg", "min_prior_trans_std_m",

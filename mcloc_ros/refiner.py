@@ -336,7 +336,8 @@ class Refiner:
             if si > 0 and st.merge_within_px > 0 and len(beams) > 1:
                 # Beams that reached one pose are one hypothesis: it is searched once, by the
                 # beam with the lower score, and the stage's steps cost less.
-                keep = _distinct_beams(beams, st.merge_within_px, camera.with_short_side(st.short_side_px).fx, depth_m)
+                fx = camera.with_short_side(st.short_side_px).fx
+                keep = _distinct_beams(beams, st.merge_within_px, fx, depth_m)
                 if len(keep) < len(beams):
                     merged = {"beams_kept": keep, "of": len(beams)}
                     beams = [beams[i] for i in keep]

@@ -196,7 +196,8 @@ class NodeProcess:
                 self.proc.kill()
                 self.proc.wait(10)
                 self.log.close()
-                raise AssertionError(f"node did not exit within {timeout} s of {signal.Signals(sig).name}:\n{self.tail()}")
+                name = signal.Signals(sig).name
+                raise AssertionError(f"node did not exit within {timeout} s of {name}:\n{self.tail()}")
         self.log.close()
         return self.proc.returncode
 
