@@ -20,19 +20,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mcloc_ros.refiner import _distinct_beams  # noqa: E402
-from mcloc_ros.search import ESBeam  # noqa: E402
+from mcloc_ros.refiner import _distinct_poses  # noqa: E402
 
 
 def distinct(poses: np.ndarray, scores: np.ndarray, within_px: float, focal_px: float, depth_m: float) -> list[int]:
     """The refiner's own rule, applied to traced poses (NaN rows: beams pruned before)."""
-    ok = [i for i in range(len(scores)) if np.isfinite(scores[i])]
-    beams = []
-    for i in ok:
-        b = ESBeam(poses[i], np.ones(6), np.eye(6), 1.0, 4, np.random.default_rng(0))
-        b.best_score = float(scores[i])
-        beams.append(b)
-    return [ok[k] for k in _distinct_beams(beams, within_px, focal_px, depth_m)]
+    ok = np.flatnonzero(np.isfinite(scores))
+    return [int(ok[k]) for k in _distinct_poses(poses[ok], scores[ok], within_px, focal_px, depth_m)]
 
 
 def main() -> int:

@@ -332,16 +332,16 @@ class Refiner:
                 # the later stages cost more per step.
                 kept = _lowest_beams(beams, n_search)
                 beams = [beams[i] for i in kept]
+            cam = camera.with_short_side(st.short_side_px)
             merged = None
             if si > 0 and st.merge_within_px > 0 and len(beams) > 1:
                 # Beams that reached one pose are one hypothesis: it is searched once, by the
                 # beam with the lower score, and the stage's steps cost less.
-                fx = camera.with_short_side(st.short_side_px).fx
-                keep = _distinct_beams(beams, st.merge_within_px, fx, depth_m)
+                keep = _distinct_poses(np.stack([b.best_pose for b in beams]), np.array([b.best_score for b in beams]),
+                                       st.merge_within_px, cam.fx, depth_m)
                 if len(keep) < len(beams):
                     merged = {"beams_kept": keep, "of": len(beams)}
                     beams = [beams[i] for i in keep]
-            cam = camera.with_short_side(st.short_side_px)
             query = self._query_features(image, cam, st.levels, cache)
             # Re-score every beam's best pose at this level and resolution (and the initial pose
             # in the last stage, so that the final and initial scores compare).
@@ -532,13 +532,14 @@ def _lowest_beams(beams: list[ESBeam], n: int) -> list[int]:
     return sorted(int(i) for i in np.argsort([b.best_score for b in beams], kind="stable")[:n])
 
 
-def _distinct_beams(beams: list[ESBeam], within_px: float, focal_px: float, depth_m: float) -> list[int]:
-    """Indices (ascending) of the beams left when, from the lowest best score up, a beam whose
-    best pose moves the image less than ``within_px`` from a kept beam's (focal x (angle +
-    centre distance / scene depth), as :meth:`ESBeam.spread_px` measures noise) is dropped."""
-    poses = np.stack([b.best_pose for b in beams])
+def _distinct_poses(poses: np.ndarray, scores: np.ndarray, within_px: float, focal_px: float,
+                    depth_m: float) -> list[int]:
+    """Indices (ascending) of the beams' best ``poses`` (B, 4, 4) left when, from the lowest of
+    their ``scores`` up, a pose that moves the image less than ``within_px`` from a kept one
+    (focal x (angle + centre distance / scene depth), as :meth:`ESBeam.spread_px` measures
+    noise) is dropped."""
     kept: list[int] = []
-    for i in np.argsort([b.best_score for b in beams], kind="stable"):
+    for i in np.argsort(scores, kind="stable"):
         if kept:
             dt, dr = pose_errors(poses[kept], poses[i][None])
             if np.min(focal_px * (np.deg2rad(dr) + dt / max(float(depth_m), 1e-3))) < within_px:
