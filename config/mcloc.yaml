@@ -173,7 +173,7 @@
     # standalone.stages.2.steps: 15  # refiner setting stages.2.steps of the standalone preset (standalone)
     # standalone.stages.2.level: "fine"  # refiner setting stages.2.level of the standalone preset (standalone)
     # standalone.stages.2.extra_levels: ""  # refiner setting stages.2.extra_levels of the standalone preset (standalone)
-    # standalone.stages.2.short_side_px: 240  # refiner setting stages.2.short_side_px of the standalone preset (standalone)
+    # standalone.stages.2.short_side_px: 180  # refiner setting stages.2.short_side_px of the standalone preset (standalone)
     # standalone.stages.2.candidates_per_beam: 12  # refiner setting stages.2.candidates_per_beam of the standalone preset (standalone)
     # standalone.stages.2.widen_factor: 2.0  # refiner setting stages.2.widen_factor of the standalone preset (standalone)
     # standalone.stages.2.start_spread_px: 16.0  # refiner setting stages.2.start_spread_px of the standalone preset (standalone)

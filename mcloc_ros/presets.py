@@ -369,7 +369,15 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
                       widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, image_shaped_beams=2,
                       map_triangles_per_px=1.0, beams_kept=6),
-            StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
+            # The fine beams at 180 px, Gauss-Newton after them at 240: the beams find the fine
+            # basin, the solver settles in it at the full fine resolution. Against beams at 240 px,
+            # same seeds, from 0.3 m / 10 deg (TUM 13, SUN3D 10) and 1 m / 30 deg (TUM 37, two
+            # seeds): the queries that landed with both ended at the same median error (1.19 against
+            # 1.20 cm, 0.40 against 0.42 deg, 76 queries); from 1 m, over 74 starts, 74 % within
+            # (10 cm, 5 deg) with both, 81.0 against 80.7 % of the converged inside their 95 %
+            # ellipsoid. The fine beams take about half their time, 0.86-0.90x a query. At 120 px
+            # TUM's rotation was worse (median 0.33 -> 0.45 deg; docs/RESULTS.md).
+            StageConf(steps=15, level="fine", short_side_px=180, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
             # Then Gauss-Newton from each fine beam's best pose (align_stages): the beams' noise
             # settles about a minimum, the solver goes down into it. From 0.3 m / 10 deg every real
