@@ -375,8 +375,9 @@ PRESETS: dict[str, RefinerConf] = {
             # seeds): the queries that landed with both ended at the same median error (1.19 against
             # 1.20 cm, 0.40 against 0.42 deg, 76 queries); from 1 m, over 74 starts, 74 % within
             # (10 cm, 5 deg) with both, 81.0 against 80.7 % of the converged inside their 95 %
-            # ellipsoid. The fine beams take about half their time, 0.86-0.90x a query. At 120 px
-            # TUM's rotation was worse (median 0.33 -> 0.45 deg; docs/RESULTS.md).
+            # ellipsoid. The fine beams take about half their time (0.68x on the SUN3D 1 cm mesh),
+            # 0.86-0.94x a query. At 120 px TUM's rotation was worse (median 0.33 -> 0.45 deg;
+            # docs/RESULTS.md).
             StageConf(steps=15, level="fine", short_side_px=180, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
             # Then Gauss-Newton from each fine beam's best pose (align_stages): the beams' noise
