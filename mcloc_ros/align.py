@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from .presets import RefinerConf
     from .refiner import Refiner
 
-__all__ = ["align"]
+__all__ = ["align", "starts_about"]
 
 _MIN_CELLS = 12  # fewer cells with surface than this constrain no step
 
@@ -120,7 +120,7 @@ def _view(scores: np.ndarray, feats: dict, out: Any, j: int, pose: np.ndarray) -
             "depth": out.depth[j], "mask": out.mask[j]}
 
 
-def _starts(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, spread_px: float, cam: Camera,
+def starts_about(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, spread_px: float, cam: Camera,
             rng: np.random.Generator) -> list[np.ndarray]:
     """``T0`` and ``n - 1`` starts about it: directions drawn from the start uncertainty, each
     scaled to move the image by ``spread_px`` (rms, at ``cam``; 0: left at one standard deviation)."""
@@ -151,19 +151,21 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
     Returns per beam the best pose, its score and the undamped step still left there (its
     image motion, px: about 0 at a minimum), all at the last stage; the initial pose's score
     there; the render's depth and mask at each best pose (last stage); every stage's
-    diagnostics and the steps run."""
+    diagnostics and the steps run; ``kept``: the indices of the starts these are of (a start
+    with no finite score at a stage is dropped)."""
     T0 = np.asarray(T0, dtype=float)
     prior_info = np.linalg.inv(0.5 * (start_cov + start_cov.T))
     stages_in = tuple(conf.stages if stages is None else stages)
     strides = {lv: ref.extractor.stride(lv) for st in stages_in for lv in st.levels}
     st0 = stages_in[0]
     if starts is None:
-        poses = _starts(ref, T0, start_cov, conf.total_beams, float(st0.start_spread_px),
+        poses = starts_about(ref, T0, start_cov, conf.total_beams, float(st0.start_spread_px),
                         camera.with_short_side(st0.short_side_px), rng)
     else:
         poses = [np.asarray(p, dtype=float) for p in starts]
     handed = starts is not None  # the first stage starts from poses handed over, not from T0
     B = len(poses)
+    kept = list(range(B))  # the starts (their indices) that still run
     stages: list[dict[str, Any]] = []
     history: list[float] = []
     steps_run = 0
@@ -203,7 +205,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
             ref._n += len(batch)
             scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
             if last and steps == 0 and (with_T0 or not handed):
-                initial = float(scores[-1] if with_T0 else scores[0])  # stage 0 renders T0 first (_starts)
+                initial = float(scores[-1] if with_T0 else scores[0])  # stage 0 renders T0 first (starts_about)
             steps += 1
             still = []
             for j, k in enumerate(active):
@@ -234,6 +236,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
                 history.append(min(b["score"] for b in bests if b))
         steps_run += steps
         accepted = [a for a, b in zip(accepted, bests) if b]
+        kept = [k for k, b in zip(kept, bests) if b]
         bests = [b for b in bests if b]  # a start with no finite score is dropped
         if not bests:
             raise RefineError(f"align: no finite score at stage {si} ({st.level} at {st.short_side_px} px) "
@@ -250,4 +253,4 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
                        "seconds": round(time.perf_counter() - t_stage, 3)})
     return {"poses": np.stack(poses), "scores": np.array([b["score"] for b in bests]), "left_px": np.array(lefts),
             "initial_score": initial, "depth": [b["depth"] for b in bests], "mask": [b["mask"] for b in bests],
-            "stages": stages, "history": history, "steps": steps_run}
+            "stages": stages, "history": history, "steps": steps_run, "kept": kept}

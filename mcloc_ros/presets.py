@@ -7,7 +7,8 @@ Every setting is a field of a frozen dataclass with its unit in the name; ``to_f
 Presets (see ALGORITHM.md; noise scales are for a prior of the stated quality and are
 rescaled from the prior covariance when one is given):
     standalone  prior from image retrieval (metres, tens of degrees): deep -> mid -> fine, then
-                Gauss-Newton from the fine beams' poses.
+                Gauss-Newton from the fine beams' poses, then each result restarted by Gauss-Newton
+                down the levels again from 3 starts about it (as refine polishes a pose).
     tracking    prior from odometry or constant velocity (centimetres to decimetres): mid -> fine,
                 few steps, then Gauss-Newton from the fine beams' poses.
     refine      post-processing of a good pose (up to about 0.1 m / 5 deg): Gauss-Newton as ``align``,
@@ -63,6 +64,11 @@ class StageConf:
                                      # last_stage_beams kept)
     image_shaped_beams: int = 0      # at the stage start this many beams (the last ones) take the noise shape that
                                      # moves the image equally in every direction (from the render's depth at its pose)
+    restart_starts: int = 0          # a stage solved after the beams (RefinerConf.align_stages), one only: at its
+                                     # start each beam's pose is joined by this many starts that move the image by
+                                     # start_spread_px (directions drawn from the start uncertainty), and after the
+                                     # last stage each beam keeps the lowest of its starts and of its pose before the
+                                     # restart (when the stage before scored as the last one does; 0: no restart)
     map_triangles_per_px: float = 0.0  # detail budget of the candidates' renders: at most about this many triangles
                                      # per pixel of the stage's image (coarser levels of detail, the full mesh's colours
                                      # baked into them; 0: the renderer's distance rule). Every preset: 1.0
@@ -90,6 +96,8 @@ class StageConf:
         if self.prune_at_step > 0 and self.prune_to_beams < 1:
             raise ConfError(f"{where}.prune_to_beams: must be >= 1 when prune_at_step is set "
                             f"({self.prune_at_step}), got {self.prune_to_beams!r}")
+        if int(self.restart_starts) != self.restart_starts or not 0 <= self.restart_starts <= 16:
+            raise ConfError(f"{where}.restart_starts: must be an integer in [0, 16], got {self.restart_starts!r}")
         if int(self.image_shaped_beams) < 0:
             raise ConfError(f"{where}.image_shaped_beams: must be >= 0, got {self.image_shaped_beams!r}")
         for name in ("steps", "short_side_px", "min_steps"):
@@ -196,6 +204,13 @@ class RefinerConf:
         if self.align_stages and self.optimizer != "beams":
             raise ConfError(f"align_stages: {self.align_stages} needs optimizer beams (whose stages hand it their "
                             f"poses), got optimizer {self.optimizer!r}")
+        restarts = [i for i, s in enumerate(self.stages) if s.restart_starts]
+        for i in restarts:
+            if self.optimizer != "beams" or i < self.searched_stages:
+                raise ConfError(f"stages.{i}.restart_starts: {self.stages[i].restart_starts}, but stage {i} is not "
+                                "solved after the beams (optimizer beams, align_stages: the last stages)")
+        if len(restarts) > 1:
+            raise ConfError(f"restart_starts: set on stages {restarts}; one stage restarts at most")
         self.start_caps()  # raises on a bad list
         if self.last_stage_beams < 0:
             raise ConfError(f"last_stage_beams: must be >= 0, got {self.last_stage_beams!r}")
@@ -330,6 +345,12 @@ def _as_bool(key: str, value: Any) -> bool:
 # refine preset ends with.
 _SOLVED_FINE = StageConf(steps=8, level="fine", short_side_px=240, min_steps=3, stop_spread_px=0.1,
                          map_triangles_per_px=1.0)
+# The refine preset's deeper stages (Gauss-Newton at the coarse and mid levels @120 px, from starts
+# that move the coarse image by 8 px); the standalone preset restarts its beams' results with them.
+_SOLVED_COARSE = StageConf(steps=6, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1,
+                           start_spread_px=8.0, map_triangles_per_px=1.0)
+_SOLVED_MID = StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1,
+                        map_triangles_per_px=1.0)
 _ALIGN = RefinerConf(
     optimizer="align",
     stages=(
@@ -387,6 +408,15 @@ PRESETS: dict[str, RefinerConf] = {
             # ones too) ended most TUM queries at higher scores: Gauss-Newton stops in the fine
             # score's ripples that the beams' noise steps over (docs/RESULTS.md).
             _SOLVED_FINE,
+            # Then a restart of each of those three results, as the refine preset polishes a good
+            # pose: Gauss-Newton down the levels again (coarse, mid, fine) from the result and two
+            # starts that move the coarse image by 8 px; each beam keeps the lowest of its starts
+            # and of its result before. From 1 m / 30 deg the beams had ended converged 5-30 cm off
+            # where the truth scored lower at every level, one coarse basin away (the coarse beams
+            # stop on their budget, still moving).
+            dataclasses.replace(_SOLVED_COARSE, restart_starts=2),
+            _SOLVED_MID,
+            _SOLVED_FINE,
         ),
         # A portfolio of start widths: 12 beams at the start uncertainty's width and 12 whose noise
         # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image). After
@@ -397,7 +427,7 @@ PRESETS: dict[str, RefinerConf] = {
         # truth's basin (mostly exactly one did): 12 coarse beams instead of 6 took TUM from 46 %
         # to 57 % within (10 cm, 5 deg) (seed 1: 43 to 51 %), 24 halved to 12 after 8 steps to
         # 68 % (seed 1: 76 %) (docs/RESULTS.md).
-        beams=12, start_caps_px="0,24", last_stage_beams=3, align_stages=1,
+        beams=12, start_caps_px="0,24", last_stage_beams=3, align_stages=4,
         # A result is vouched for only when it beats every other beam's minimum outside its
         # ellipsoid by more than 6 % of its score (or one valley joins them). Judged again on
         # TUM's rows from 1 m / 30 deg (two seeds, 12 coarse beams), this flagged 12 of 16 and 14
@@ -449,13 +479,7 @@ PRESETS: dict[str, RefinerConf] = {
     # time (docs/RESULTS.md). Like ``align``, not for starts decimetres off.
     "refine": dataclasses.replace(
         _ALIGN, beams=3, default_vert_std_m=0.05, default_rot_std_deg=5.0,
-        stages=(
-            StageConf(steps=6, level="coarse", short_side_px=120, min_steps=3, stop_spread_px=0.1,
-                      start_spread_px=8.0, map_triangles_per_px=1.0),
-            StageConf(steps=8, level="mid", short_side_px=120, min_steps=3, stop_spread_px=0.1,
-                      map_triangles_per_px=1.0),
-            _SOLVED_FINE,
-        )),
+        stages=(_SOLVED_COARSE, _SOLVED_MID, _SOLVED_FINE)),
     "align": _ALIGN,
 }
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from .geometry import (Camera, apply_residuals, invert_pose, pose_errors, pose_residuals, up_vector,
                        validate_covariance, validate_pose)
-from .presets import RefinerConf, get_preset
+from .presets import RefinerConf, StageConf, get_preset
 from .search import ESBeam
 from .uncertainty import image_motion_information, image_noise_covariance
 
@@ -481,20 +481,44 @@ class Refiner:
         results that end apart. ``done``: the beams' stages so far (their diagnostics, history,
         steps, gated candidates, scene depth, and the last searched stage's samples and the path
         for ``last_trace``)."""
-        from .align import align
+        from .align import align, starts_about
 
         last = len(conf.stages) - 1
         poses = [b.best_pose for b in beams]
+        owner = list(range(len(poses)))  # the beam each start belongs to
+        before: dict[int, dict[str, Any]] | None = None  # a restart's beams before it: beam -> its result
         stages, history, steps = list(done["stages"]), list(done["history"]), int(done["steps"])
+        out: dict[str, Any] = {}
         for si in range(first, last + 1):
             self._check_cancel()
             st = conf.stages[si]
+            restart = None
+            if st.restart_starts:
+                # A restart: each beam's result is searched again from starts about it, down the
+                # levels from this one (a wider basin than the last level's). It keeps its result
+                # before the restart where none of its starts ends lower.
+                if si > first and _scores_alike(conf.stages[si - 1], conf.stages[last]):
+                    before = {owner[k]: {key: out[key][k] for key in ("poses", "scores", "left_px", "depth", "mask")}
+                              for k in range(len(poses))}
+                cam = camera.with_short_side(st.short_side_px)
+                grown: list[np.ndarray] = []
+                grown_owner: list[int] = []
+                for b, p in zip(owner, poses):
+                    more = starts_about(self, p, start_cov, st.restart_starts + 1, float(st.start_spread_px), cam, rng)
+                    grown += more
+                    grown_owner += [b] * len(more)
+                poses, owner = grown, grown_owner
+                restart = {"starts": len(poses), "of_beams": len(set(owner))}
             out = align(self, image, camera, T0, conf, start_cov, cache, rng, starts=poses, stages=(st,),
                         score_prior=si == last)
+            owner = [owner[k] for k in out["kept"]]
             poses = list(out["poses"])
-            stages.append(dict(out["stages"][0], optimizer="align"))
+            stages.append(dict(out["stages"][0], optimizer="align", **({"restart": restart} if restart else {})))
             history += out["history"]
             steps += out["steps"]
+        if len(set(owner)) < len(owner) or before:
+            out, kept_before = _lowest_per_beam(out, owner, before)
+            stages[-1]["beams_kept_before_restart"] = kept_before
         st = conf.stages[last]
         cam = camera.with_short_side(st.short_side_px)
         inputs = self._align_inputs(out, cam, T0, scale, gate_inv)
@@ -525,6 +549,34 @@ class Refiner:
             winner_last_median=float("nan"), scale=np.asarray(scale, dtype=float), focal_px=float(cam.fx),
             depth_m=depth_m, info=np.asarray(info, dtype=float), coverage=float(coverage),
             prior_d2=float(_prior_d2(best[None], T0, gate_inv)[0]), ridges=None)
+
+
+def _scores_alike(a: StageConf, b: StageConf) -> bool:
+    """Whether stages ``a`` and ``b`` score a pose alike (levels, resolution, detail budget)."""
+    return (a.levels, a.short_side_px, a.map_triangles_per_px) == (b.levels, b.short_side_px, b.map_triangles_per_px)
+
+
+def _lowest_per_beam(out: dict[str, Any], owner: list[int], before: dict[int, dict[str, Any]] | None,
+                     ) -> tuple[dict[str, Any], list[int]]:
+    """``align``'s result over restarted starts (``owner``: each start's beam) reduced to one
+    result per beam, in beam order: the lowest score among its starts and its result before
+    the restart (``before``, scored as the last stage scores). Also: the beams that kept that."""
+    keys = ("poses", "scores", "left_px", "depth", "mask")
+    cands: dict[int, list[dict[str, Any]]] = {}
+    for k, b in enumerate(owner):
+        cands.setdefault(b, []).append({key: out[key][k] for key in keys})
+    kept_before = []
+    for b, r in (before or {}).items():
+        cands.setdefault(b, [])
+        if not cands[b] or r["scores"] < min(c["scores"] for c in cands[b]):
+            kept_before.append(b)
+        cands[b].append(r)
+    best = [min(cands[b], key=lambda c: c["scores"]) for b in sorted(cands)]
+    reduced = dict(out)
+    for key in keys:
+        vals = [c[key] for c in best]
+        reduced[key] = np.stack(vals) if key in ("poses", "scores", "left_px") else vals
+    return reduced, sorted(kept_before)
 
 
 def _lowest_beams(beams: list[ESBeam], n: int) -> list[int]:

@@ -204,24 +204,36 @@ def test_pixel_jacobians_predict_the_motion_of_a_pose_offset():
 
 def test_align_stages_solve_the_last_stages_from_the_beams(street):
     """``align_stages``: the standalone preset's beams search its coarse, mid and fine stages
-    from 0.3 m / 5 deg off (cut to 6, 4 and 3 steps), and its last stage is solved by
-    Gauss-Newton from the best poses of the beams the fine stage kept (``last_stage_beams``):
-    the result lands near the truth, converged, at one render per start and step there."""
+    from 0.3 m / 5 deg off (cut to 6, 4 and 3 steps); Gauss-Newton solves its fine stage from the
+    best poses of the beams the fine stage kept (``last_stage_beams``), then restarts each of
+    those three results from it and two starts about it down the levels again (coarse, mid,
+    fine: ``restart_starts``). The result lands near the truth, converged, at one render per
+    start and step there, and each beam ends no higher than it was before the restart."""
     localizer, queries = street
     q = queries[2]
     start = offset_poses(q.gt_world_from_cam[None], np.random.default_rng(5), 0.3, 5.0)[0]
     conf = get_preset("standalone").replace_flat({"stages.0.steps": 6, "stages.1.steps": 4, "stages.2.steps": 3})
-    assert conf.align_stages == 1 and [conf.stage_beams(i) for i in range(4)] == [24, 6, 3, 3]
+    assert conf.align_stages == 4 and [conf.stage_beams(i) for i in range(7)] == [24, 6, 3, 3, 3, 3, 3]
     res = localizer.refine(load_image(q.image, q.camera), q.camera, start, conf, seed=1)
     t, r = pose_errors(res.world_from_cam, q.gt_world_from_cam)
     assert t < 0.03 and r < 0.5, (t, r)
     assert res.converged, res.reason
     stages = res.diagnostics["stages"]
     assert [(s["level"], s.get("optimizer", "beams")) for s in stages] == [
-        ("coarse", "beams"), ("mid", "beams"), ("fine", "beams"), ("fine", "align")]
+        ("coarse", "beams"), ("mid", "beams"), ("fine", "beams"), ("fine", "align"),
+        ("coarse", "align"), ("mid", "align"), ("fine", "align")]
     assert len(stages[2]["beams_kept"]) == len(stages[3]["best_scores"]) == len(res.particles) == 3
-    # Gauss-Newton only goes down from the beams' best poses (scored at the same level and size)
-    assert res.score <= min(stages[2]["best_scores"]) + 1e-5
+    assert stages[4]["restart"] == {"starts": 9, "of_beams": 3} and "restart" not in stages[3]
+    assert len(stages[4]["best_scores"]) == len(stages[6]["best_scores"]) == 9  # no start was dropped
+    # Each beam keeps the lowest of its three restarted starts (consecutive) and of its result
+    # before the restart (stage 3: the same level, resolution and detail as the last stage).
+    scores = np.asarray(res.diagnostics["judge_inputs"]["scores"])
+    before, after = np.array(stages[3]["best_scores"]), np.array(stages[6]["best_scores"]).reshape(3, 3)
+    np.testing.assert_allclose(scores, np.minimum(before, after.min(1)), atol=1e-5)
+    kept = stages[6]["beams_kept_before_restart"]
+    assert all(b in kept for b in range(3) if before[b] < after[b].min() - 1e-5)  # (scores rounded to 1e-5 there)
+    assert not any(b in kept for b in range(3) if before[b] > after[b].min() + 1e-5)
+    assert res.score <= before.min() + 1e-5
     assert res.steps == sum(s["steps"] for s in stages)
     trace = localizer.refiner.last_trace  # the fine beams' samples and the beams' path, for analysis
     assert len(trace["window"]) == stages[2]["steps"] and len(trace["path"]) == sum(s["steps"] for s in stages[:3])
@@ -229,13 +241,41 @@ def test_align_stages_solve_the_last_stages_from_the_beams(street):
     # most one render per start and step, the prior's score and the ridge probes
     nb = [conf.stage_beams(i) for i in range(3)]
     beams = 1 + nb[1] + nb[2] + 1 + 12 * sum(n * s["steps"] for n, s in zip(nb, stages[:3]))
-    solved = 3 * stages[3]["steps"] + 1 + 2 * conf.ridge_probes
-    assert beams - res.diagnostics["gated"] + 3 <= res.n_candidates <= beams + solved
+    solved = 3 * stages[3]["steps"] + 9 * sum(s["steps"] for s in stages[4:]) + 1 + 2 * conf.ridge_probes
+    assert beams - res.diagnostics["gated"] + 3 + 9 * 3 <= res.n_candidates <= beams + solved
     assert np.isfinite(res.initial_score) and res.score < res.initial_score
 
 
+def test_lowest_per_beam_keeps_each_beams_lowest():
+    """The restart's reduction: each beam's lowest among its starts and its result before."""
+    from mcloc_ros.refiner import _lowest_per_beam
+
+    poses = np.stack([np.eye(4) * (k + 1) for k in range(5)])
+    out = {"poses": poses, "scores": np.array([0.5, 0.4, 0.9, 0.7, 0.8]), "left_px": np.arange(5.0),
+           "depth": [np.full((2, 2), k) for k in range(5)], "mask": [np.ones((2, 2), bool)] * 5, "steps": 3}
+    owner = [0, 0, 1, 1, 2]  # beam 2's other starts were dropped (no finite score)
+    before = {1: {"poses": np.eye(4) * 10, "scores": 0.6, "left_px": 9.0, "depth": np.zeros((2, 2)),
+                  "mask": np.zeros((2, 2), bool)},
+              3: {"poses": np.eye(4) * 11, "scores": 0.2, "left_px": 8.0, "depth": np.zeros((2, 2)),
+                  "mask": np.zeros((2, 2), bool)}}  # beam 3: all its starts dropped
+    red, kept_before = _lowest_per_beam(out, owner, before)
+    np.testing.assert_allclose(red["scores"], [0.4, 0.6, 0.8, 0.2])
+    np.testing.assert_allclose(red["left_px"], [1.0, 9.0, 4.0, 8.0])
+    np.testing.assert_allclose(red["poses"][:, 0, 0], [2, 10, 5, 11])
+    assert [float(d[0, 0]) for d in red["depth"]] == [1.0, 0.0, 4.0, 0.0]
+    assert kept_before == [1, 3] and red["steps"] == 3
+
+
 def test_align_stages_are_checked():
-    with pytest.raises(ConfError, match=r"align_stages: must be an integer in \[0, 3\]"):
-        get_preset("standalone").replace_flat({"align_stages": 4})
+    with pytest.raises(ConfError, match=r"align_stages: must be an integer in \[0, 6\]"):
+        get_preset("standalone").replace_flat({"align_stages": 7})
+    with pytest.raises(ConfError, match=r"stages.2.restart_starts: 2, but stage 2 is not solved"):
+        get_preset("standalone").replace_flat({"stages.2.restart_starts": 2})
+    with pytest.raises(ConfError, match=r"restart_starts: set on stages \[4, 5\]; one stage restarts at most"):
+        get_preset("standalone").replace_flat({"stages.5.restart_starts": 1})
+    with pytest.raises(ConfError, match=r"stages.4.restart_starts: must be an integer in \[0, 16\], got -1"):
+        get_preset("standalone").replace_flat({"stages.4.restart_starts": -1})
+    with pytest.raises(ConfError, match=r"stages.0.restart_starts: 1, but stage 0 is not solved"):
+        get_preset("refine").replace_flat({"stages.0.restart_starts": 1})
     with pytest.raises(ConfError, match="align_stages: 1 needs optimizer beams"):
         get_preset("align").replace_flat({"align_stages": 1})
