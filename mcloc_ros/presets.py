@@ -412,8 +412,12 @@ PRESETS: dict[str, RefinerConf] = {
             # pose: Gauss-Newton down the levels again (coarse, mid, fine) from the result and two
             # starts that move the coarse image by 8 px; each beam keeps the lowest of its starts
             # and of its result before. From 1 m / 30 deg the beams had ended converged 5-30 cm off
-            # where the truth scored lower at every level, one coarse basin away (the coarse beams
-            # stop on their budget, still moving).
+            # where the truth scored lower at every level, a coarse basin away (the coarse beams
+            # stop on their budget, still moving). TUM from 1 m / 30 deg, three seeds (111 starts,
+            # solved again from the saved beam results): 72 -> 82 % within (10 cm, 5 deg), 82.7 ->
+            # 88.5 % of the converged inside their 95 % ellipsoid, 10 -> 4 failures published; from
+            # 0.3 m / 10 deg (TUM, SUN3D), SUN3D from 1 m and the synthetic street and room: medians
+            # within 2 mm and 0.04 deg; about 7 % of a query (docs/RESULTS.md).
             dataclasses.replace(_SOLVED_COARSE, restart_starts=2),
             _SOLVED_MID,
             _SOLVED_FINE,
