@@ -121,7 +121,7 @@ def _view(scores: np.ndarray, feats: dict, out: Any, j: int, pose: np.ndarray) -
 
 
 def starts_about(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, spread_px: float, cam: Camera,
-            rng: np.random.Generator) -> list[np.ndarray]:
+                 rng: np.random.Generator) -> list[np.ndarray]:
     """``T0`` and ``n - 1`` starts about it: directions drawn from the start uncertainty, each
     scaled to move the image by ``spread_px`` (rms, at ``cam``; 0: left at one standard deviation)."""
     starts = [T0]
@@ -160,7 +160,7 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
     st0 = stages_in[0]
     if starts is None:
         poses = starts_about(ref, T0, start_cov, conf.total_beams, float(st0.start_spread_px),
-                        camera.with_short_side(st0.short_side_px), rng)
+                             camera.with_short_side(st0.short_side_px), rng)
     else:
         poses = [np.asarray(p, dtype=float) for p in starts]
     handed = starts is not None  # the first stage starts from poses handed over, not from T0
