@@ -63,6 +63,22 @@ def summarize(rows: list[dict]) -> dict:
     }
 
 
+def result_row(name: str, start: np.ndarray, gt: np.ndarray, res, secs: float) -> dict:
+    """One query's row: start and final errors, verdict, covariance (and its Mahalanobis
+    distance^2 to the truth), scores, seconds, poses and the result's quality and diagnostics."""
+    t0, r0 = pose_errors(start, gt)
+    t1, r1 = pose_errors(res.world_from_cam, gt)
+    d2 = float(mahalanobis_sq(res.world_from_cam[None], gt[None], res.covariance[None])[0])
+    return {"name": name, "t0": float(t0), "r0": float(r0), "t1": float(t1),
+            "r1": float(r1), "converged": bool(res.converged), "reason": res.reason, "d2": d2,
+            "std_t_m": float(np.sqrt(np.trace(res.covariance[:3, :3]))),
+            "std_r_deg": float(np.rad2deg(np.sqrt(np.trace(res.covariance[3:, 3:])))),
+            "score": res.score, "initial_score": res.initial_score, "seconds": secs,
+            "covariance": res.covariance.ravel().tolist(), "found": res.world_from_cam.ravel().tolist(),
+            "gt": gt.ravel().tolist(),
+            "extra": {k: v for k, v in res.to_json().items() if k in ("quality", "diagnostics")}}
+
+
 def diagnose(loc: Localizer, image, camera, found, gt, conf) -> dict:
     """Score of the true and the found pose at each stage's level and resolution."""
     from mcloc_ros.geometry import invert_pose
@@ -97,17 +113,7 @@ def run_set(loc: Localizer, qpath: Path, conf, n: int | None, seed: int, do_diag
         res = loc.refine(image, q.camera, q.world_from_cam, conf, seed=seed + i, prior_cov=pc, up=up)
         secs = time.perf_counter() - t_start
         gt = q.gt_world_from_cam
-        t0, r0 = pose_errors(q.world_from_cam, gt)
-        t1, r1 = pose_errors(res.world_from_cam, gt)
-        d2 = float(mahalanobis_sq(res.world_from_cam[None], gt[None], res.covariance[None])[0])
-        row = {"name": q.extra.get("name", str(i)), "t0": float(t0), "r0": float(r0), "t1": float(t1),
-               "r1": float(r1), "converged": bool(res.converged), "reason": res.reason, "d2": d2,
-               "std_t_m": float(np.sqrt(np.trace(res.covariance[:3, :3]))),
-               "std_r_deg": float(np.rad2deg(np.sqrt(np.trace(res.covariance[3:, 3:])))),
-               "score": res.score, "initial_score": res.initial_score, "seconds": secs,
-               "covariance": res.covariance.ravel().tolist(), "found": res.world_from_cam.ravel().tolist(),
-               "gt": gt.ravel().tolist(),
-               "extra": {k: v for k, v in res.to_json().items() if k in ("quality", "diagnostics")}}
+        row = result_row(q.extra.get("name", str(i)), q.world_from_cam, gt, res, secs)
         if do_diag:
             row["diag"] = diagnose(loc, image, q.camera, res.world_from_cam, gt, conf)
         if trace_dir is not None:

@@ -32,10 +32,9 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_truth import summarize, write_json  # noqa: E402
+from bench_truth import result_row, summarize, write_json  # noqa: E402
 
-from mcloc_ros.geometry import pose_errors, up_vector  # noqa: E402
-from mcloc_ros.metrics import mahalanobis_sq  # noqa: E402
+from mcloc_ros.geometry import up_vector  # noqa: E402
 from mcloc_ros.presets import get_preset  # noqa: E402
 from mcloc_ros.queries import load_image, load_queries  # noqa: E402
 from mcloc_ros.refiner import TIMING_KEYS, Localizer, search_space  # noqa: E402
@@ -85,18 +84,9 @@ def main() -> None:
         res = ref._align_stages(image, q.camera, q.world_from_cam, conf, args.from_stage, beams, scale, start_cov,
                                 np.linalg.inv(start_cov), t_start, {}, np.random.default_rng(args.seed + i), done)
         secs = time.perf_counter() - t_start
-        gt = q.gt_world_from_cam
-        t1, r1 = pose_errors(res.world_from_cam, gt)
-        d2 = float(mahalanobis_sq(res.world_from_cam[None], gt[None], res.covariance[None])[0])
-        rows.append({"name": base["name"], "t0": base["t0"], "r0": base["r0"], "t1": float(t1), "r1": float(r1),
-                     "converged": bool(res.converged), "reason": res.reason, "d2": d2,
-                     "std_t_m": float(np.sqrt(np.trace(res.covariance[:3, :3]))),
-                     "std_r_deg": float(np.rad2deg(np.sqrt(np.trace(res.covariance[3:, 3:])))),
-                     "score": res.score, "initial_score": res.initial_score, "seconds": secs,
-                     "covariance": res.covariance.ravel().tolist(), "found": res.world_from_cam.ravel().tolist(),
-                     "gt": gt.ravel().tolist(),
-                     "extra": {k: v for k, v in res.to_json().items() if k in ("quality", "diagnostics")},
-                     "base": {k: base[k] for k in ("t1", "r1", "converged", "d2", "score", "seconds")}})
+        row = result_row(base["name"], q.world_from_cam, q.gt_world_from_cam, res, secs)
+        row["base"] = {k: base[k] for k in ("t1", "r1", "converged", "d2", "score", "seconds")}
+        rows.append(row)
     loc.close()
     print(f"{name}: {len(rows)} rows from {args.rows}, stages {args.from_stage}-{len(conf.stages) - 1} solved again; "
           f"median {np.median([r['seconds'] for r in rows]):.1f} s a query for them")

@@ -498,8 +498,7 @@ class Refiner:
                 # levels from this one (a wider basin than the last level's). It keeps its result
                 # before the restart where none of its starts ends lower.
                 if si > first and _scores_alike(conf.stages[si - 1], conf.stages[last]):
-                    before = {owner[k]: {key: out[key][k] for key in ("poses", "scores", "left_px", "depth", "mask")}
-                              for k in range(len(poses))}
+                    before = {owner[k]: {key: out[key][k] for key in _PER_START} for k in range(len(poses))}
                 cam = camera.with_short_side(st.short_side_px)
                 grown: list[np.ndarray] = []
                 grown_owner: list[int] = []
@@ -551,6 +550,9 @@ class Refiner:
             prior_d2=float(_prior_d2(best[None], T0, gate_inv)[0]), ridges=None)
 
 
+_PER_START = ("poses", "scores", "left_px", "depth", "mask")  # align's results, one entry per start
+
+
 def _scores_alike(a: StageConf, b: StageConf) -> bool:
     """Whether stages ``a`` and ``b`` score a pose alike (levels, resolution, detail budget)."""
     return (a.levels, a.short_side_px, a.map_triangles_per_px) == (b.levels, b.short_side_px, b.map_triangles_per_px)
@@ -561,10 +563,9 @@ def _lowest_per_beam(out: dict[str, Any], owner: list[int], before: dict[int, di
     """``align``'s result over restarted starts (``owner``: each start's beam) reduced to one
     result per beam, in beam order: the lowest score among its starts and its result before
     the restart (``before``, scored as the last stage scores). Also: the beams that kept that."""
-    keys = ("poses", "scores", "left_px", "depth", "mask")
     cands: dict[int, list[dict[str, Any]]] = {}
     for k, b in enumerate(owner):
-        cands.setdefault(b, []).append({key: out[key][k] for key in keys})
+        cands.setdefault(b, []).append({key: out[key][k] for key in _PER_START})
     kept_before = []
     for b, r in (before or {}).items():
         cands.setdefault(b, [])
@@ -573,7 +574,7 @@ def _lowest_per_beam(out: dict[str, Any], owner: list[int], before: dict[int, di
         cands[b].append(r)
     best = [min(cands[b], key=lambda c: c["scores"]) for b in sorted(cands)]
     reduced = dict(out)
-    for key in keys:
+    for key in _PER_START:
         vals = [c[key] for c in best]
         reduced[key] = np.stack(vals) if key in ("poses", "scores", "left_px") else vals
     return reduced, sorted(kept_before)
