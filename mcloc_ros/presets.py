@@ -177,6 +177,11 @@ class RefinerConf:
                                       # many px of image motion away along each of the 6 pose axes, both ways, to
                                       # score above the result at the last stage (a minimum, not a stall on a flat
                                       # stretch of the score; 12 renders; 0: no probes)
+    cov_probe_sigma: float = 0.0      # Gauss-Newton results: converged needs the poses this many standard deviations of
+                                      # the result's covariance away along each of its principal axes, both ways (its
+                                      # sigma points), to score above the result at the last stage: the covariance
+                                      # promises that the truth lies about the result, so no pose inside it may score
+                                      # lower (12 renders; 0: no probes)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stages", tuple(
@@ -232,6 +237,12 @@ class RefinerConf:
         if self.minimum_probe_px and self.optimizer != "align" and not self.align_stages:
             raise ConfError(f"minimum_probe_px: {self.minimum_probe_px} needs a Gauss-Newton result (optimizer align "
                             f"or align_stages > 0); the beams' best pose is not at a minimum's bottom")
+        if not 0.0 <= self.cov_probe_sigma <= 4.0:
+            raise ConfError(f"cov_probe_sigma: must lie in [0, 4] (standard deviations; 0: no probes), "
+                            f"got {self.cov_probe_sigma!r}")
+        if self.cov_probe_sigma and self.optimizer != "align" and not self.align_stages:
+            raise ConfError(f"cov_probe_sigma: {self.cov_probe_sigma} needs a Gauss-Newton result (optimizer align "
+                            f"or align_stages > 0); the beams' best pose is not at a minimum's bottom")
         if not 0.0 <= self.min_coverage < 1.0:
             raise ConfError(f"min_coverage: must lie in [0, 1), got {self.min_coverage!r}")
 
@@ -262,8 +273,10 @@ class RefinerConf:
         return len(self.stages) - self.align_stages
 
     def beams_only(self) -> "RefinerConf":
-        """The same configuration without its solved stages: the beams' search alone."""
-        return dataclasses.replace(self, align_stages=0, stages=self.stages[:self.searched_stages])
+        """The same configuration without its solved stages: the beams' search alone (without the
+        probes about a Gauss-Newton result, which a beam's best pose is not)."""
+        return dataclasses.replace(self, align_stages=0, stages=self.stages[:self.searched_stages],
+                                   minimum_probe_px=0.0, cov_probe_sigma=0.0)
 
     def stage_beams(self, i: int) -> int:
         """Beams that search in stage ``i`` from its start: all of them, less those pruned at the
@@ -439,6 +452,14 @@ PRESETS: dict[str, RefinerConf] = {
         # (another minimum a few cm away, behind a ridge, less than 6 % worse); SUN3D's verdicts
         # and both real bags did not change (docs/RESULTS.md).
         ambiguity_rel_score=0.06,
+        # And only when no pose one standard deviation of its covariance away (its 12 sigma points)
+        # scores lower: the covariance promises that the truth lies about the result. TUM from 1 m /
+        # 30 deg, three seeds (solved again from the saved beam results): every converged failure
+        # (8.9 cm to 1.30 m off) had such a pose, 1 of 83 right landings did; published failures
+        # 4 -> 0, inside the 95 % ellipsoid 77 / 87 -> 76 / 82. TUM and SUN3D from 0.3 m, SUN3D from
+        # 1 m, street and room: no verdict changed. Probes along the pose axes 4 px away (align's
+        # minimum_probe_px) flagged none of them (docs/RESULTS.md).
+        cov_probe_sigma=1.0,
     ),
     # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
     # the search was still descending when its budget ended (synthetic room from 0.1 m / 2 deg:

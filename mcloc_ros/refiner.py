@@ -230,6 +230,23 @@ class Refiner:
         probes = s[1:][np.isfinite(s[1:])]  # a probe that shows no map has no score to compare
         return float(np.min(probes) - s[0]) if np.isfinite(s[0]) and len(probes) else None
 
+    def _cov_probe_rise(self, conf: RefinerConf, inputs: "JudgeInputs", cam: Camera, query: dict,
+                        detail: float) -> float | None:
+        """The lowest score of the 12 sigma points of the result's covariance (as :func:`judge`
+        reports it from ``inputs``: ``conf.cov_probe_sigma`` standard deviations along each of its
+        principal axes, both ways, about the winner) less the winner's own, scored with it in one
+        batch at the last stage's levels (``query``). None when ``cov_probe_sigma`` is 0 or no
+        probe shows the map."""
+        if not conf.cov_probe_sigma > 0:
+            return None
+        best = np.asarray(inputs.poses[int(np.argmin(inputs.scores))], dtype=float)
+        ev, V = np.linalg.eigh(judge(conf, inputs)["cov"])
+        poses = [best] + [apply_residuals(best, sign * conf.cov_probe_sigma * np.sqrt(max(ev[i], 0.0)) * V[:, i])
+                          for i in range(6) for sign in (1.0, -1.0)]
+        s = self._score(np.stack(poses), cam, query, detail)
+        probes = s[1:][np.isfinite(s[1:])]
+        return float(np.min(probes) - s[0]) if np.isfinite(s[0]) and len(probes) else None
+
     def _ridges(self, conf: RefinerConf, poses: np.ndarray, scores: np.ndarray, w: int, cam: Camera, query: dict,
                 detail: float, tol: float, info: np.ndarray, scale: np.ndarray, depth_m: float) -> np.ndarray:
         """(B,) per beam (best ``poses`` (B, 4, 4), their ``scores``) whose score is within ``tol`` of
@@ -465,8 +482,9 @@ class Refiner:
         st = conf.stages[-1]
         cam = camera.with_short_side(st.short_side_px)
         inputs = self._align_inputs(out, cam, T0, scale, gate_inv)
-        inputs.minimum_rise = self._minimum_rise(conf, inputs, cam, self._query_features(image, cam, st.levels, cache),
-                                                 st.map_triangles_per_px)
+        query = self._query_features(image, cam, st.levels, cache)
+        inputs.minimum_rise = self._minimum_rise(conf, inputs, cam, query, st.map_triangles_per_px)
+        inputs.cov_probe_rise = self._cov_probe_rise(conf, inputs, cam, query, st.map_triangles_per_px)
         return self._result(conf, inputs, t_start, out["initial_score"], out["steps"], out["history"],
                             {"stages": out["stages"], "scene_depth_m": inputs.depth_m, "gated": 0,
                              "optimizer": "align"})
@@ -528,6 +546,7 @@ class Refiner:
                                      score_tolerance(conf, float(inputs.scores[w]), float("nan")), inputs.info,
                                      scale, inputs.depth_m)
         inputs.minimum_rise = self._minimum_rise(conf, inputs, cam, query, st.map_triangles_per_px)
+        inputs.cov_probe_rise = self._cov_probe_rise(conf, inputs, cam, query, st.map_triangles_per_px)
         return self._result(conf, inputs, t_start, out["initial_score"], steps, history,
                             {"stages": stages, "scene_depth_m": done["depth_m"], "gated": done["gated"]})
 
@@ -681,6 +700,9 @@ class JudgeInputs:
                                       # winner to its best pose, above the worse of the two ends (nan: not probed)
     minimum_rise: float | None = None  # Gauss-Newton results: the lowest score of the minimum probes around the
                                        # winner less the winner's own (<= 0: not a minimum; None: not probed)
+    cov_probe_rise: float | None = None  # Gauss-Newton results: the lowest score of the probes at the covariance's
+                                         # sigma points less the winner's own (<= 0: a lower pose inside the
+                                         # covariance; None: not probed)
 
     def to_json(self) -> dict[str, Any]:
         return {"poses": np.asarray(self.poses, dtype=float).reshape(-1, 16).tolist(),
@@ -692,7 +714,8 @@ class JudgeInputs:
                 "coverage": float(self.coverage), "prior_d2": float(self.prior_d2),
                 "ridges": None if self.ridges is None
                 else [None if not np.isfinite(v) else float(v) for v in self.ridges],
-                "minimum_rise": None if self.minimum_rise is None else float(self.minimum_rise)}
+                "minimum_rise": None if self.minimum_rise is None else float(self.minimum_rise),
+                "cov_probe_rise": None if self.cov_probe_rise is None else float(self.cov_probe_rise)}
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> "JudgeInputs":
@@ -705,7 +728,8 @@ class JudgeInputs:
                    coverage=float(d["coverage"]), prior_d2=float(d["prior_d2"]),
                    ridges=None if d.get("ridges") is None
                    else np.array([np.nan if v is None else float(v) for v in d["ridges"]]),
-                   minimum_rise=None if d.get("minimum_rise") is None else float(d["minimum_rise"]))
+                   minimum_rise=None if d.get("minimum_rise") is None else float(d["minimum_rise"]),
+                   cov_probe_rise=None if d.get("cov_probe_rise") is None else float(d["cov_probe_rise"]))
 
 
 def score_tolerance(conf: RefinerConf, best_score: float, winner_last_median: float) -> float:
@@ -798,6 +822,15 @@ def judge(conf: RefinerConf, inp: JudgeInputs) -> dict[str, Any]:
         if not inp.minimum_rise > 0:
             reasons.append(f"not a minimum: a pose {conf.minimum_probe_px:g} px of image motion away scores "
                            f"{-inp.minimum_rise:.4f} lower than the result")
+    # The covariance is a promise that the truth lies about the result: a pose at one of its sigma
+    # points that scores lower says the result is not the lowest pose of its own ellipsoid. On TUM
+    # from 1 m / 30 deg the converged wrong landings (9-130 cm off) had such a pose at 1 std; the
+    # right landings almost never did (docs/RESULTS.md).
+    if conf.cov_probe_sigma > 0 and inp.cov_probe_rise is not None:
+        diag["cov_probe_rise"] = inp.cov_probe_rise
+        if not inp.cov_probe_rise > 0:
+            reasons.append(f"not the lowest pose of its covariance: a pose {conf.cov_probe_sigma:g} std away along "
+                           f"its principal axes scores {-inp.cov_probe_rise:.4f} lower than the result")
     if best_score > conf.max_score:
         reasons.append(f"score {best_score:.4f} above max_score {conf.max_score}")
     # A result the start uncertainty does not allow is a run-away, not a refinement.

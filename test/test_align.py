@@ -138,6 +138,50 @@ def test_minimum_probes_tell_a_minimum_from_a_slope(results, street):
     assert ref._minimum_rise(conf.replace_flat({"minimum_probe_px": 0.0}), inp, cam, query, 0.0) is None
 
 
+def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
+    """The 12 sigma points of the judged covariance (1 std along each principal axis, both ways) all
+    score higher than align's result, while about the 5 cm / 1 deg start, on the slope of the score,
+    one of them scores lower; the judge then says the result is not the lowest pose of its covariance
+    (with nothing else against it). The probes lie where the judge's covariance says: at
+    Mahalanobis distance 1 from the pose."""
+    from mcloc_ros.geometry import invert_pose, pose_residuals
+    from mcloc_ros.refiner import JudgeInputs, judge
+
+    loc, _ = street
+    ref = loc.refiner
+    conf = get_preset("align").replace_flat({"cov_probe_sigma": 1.0, "minimum_probe_px": 0.0, "min_agree": 1})
+    st = conf.stages[-1]
+    scored = []
+    real_score = ref._score
+    ref._score = lambda poses, *a, **k: (scored.append(np.array(poses)), real_score(poses, *a, **k))[1]
+    try:
+        for q, res in results:
+            cam = q.camera.with_short_side(st.short_side_px)
+            query = ref._query_features(load_image(q.image, q.camera), cam, st.levels, {})
+            rise = {}
+            for name, T in (("result", res.world_from_cam), ("start", q.world_from_cam)):
+                out = ref.renderer.render(invert_pose(T[None]), cam, depth=True)
+                info, coverage = image_motion_information(T, out.depth[0], out.mask[0], cam.K)
+                inp = JudgeInputs(poses=T[None], scores=np.zeros(1), winner_spread_px=0.0, winner_last_median=np.nan,
+                                  scale=np.full(6, 0.1), focal_px=cam.fx, depth_m=5.0, info=info,
+                                  coverage=coverage, prior_d2=0.0)
+                scored.clear()
+                rise[name] = ref._cov_probe_rise(conf, inp, cam, query, st.map_triangles_per_px)
+                cov = judge(conf, inp)["cov"]
+                (poses,) = scored
+                assert len(poses) == 13 and np.allclose(poses[0], T)
+                r = pose_residuals(poses[1:], T)
+                np.testing.assert_allclose(np.einsum("ni,ij,nj->n", r, np.linalg.inv(cov), r), 1.0, rtol=1e-3)
+                inp.cov_probe_rise = rise[name]
+                verdict = judge(conf, inp)
+                assert verdict["converged"] == (name == "result"), (name, verdict["reason"])
+            assert rise["result"] > 0 > rise["start"], rise
+            assert "not the lowest pose of its covariance: a pose 1 std away" in verdict["reason"]
+    finally:
+        ref._score = real_score
+    assert ref._cov_probe_rise(conf.replace_flat({"cov_probe_sigma": 0.0}), inp, cam, query, 0.0) is None
+
+
 def test_align_on_real_photos_against_a_fused_mesh(tmp_path):
     """SUN3D: a TSDF mesh fused from 8 of the first 10 frames, the 2 held-out photos from
     exactly 5 cm / 1 deg off their ground truth: each ends nearer the truth in position and in
@@ -177,6 +221,10 @@ def test_optimizer_and_min_agree_are_checked():
         get_preset("align").replace_flat({"minimum_probe_px": -1.0})
     with pytest.raises(ConfError, match="minimum_probe_px: 2.0 needs a Gauss-Newton result"):
         get_preset("tracking").replace_flat({"align_stages": 0, "minimum_probe_px": 2.0})
+    with pytest.raises(ConfError, match="cov_probe_sigma: must lie in"):
+        get_preset("align").replace_flat({"cov_probe_sigma": 5.0})
+    with pytest.raises(ConfError, match="cov_probe_sigma: 1.0 needs a Gauss-Newton result"):
+        get_preset("tracking").replace_flat({"align_stages": 0, "cov_probe_sigma": 1.0})
     assert get_preset("standalone").optimizer == "beams" and get_preset("standalone").min_agree == 1
 
 
@@ -241,8 +289,10 @@ def test_align_stages_solve_the_last_stages_from_the_beams(street):
     # most one render per start and step, the prior's score and the ridge probes
     nb = [conf.stage_beams(i) for i in range(3)]
     beams = 1 + nb[1] + nb[2] + 1 + 12 * sum(n * s["steps"] for n, s in zip(nb, stages[:3]))
-    solved = 3 * stages[3]["steps"] + 9 * sum(s["steps"] for s in stages[4:]) + 1 + 2 * conf.ridge_probes
-    assert beams - res.diagnostics["gated"] + 3 + 9 * 3 <= res.n_candidates <= beams + solved
+    probes = 13 if conf.cov_probe_sigma else 0  # the result and its covariance's 12 sigma points
+    solved = 3 * stages[3]["steps"] + 9 * sum(s["steps"] for s in stages[4:]) + 1 + 2 * conf.ridge_probes + probes
+    assert beams - res.diagnostics["gated"] + 3 + 9 * 3 + probes <= res.n_candidates <= beams + solved
+    assert res.diagnostics["cov_probe_rise"] == res.diagnostics["judge_inputs"]["cov_probe_rise"]
     assert np.isfinite(res.initial_score) and res.score < res.initial_score
 
 
