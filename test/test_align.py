@@ -108,27 +108,42 @@ def test_starts_that_end_apart_are_not_converged(street):
     assert t < 0.025 and r < 0.5, (t, r)
 
 
+def _lone_pose_inputs(ref, T, cam):
+    """The judge's inputs for the single pose ``T`` at ``cam``: the image-motion information of its
+    real render, a zero score and neutral gates (nothing else against it)."""
+    from mcloc_ros.geometry import invert_pose
+    from mcloc_ros.refiner import JudgeInputs
+
+    out = ref.renderer.render(invert_pose(T[None]), cam, depth=True)
+    info, coverage = image_motion_information(T, out.depth[0], out.mask[0], cam.K)
+    return JudgeInputs(poses=T[None], scores=np.zeros(1), winner_spread_px=0.0, winner_last_median=np.nan,
+                       scale=np.full(6, 0.1), focal_px=cam.fx, depth_m=5.0, info=info, coverage=coverage,
+                       prior_d2=0.0)
+
+
+def _result_and_start(ref, results, st):
+    """Per query of ``results``: its camera and features at stage ``st``, and (name, pose, the judge's
+    inputs for that pose alone) for its align result and for its start."""
+    for q, res in results:
+        cam = q.camera.with_short_side(st.short_side_px)
+        query = ref._query_features(load_image(q.image, q.camera), cam, st.levels, {})
+        yield cam, query, [(name, T, _lone_pose_inputs(ref, T, cam))
+                           for name, T in (("result", res.world_from_cam), ("start", q.world_from_cam))]
+
+
 def test_minimum_probes_tell_a_minimum_from_a_slope(results, street):
     """The 12 probes one fine feature cell of image motion about a pose (each pose axis, both ways) all score
     higher than align's result, while about the 5 cm / 1 deg start, on the slope of the score,
     one of them scores lower; the judge then says "not a minimum" (with nothing else against it)."""
-    from mcloc_ros.geometry import invert_pose
-    from mcloc_ros.refiner import JudgeInputs, judge
+    from mcloc_ros.refiner import judge
 
     loc, _ = street
     ref = loc.refiner
     conf = get_preset("align")
     st = conf.stages[-1]
-    for q, res in results:
-        cam = q.camera.with_short_side(st.short_side_px)
-        query = ref._query_features(load_image(q.image, q.camera), cam, st.levels, {})
+    for cam, query, cases in _result_and_start(ref, results, st):
         rise = {}
-        for name, T in (("result", res.world_from_cam), ("start", q.world_from_cam)):
-            out = ref.renderer.render(invert_pose(T[None]), cam, depth=True)
-            info, coverage = image_motion_information(T, out.depth[0], out.mask[0], cam.K)
-            inp = JudgeInputs(poses=T[None], scores=np.zeros(1), winner_spread_px=0.0, winner_last_median=np.nan,
-                              scale=np.full(6, 0.1), focal_px=cam.fx, depth_m=5.0, info=info, coverage=coverage,
-                              prior_d2=0.0)
+        for name, T, inp in cases:
             rise[name] = ref._minimum_rise(conf, inp, cam, query, st.map_triangles_per_px)
             inp.minimum_rise = rise[name]
             verdict = judge(conf.replace_flat({"min_agree": 1}), inp)
@@ -144,8 +159,8 @@ def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
     one of them scores lower; the judge then says the result is not the lowest pose of its covariance
     (with nothing else against it). The probes lie where the judge's covariance says: at
     Mahalanobis distance 1 from the pose."""
-    from mcloc_ros.geometry import invert_pose, pose_residuals
-    from mcloc_ros.refiner import JudgeInputs, judge
+    from mcloc_ros.geometry import pose_residuals
+    from mcloc_ros.refiner import judge
 
     loc, _ = street
     ref = loc.refiner
@@ -155,16 +170,9 @@ def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
     real_score = ref._score
     ref._score = lambda poses, *a, **k: (scored.append(np.array(poses)), real_score(poses, *a, **k))[1]
     try:
-        for q, res in results:
-            cam = q.camera.with_short_side(st.short_side_px)
-            query = ref._query_features(load_image(q.image, q.camera), cam, st.levels, {})
+        for cam, query, cases in _result_and_start(ref, results, st):
             rise = {}
-            for name, T in (("result", res.world_from_cam), ("start", q.world_from_cam)):
-                out = ref.renderer.render(invert_pose(T[None]), cam, depth=True)
-                info, coverage = image_motion_information(T, out.depth[0], out.mask[0], cam.K)
-                inp = JudgeInputs(poses=T[None], scores=np.zeros(1), winner_spread_px=0.0, winner_last_median=np.nan,
-                                  scale=np.full(6, 0.1), focal_px=cam.fx, depth_m=5.0, info=info,
-                                  coverage=coverage, prior_d2=0.0)
+            for name, T, inp in cases:
                 scored.clear()
                 rise[name] = ref._cov_probe_rise(conf, inp, cam, query, st.map_triangles_per_px)
                 cov = judge(conf, inp)["cov"]
