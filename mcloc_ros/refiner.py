@@ -207,15 +207,13 @@ class Refiner:
                       detail: float) -> float | None:
         """The lowest score of 12 poses about the winner (each pose axis, both ways, scaled to move the
         image by ``conf.minimum_probe_px`` at ``cam`` by the image-motion information ``inputs.info``)
-        less the winner's own, rendered with it in one batch at the last stage's levels (``query``):
-        the winner is scored again beside its probes because its stored score, from another batch,
-        differs in the last digits (up to 3e-6 measured), and the test compares against 0.
-        None when ``minimum_probe_px`` is 0."""
+        less the winner's own, rendered with it in one batch at the last stage's levels (``query``;
+        :meth:`_rise_above`). None when ``minimum_probe_px`` is 0."""
         if not conf.minimum_probe_px > 0:
             return None
         best = np.asarray(inputs.poses[int(np.argmin(inputs.scores))], dtype=float)
         info = np.asarray(inputs.info, dtype=float)
-        poses = [best]
+        probes = []
         for i in range(6):
             px_per_unit = float(np.sqrt(max(info[i, i], 0.0)))
             if not px_per_unit > 0:
@@ -223,29 +221,35 @@ class Refiner:
             for sign in (1.0, -1.0):
                 r = np.zeros(6)
                 r[i] = sign * conf.minimum_probe_px / px_per_unit
-                poses.append(apply_residuals(best, r))
-        if len(poses) == 1:
+                probes.append(apply_residuals(best, r))
+        return self._rise_above(best, probes, cam, query, detail)
+
+    def _rise_above(self, best: np.ndarray, probes: list[np.ndarray], cam: Camera, query: dict,
+                    detail: float) -> float | None:
+        """The lowest score of the ``probes`` poses less that of ``best``, all rendered in one batch:
+        ``best`` is scored again beside its probes because its stored score, from another batch,
+        differs in the last digits (up to 3e-6 measured), and the judge compares against 0. None
+        without probes, where ``best`` has no finite score, or where no probe shows the map."""
+        if not probes:
             return None
-        s = self._score(np.stack(poses), cam, query, detail)
-        probes = s[1:][np.isfinite(s[1:])]  # a probe that shows no map has no score to compare
-        return float(np.min(probes) - s[0]) if np.isfinite(s[0]) and len(probes) else None
+        s = self._score(np.stack([best] + list(probes)), cam, query, detail)
+        finite = s[1:][np.isfinite(s[1:])]  # a probe that shows no map has no score to compare
+        return float(np.min(finite) - s[0]) if np.isfinite(s[0]) and len(finite) else None
 
     def _cov_probe_rise(self, conf: RefinerConf, inputs: "JudgeInputs", cam: Camera, query: dict,
                         detail: float) -> float | None:
         """The lowest score of the 12 sigma points of the result's covariance (as :func:`judge`
         reports it from ``inputs``: ``conf.cov_probe_sigma`` standard deviations along each of its
         principal axes, both ways, about the winner) less the winner's own, scored with it in one
-        batch at the last stage's levels (``query``). None when ``cov_probe_sigma`` is 0 or no
-        probe shows the map."""
+        batch at the last stage's levels (``query``; :meth:`_rise_above`). None when
+        ``cov_probe_sigma`` is 0 or no probe shows the map."""
         if not conf.cov_probe_sigma > 0:
             return None
         best = np.asarray(inputs.poses[int(np.argmin(inputs.scores))], dtype=float)
         ev, V = np.linalg.eigh(judge(conf, inputs)["cov"])
-        poses = [best] + [apply_residuals(best, sign * conf.cov_probe_sigma * np.sqrt(max(ev[i], 0.0)) * V[:, i])
-                          for i in range(6) for sign in (1.0, -1.0)]
-        s = self._score(np.stack(poses), cam, query, detail)
-        probes = s[1:][np.isfinite(s[1:])]
-        return float(np.min(probes) - s[0]) if np.isfinite(s[0]) and len(probes) else None
+        probes = [apply_residuals(best, sign * conf.cov_probe_sigma * np.sqrt(max(ev[i], 0.0)) * V[:, i])
+                  for i in range(6) for sign in (1.0, -1.0)]
+        return self._rise_above(best, probes, cam, query, detail)
 
     def _ridges(self, conf: RefinerConf, poses: np.ndarray, scores: np.ndarray, w: int, cam: Camera, query: dict,
                 detail: float, tol: float, info: np.ndarray, scale: np.ndarray, depth_m: float) -> np.ndarray:
