@@ -2,10 +2,12 @@
 
     python benchmarks/bench_features.py [--device cpu|cuda] [--backbone efficientnet-lite0]
                                    [--checkpoint PATH] [--half] [--repeats 5] [--ablation]
-                                   [--threads N]
+                                   [--threads N] [--batch-pixels 0 20000 ... 640000]
 
 Times ``FeatureExtractor.extract`` on uint8 batches (one warm-up call per configuration, then
-the median and the minimum of ``--repeats`` calls). ``--ablation`` also times the raw
+the median and the minimum of ``--repeats`` calls; the extractor's own pixel budget a pass).
+``--batch-pixels`` times one step's 96 candidates at each preset stage's image size and levels
+with each ``max_batch_pixels`` given (0: ``max_batch`` images a pass), for choosing it on a machine. ``--ablation`` also times the raw
 EfficientNet-Lite0 forward with and without BatchNorm folding, in NCHW and channels_last.
 Torch's own thread count is kept unless ``--threads`` is given (on an oversubscribed CPU one
 thread can beat two: OpenMP barriers wait for descheduled workers). Wall-clock times on a shared machine are noisy: compare the
@@ -76,6 +78,31 @@ def bench_extract(fx: FeatureExtractor, repeats: int) -> list[dict]:
     return rows
 
 
+# (width, height, levels) of the presets' stages: coarse + mid and mid + fine at 120 px, fine at
+# 180 and 240 px.
+STAGE_SHAPES = ((160, 120, ("coarse", "mid")), (160, 120, ("mid", "fine")), (240, 180, ("fine",)),
+                (320, 240, ("fine",)))
+
+
+def bench_batch_pixels(args: argparse.Namespace, budgets: list[int], n: int = 96) -> list[dict]:
+    """ms per image of ``n`` images at each stage shape for each ``max_batch_pixels``."""
+    rng = np.random.default_rng(0)
+    rows = []
+    print(f"\n{n} images a call; ms per image (median of {args.repeats}) and images per pass")
+    for w, h, levels in STAGE_SHAPES:
+        images = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+        line = f"{w}x{h:<4d} {'+'.join(levels):12s}"
+        for budget in budgets:
+            fx = FeatureExtractor(args.backbone, device=args.device, checkpoint=args.checkpoint, half=args.half,
+                                  max_batch_pixels=budget)
+            wall, _ = _time(lambda: fx.extract_levels(images, levels), args.repeats, fx.device)
+            rows.append({"size": f"{w}x{h}", "levels": list(levels), "max_batch_pixels": budget,
+                         "images_per_pass": fx.batch_size(h, w), "median_ms": 1e3 * statistics.median(wall) / n})
+            line += f"  {budget:>7d}: {rows[-1]['median_ms']:5.2f} ({fx.batch_size(h, w)})"
+        print(line, flush=True)
+    return rows
+
+
 def bench_ablation(repeats: int, batch: int = 16) -> None:
     """Raw Lite0 forward at 320x240: BN folded or not x NCHW or channels_last (CPU)."""
     plain = EfficientNetLite0()
@@ -108,13 +135,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--ablation", action="store_true", help="also time BN folding x memory layout")
+    parser.add_argument("--batch-pixels", type=int, nargs="*", default=None,
+                        help="also time the preset stages' shapes at these max_batch_pixels (0: no limit)")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     fx = FeatureExtractor(args.backbone, device=args.device, checkpoint=args.checkpoint, half=args.half)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, backbone {args.backbone}, "
           f"device {fx.device}, dtype {fx.dtype}, repeats {args.repeats}")
+    print(f"max_batch {fx.max_batch}, max_batch_pixels {fx.max_batch_pixels}")
     bench_extract(fx, args.repeats)
+    if args.batch_pixels is not None:
+        bench_batch_pixels(args, args.batch_pixels or [0, 20_000, 40_000, 80_000, 160_000, 320_000, 640_000])
     if args.ablation:
         bench_ablation(args.repeats)
     return 0

@@ -40,6 +40,7 @@ __all__ = [
     "IMAGENET_STD",
     "LITE_MEAN",
     "LITE_STD",
+    "CPU_BATCH_PIXELS",
     "register_backbone",
     "available_backbones",
     "load_checkpoint",
@@ -450,25 +451,44 @@ def _parse_device(device: str | torch.device) -> torch.device:
     return dev
 
 
+# Input pixels per forward pass on the CPU (``FeatureExtractor.max_batch_pixels``' default there):
+# 6 images of 160 x 120, 2 of 240 x 180, 1 of 320 x 240. A pass's activations then stay in the
+# caches: EfficientNet-Lite0's first blocks hold about 100 bytes per input pixel (fp32, 32-96
+# channels at half resolution). On the 2-core development machine (2 MiB L2 a core, 32 MiB L3),
+# 96 images a call, ms per image at 64 images a pass against this budget
+# (``python benchmarks/bench_features.py --batch-pixels``): coarse + mid at 160 x 120 1.76 -> 0.67,
+# mid + fine 1.70 -> 0.52, fine at 240 x 180 3.42 -> 0.72, fine at 320 x 240 6.84 -> 1.31; 80k
+# and 160k pixels were within 0.1 ms of it, 20k (one image a pass) slower. The features do not
+# depend on how a call is split into passes (bit-identical here). Other CPUs: measure.
+CPU_BATCH_PIXELS = 120_000
+
+
 class FeatureExtractor:
     """Dense L2-normalised features of uint8 RGB images at ``LEVELS``.
 
     ``device``: ``"cpu"``, ``"cuda"`` or ``"cuda:N"``; ``half``: fp16 weights and outputs
-    (default: on CUDA only); ``max_batch``: images per forward pass. Results stay on
-    ``device``.
+    (default: on CUDA only); ``max_batch``: images per forward pass; ``max_batch_pixels``: input
+    pixels per forward pass (at least one image a pass; None: ``CPU_BATCH_PIXELS`` on the CPU,
+    no limit on CUDA; 0: no limit). Results stay on ``device``.
     """
 
     def __init__(self, backbone: str = "efficientnet-lite0", device: str | torch.device = "cpu",
                  checkpoint: PathLike | None = None, half: bool | None = None,
-                 max_batch: int = 64) -> None:
+                 max_batch: int = 64, max_batch_pixels: int | None = None) -> None:
         if backbone not in _REGISTRY:
             raise FeatureError(f"unknown backbone {backbone!r}; available: {', '.join(available_backbones())}")
         if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
             raise FeatureError(f"max_batch must be a positive int, got {max_batch!r}")
+        if max_batch_pixels is not None and (isinstance(max_batch_pixels, bool) or not isinstance(max_batch_pixels, int)
+                                             or max_batch_pixels < 0):
+            raise FeatureError(f"max_batch_pixels must be None or an int >= 0, got {max_batch_pixels!r}")
         self._device = _parse_device(device)
         self._dtype = torch.float16 if (self._device.type == "cuda" if half is None else half) else torch.float32
         self.backbone = backbone
         self.max_batch = max_batch
+        if max_batch_pixels is None:
+            max_batch_pixels = CPU_BATCH_PIXELS if self._device.type == "cpu" else 0
+        self.max_batch_pixels = max_batch_pixels
         net = _REGISTRY[backbone](checkpoint, self._device)
         if not isinstance(net, nn.Module) or not isinstance(net, Backbone):
             raise FeatureError(
@@ -503,6 +523,13 @@ class FeatureExtractor:
     def dtype(self) -> torch.dtype:
         """dtype of the returned features (float16 or float32)."""
         return self._dtype
+
+    def batch_size(self, height: int, width: int) -> int:
+        """Images of ``height`` x ``width`` per forward pass: ``max_batch``, fewer where
+        ``max_batch_pixels`` limits it, at least one."""
+        if not self.max_batch_pixels:
+            return self.max_batch
+        return max(1, min(self.max_batch, self.max_batch_pixels // max(1, int(height) * int(width))))
 
     def _check_level(self, level: str) -> None:
         if level not in LEVELS:
@@ -571,8 +598,9 @@ class FeatureExtractor:
         multi = getattr(self._net, "forward_levels", None)
         out: dict[str, torch.Tensor] = {}
         with torch.inference_mode():
-            for start in range(0, images.shape[0], self.max_batch):
-                chunk = images[start:start + self.max_batch]
+            step = self.batch_size(images.shape[1], images.shape[2])
+            for start in range(0, images.shape[0], step):
+                chunk = images[start:start + step]
                 x = self._normalised_input(chunk)
                 feats = multi(x, levels) if multi is not None else {lv: self._net.forward_level(x, lv)
                                                                      for lv in levels}

@@ -184,6 +184,30 @@ def test_deterministic_and_batch_independent(fx: FeatureExtractor) -> None:
     torch.testing.assert_close(fx.extract(images[4], "mid"), a[4:5], atol=1e-5, rtol=0)
 
 
+def test_forward_passes_follow_the_pixel_budget(fx: FeatureExtractor) -> None:
+    # The CPU default keeps a pass near CPU_BATCH_PIXELS input pixels (the activations stay in
+    # the caches); the features are those of one pass over the whole call.
+    assert fx.max_batch_pixels == feat_mod.CPU_BATCH_PIXELS
+    assert fx.batch_size(120, 160) == feat_mod.CPU_BATCH_PIXELS // (120 * 160)
+    assert fx.batch_size(240, 320) == max(1, feat_mod.CPU_BATCH_PIXELS // (240 * 320))
+    assert fx.batch_size(2000, 2000) == 1
+    images = _random_images(13, 120, 160, seed=11)
+    budgeted = FeatureExtractor(max_batch_pixels=3 * 120 * 160)
+    unlimited = FeatureExtractor(max_batch_pixels=0)
+    assert unlimited.batch_size(120, 160) == unlimited.max_batch == 64
+    passes: list[int] = []
+    stem = budgeted.network._conv_stem  # the first layer: called once a pass
+    hook = stem.register_forward_pre_hook(lambda _m, args: passes.append(args[0].shape[0]))
+    try:
+        got = budgeted.extract_levels(images, ("coarse", "mid"))
+    finally:
+        hook.remove()
+    assert passes == [3, 3, 3, 3, 1]
+    ref = unlimited.extract_levels(images, ("coarse", "mid"))
+    for level in ("coarse", "mid"):
+        torch.testing.assert_close(got[level], ref[level], atol=1e-5, rtol=0)
+
+
 def test_input_forms_agree(fx: FeatureExtractor) -> None:
     big = _random_images(2, 140, 180, seed=5)
     view = big[:, 10:130, 7:167]                      # non-contiguous crop, (2, 120, 160, 3)
@@ -362,6 +386,8 @@ def test_feature_errors(fx: FeatureExtractor, tmp_path: Path) -> None:
         FeatureExtractor(device="gpu0")
     with pytest.raises(FeatureError, match="max_batch"):
         FeatureExtractor(max_batch=0)
+    with pytest.raises(FeatureError, match="max_batch_pixels must be None or an int >= 0, got -1"):
+        FeatureExtractor(max_batch_pixels=-1)
     with pytest.raises(FeatureError, match="uint8, got numpy float32"):
         fx.extract(np.zeros((1, 32, 32, 3), np.float32), "fine")
     with pytest.raises(FeatureError, match=r"got \(1, 32, 32, 4\)"):
