@@ -11,8 +11,13 @@ Timing: rounds interleave the backends (the machine is shared); medians per view
 and poses, ratios of medians measured in the same run. Also prints how well the two backends
 agree (share of pixels within 8 grey levels, silhouettes and depth steps aside).
 
+Detail: ``--triangles-per-px`` runs every measurement at each detail budget given (the
+batched backend draws each view with at most about that many triangles per pixel, as every
+preset's stages do at 1: ``StageConf.map_triangles_per_px``); 0 is the renderer's own distance
+rule, without a budget. pyrender always draws full detail.
+
     python benchmarks/bench_render.py [--work runs/bench_render] [--poses 4] [--rounds 3]
-        [--sides 120 240] [--skip-map] [--map-pyrender]
+        [--sides 120 240] [--triangles-per-px 0 1] [--skip-map] [--map-pyrender]
 """
 from __future__ import annotations
 
@@ -107,32 +112,39 @@ def tiled_map(mesh_path: Path, camera_poses: list[np.ndarray], up: str, work: Pa
     return out
 
 
-def time_backends(renderers: dict, views: np.ndarray, cam: Camera, rounds: int, desc: str) -> dict:
+def _row_key(cam: Camera, budget: float) -> str:
+    """A row's name: the image size and the detail budget (0: the distance rule)."""
+    return f"{cam.width}x{cam.height}" + (f" at {budget:g} triangles/px" if budget else " distance rule")
+
+
+def time_backends(renderers: dict, views: np.ndarray, cam: Camera, rounds: int, desc: str,
+                  budget: float | None = None) -> dict:
     """Median seconds per view of each renderer over rounds x poses (batches of 48),
-    interleaved; the renderers are warmed up on the first batch first."""
+    interleaved; the renderers are warmed up on the first batch first. ``budget``: the detail
+    budget (triangles per pixel) every render is drawn at, as the presets' stages draw."""
     batches = [views[i:i + CANDIDATES] for i in range(0, len(views), CANDIDATES)]
     for r in renderers.values():
-        r.render(batches[0], cam)
+        r.render(batches[0], cam, max_triangles_per_px=budget)
     times: dict[str, list[float]] = {k: [] for k in renderers}
     tris: dict[str, list[int]] = {k: [] for k in renderers}
     for _ in tqdm(range(rounds), desc=desc, unit="round", leave=False):
         for b in batches:
             for k, r in renderers.items():
                 t0 = time.perf_counter()
-                r.render(b, cam)
+                r.render(b, cam, max_triangles_per_px=budget)
                 times[k].append((time.perf_counter() - t0) / len(b))
                 tris[k].append(getattr(r, "last_stats", {}).get("triangles", 0) / len(b))
     return {k: {"ms_per_view": 1e3 * float(np.median(v)), "triangles_per_view": float(np.median(tris[k]))}
             for k, v in times.items()}
 
 
-def agreement(ref: Renderer, other: Renderer, views: np.ndarray, cam: Camera) -> dict:
+def agreement(ref: Renderer, other: Renderer, views: np.ndarray, cam: Camera, budget: float | None = None) -> dict:
     sys.path.insert(0, str(_repo() / "test"))
     from render_fixtures import agreement as agree
     from render_fixtures import edges
 
-    a = ref.render(views, cam, depth=True)
-    b = other.render(views, cam)
+    a = ref.render(views, cam, depth=True, max_triangles_per_px=budget)  # pyrender: full detail anyway
+    b = other.render(views, cam, max_triangles_per_px=budget)
     colour, mask = agree(a, b, edges(a.depth, a.mask))
     diff = np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max(-1)
     return {"within8_no_edges": colour, "mask_no_edges": mask, "within8_all": float((diff <= 8).mean()),
@@ -147,6 +159,8 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--sides", type=int, nargs="+", default=[120, 240], help="short sides (px): 160x120, 320x240")
     p.add_argument("--scenes", nargs="+", default=["sun3d", "street", "room"])
+    p.add_argument("--triangles-per-px", type=float, nargs="+", default=[0.0, 1.0],
+                   help="detail budgets to measure at (0: the distance rule, no budget; the presets draw at 1)")
     p.add_argument("--skip-map", action="store_true")
     p.add_argument("--map-pyrender", action="store_true", help="also time pyrender on the 3x3 map (slow)")
     p.add_argument("--json", type=Path, default=None)
@@ -171,13 +185,14 @@ def main() -> None:
         print(f"\n== {scene}: {mesh} ({batched.triangle_count} triangles; batched: {inf['chunks']} chunks of "
               f"{inf['chunk_cell_m']} m, levels {inf['level_triangles']}, built in {build_s:.1f} s)", flush=True)
         rows = {}
-        for side in args.sides:
+        for side, budget in [(side, b) for side in args.sides for b in args.triangles_per_px]:
             cam = cam0.with_short_side(side)
-            t = time_backends({"pyrender": ref, "batched": batched}, views, cam, args.rounds, f"{scene} {side}")
-            ag = agreement(ref, batched, views[:: CANDIDATES // 4], cam)
+            bud = budget or None
+            t = time_backends({"pyrender": ref, "batched": batched}, views, cam, args.rounds, f"{scene} {side}", bud)
+            ag = agreement(ref, batched, views[:: CANDIDATES // 4], cam, bud)
             ratio = t["batched"]["ms_per_view"] / t["pyrender"]["ms_per_view"]
-            rows[f"{cam.width}x{cam.height}"] = {**t, "ratio": ratio, "agreement": ag}
-            print(f"{cam.width}x{cam.height}: pyrender {t['pyrender']['ms_per_view']:7.2f} ms/view, batched "
+            rows[_row_key(cam, budget)] = {**t, "ratio": ratio, "agreement": ag, "triangles_per_px": budget}
+            print(f"{_row_key(cam, budget)}: pyrender {t['pyrender']['ms_per_view']:7.2f} ms/view, batched "
                   f"{t['batched']['ms_per_view']:6.2f} ms/view ({t['batched']['triangles_per_view']:.0f} triangles "
                   f"drawn per view) -> ratio {ratio:.3f}; agreement {ag['within8_no_edges']:.3f} of pixels within "
                   f"8 levels ({ag['within8_all']:.3f} with edges), masks {ag['mask_no_edges']:.4f}", flush=True)
@@ -199,15 +214,20 @@ def main() -> None:
             times_room = big.triangle_count / room.triangle_count
             print(f"\n== map: {map_path} ({big.triangle_count} triangles = {times_room:.1f}"
                   f"x the room; {big.info()['chunks']} chunks; built in {build_s:.1f} s)", flush=True)
-            for side in args.sides:
+            for side, budget in [(side, b) for side in args.sides for b in args.triangles_per_px]:
                 cam = cam0.with_short_side(side)
-                t = time_backends(rens, views, cam, args.rounds, f"map {side}")
+                t = time_backends(rens, views, cam, args.rounds, f"map {side}", budget or None)
                 ratio = t["map"]["ms_per_view"] / t["room"]["ms_per_view"]
                 tri_ratio = t["map"]["triangles_per_view"] / t["room"]["triangles_per_view"]
-                report["map"][f"{cam.width}x{cam.height}"] = {**t, "ratio": ratio, "triangle_ratio": tri_ratio}
-                line = (f"{cam.width}x{cam.height}: room {t['room']['ms_per_view']:6.2f} ms/view, map "
+                # What the map costs in the picture: its renders against the room's alone, same views
+                # and budget (the other rooms show through the fragment's open sides and holes).
+                same = agreement(room, big, views[:: CANDIDATES // 4], cam, budget or None)
+                report["map"][_row_key(cam, budget)] = {**t, "ratio": ratio, "triangle_ratio": tri_ratio,
+                                                        "triangles_per_px": budget, "map_vs_room": same}
+                line = (f"{_row_key(cam, budget)}: room {t['room']['ms_per_view']:6.2f} ms/view, map "
                         f"{t['map']['ms_per_view']:6.2f} ms/view -> {ratio:.3f}x per candidate (triangles drawn "
-                        f"{tri_ratio:.3f}x)")
+                        f"{tri_ratio:.3f}x); map renders within 8 levels of the room's on "
+                        f"{same['within8_no_edges']:.3f} of pixels, masks {same['mask_no_edges']:.4f}")
                 if args.map_pyrender:
                     line += (f"; pyrender room {t['room pyrender']['ms_per_view']:.1f}, map "
                              f"{t['map pyrender']['ms_per_view']:.1f} ms/view")
