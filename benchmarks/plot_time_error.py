@@ -1,10 +1,11 @@
 """Time per query against median error, one point per set of each ``bench_truth.py --json`` file
-(or per scene of each ``bench_refiner.py --json`` file).
+(or per scene of each ``bench_refiner.py --json`` file, or one per ``mcloc refine`` results file
+whose queries carry ground truth).
 
-    python benchmarks/plot_time_error.py A.json[:LABEL] B.json[:LABEL] ... --out time_error.png
+    python benchmarks/plot_time_error.py A.json[:LABEL[:SET]] B.json[:LABEL[:SET]] ... --out time_error.png
 
 Each point is one set of one file (its label: LABEL, else the file's preset, and the set's
-name); the x axis is the median seconds per query (log scale), the y axis the median position
+name: SET, else the set's own name; a results file's set is its file name without SET); the x axis is the median seconds per query (log scale), the y axis the median position
 error (cm) with the median rotation error (deg) written beside the point. Points of one set
 share a colour, so that presets and schedules on the same queries compare at a glance. Only
 compare files whose seconds were taken at the same load (say which in the caption).
@@ -13,24 +14,35 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 from pathlib import Path
 
 
 def load_points(specs: list[str]) -> list[dict]:
     points = []
     for spec in specs:
-        path, _, label = spec.partition(":")
+        path, _, rest = spec.partition(":")
+        label, _, set_as = rest.partition(":")
         doc = json.loads(Path(path).read_text())
         if isinstance(doc, list):  # bench_refiner.py: one report per scene
             for rep in doc:
-                points.append({"label": label or str(rep["preset"]), "set": str(rep["scene"]),
+                points.append({"label": label or str(rep["preset"]), "set": set_as or str(rep["scene"]),
                                "s": float(rep["median_seconds_per_query"]),
                                "t_cm": 100.0 * float(rep["median_after"][0]), "r_deg": float(rep["median_after"][1])})
             continue
         name = label or str(doc.get("preset", Path(path).stem))
+        if "results" in doc:  # mcloc refine: one set, errors per query
+            rows = doc["results"]
+            if not rows or any("errors" not in r for r in rows):
+                raise SystemExit(f"{path}: a results file needs every query's errors (queries with ground truth)")
+            points.append({"label": name, "set": set_as or Path(path).stem,
+                           "s": statistics.median(float(r["seconds"]) for r in rows),
+                           "t_cm": 100.0 * statistics.median(float(r["errors"]["trans_m"]) for r in rows),
+                           "r_deg": statistics.median(float(r["errors"]["rot_deg"]) for r in rows)})
+            continue
         for set_name, s in doc["sets"].items():
             su = s["summary"]
-            points.append({"label": name, "set": set_name, "s": float(su["median_s"]),
+            points.append({"label": name, "set": set_as or set_name, "s": float(su["median_s"]),
                            "t_cm": 100.0 * float(su["median_t_m"]), "r_deg": float(su["median_r_deg"])})
     return points
 
