@@ -7,11 +7,12 @@
 Times ``FeatureExtractor.extract`` on uint8 batches (one warm-up call per configuration, then
 the median and the minimum of ``--repeats`` calls; the extractor's own pixel budget a pass).
 ``--batch-pixels`` times one step's 96 candidates at each preset stage's image size and levels
-with each ``max_batch_pixels`` given (0: ``max_batch`` images a pass), for choosing it on a machine. ``--ablation`` also times the raw
-EfficientNet-Lite0 forward with and without BatchNorm folding, in NCHW and channels_last.
-Torch's own thread count is kept unless ``--threads`` is given (on an oversubscribed CPU one
-thread can beat two: OpenMP barriers wait for descheduled workers). Wall-clock times on a shared machine are noisy: compare the
-minima, or the process CPU time printed by ``--ablation``.
+with each ``max_batch_pixels`` given (0: ``max_batch`` images a pass), for choosing it on a
+machine. ``--ablation`` also times the raw EfficientNet-Lite0 forward with and without
+BatchNorm folding, in NCHW and channels_last. Torch's own thread count is kept unless
+``--threads`` is given (on an oversubscribed CPU one thread can beat two: OpenMP barriers wait
+for descheduled workers). Wall-clock times on a shared machine are noisy: compare the minima, or
+the process CPU time printed by ``--ablation``.
 """
 from __future__ import annotations
 
@@ -89,16 +90,17 @@ def bench_batch_pixels(args: argparse.Namespace, budgets: list[int], n: int = 96
     rng = np.random.default_rng(0)
     rows = []
     print(f"\n{n} images a call; ms per image (median of {args.repeats}) and images per pass")
+    extractors = {budget: FeatureExtractor(args.backbone, device=args.device, checkpoint=args.checkpoint,
+                                           half=args.half, max_batch_pixels=budget) for budget in budgets}
     for w, h, levels in STAGE_SHAPES:
         images = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
         line = f"{w}x{h:<4d} {'+'.join(levels):12s}"
-        for budget in budgets:
-            fx = FeatureExtractor(args.backbone, device=args.device, checkpoint=args.checkpoint, half=args.half,
-                                  max_batch_pixels=budget)
+        for budget, fx in extractors.items():
             wall, _ = _time(lambda: fx.extract_levels(images, levels), args.repeats, fx.device)
+            per_pass = fx.batch_size(h, w)
             rows.append({"size": f"{w}x{h}", "levels": list(levels), "max_batch_pixels": budget,
-                         "images_per_pass": fx.batch_size(h, w), "median_ms": 1e3 * statistics.median(wall) / n})
-            line += f"  {budget:>7d}: {rows[-1]['median_ms']:5.2f} ({fx.batch_size(h, w)})"
+                         "images_per_pass": per_pass, "median_ms": 1e3 * statistics.median(wall) / n})
+            line += f"  {budget:>7d}: {rows[-1]['median_ms']:5.2f} ({per_pass})"
         print(line, flush=True)
     return rows
 

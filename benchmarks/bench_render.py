@@ -112,8 +112,8 @@ def tiled_map(mesh_path: Path, camera_poses: list[np.ndarray], up: str, work: Pa
     return out
 
 
-def _row_key(cam: Camera, budget: float) -> str:
-    """A row's name: the image size and the detail budget (0: the distance rule)."""
+def _row_key(cam: Camera, budget: float | None) -> str:
+    """A row's name: the image size and the detail budget (None: the distance rule)."""
     return f"{cam.width}x{cam.height}" + (f" at {budget:g} triangles/px" if budget else " distance rule")
 
 
@@ -171,6 +171,8 @@ def main() -> None:
     print(f"{platform.node()} {platform.machine()}, {os.cpu_count()} cpus, load {os.getloadavg()[0]:.1f}; "
           f"{CANDIDATES} candidates around each of {args.poses} poses, {args.rounds} rounds", flush=True)
     report: dict = {"scenes": {}, "map": {}}
+    # (short side, detail budget or None for the distance rule) of every measurement
+    runs = [(side, budget or None) for side in args.sides for budget in args.triangles_per_px]
     for scene in args.scenes:
         if scene == "sun3d":
             mesh, info = sun3d_mesh(args.work, args.sun3d_dir)
@@ -185,13 +187,12 @@ def main() -> None:
         print(f"\n== {scene}: {mesh} ({batched.triangle_count} triangles; batched: {inf['chunks']} chunks of "
               f"{inf['chunk_cell_m']} m, levels {inf['level_triangles']}, built in {build_s:.1f} s)", flush=True)
         rows = {}
-        for side, budget in [(side, b) for side in args.sides for b in args.triangles_per_px]:
+        for side, budget in runs:
             cam = cam0.with_short_side(side)
-            bud = budget or None
-            t = time_backends({"pyrender": ref, "batched": batched}, views, cam, args.rounds, f"{scene} {side}", bud)
-            ag = agreement(ref, batched, views[:: CANDIDATES // 4], cam, bud)
+            t = time_backends({"pyrender": ref, "batched": batched}, views, cam, args.rounds, f"{scene} {side}", budget)
+            ag = agreement(ref, batched, views[:: CANDIDATES // 4], cam, budget)
             ratio = t["batched"]["ms_per_view"] / t["pyrender"]["ms_per_view"]
-            rows[_row_key(cam, budget)] = {**t, "ratio": ratio, "agreement": ag, "triangles_per_px": budget}
+            rows[_row_key(cam, budget)] = {**t, "ratio": ratio, "agreement": ag, "triangles_per_px": budget or 0.0}
             print(f"{_row_key(cam, budget)}: pyrender {t['pyrender']['ms_per_view']:7.2f} ms/view, batched "
                   f"{t['batched']['ms_per_view']:6.2f} ms/view ({t['batched']['triangles_per_view']:.0f} triangles "
                   f"drawn per view) -> ratio {ratio:.3f}; agreement {ag['within8_no_edges']:.3f} of pixels within "
@@ -214,16 +215,16 @@ def main() -> None:
             times_room = big.triangle_count / room.triangle_count
             print(f"\n== map: {map_path} ({big.triangle_count} triangles = {times_room:.1f}"
                   f"x the room; {big.info()['chunks']} chunks; built in {build_s:.1f} s)", flush=True)
-            for side, budget in [(side, b) for side in args.sides for b in args.triangles_per_px]:
+            for side, budget in runs:
                 cam = cam0.with_short_side(side)
-                t = time_backends(rens, views, cam, args.rounds, f"map {side}", budget or None)
+                t = time_backends(rens, views, cam, args.rounds, f"map {side}", budget)
                 ratio = t["map"]["ms_per_view"] / t["room"]["ms_per_view"]
                 tri_ratio = t["map"]["triangles_per_view"] / t["room"]["triangles_per_view"]
                 # What the map costs in the picture: its renders against the room's alone, same views
                 # and budget (the other rooms show through the fragment's open sides and holes).
-                same = agreement(room, big, views[:: CANDIDATES // 4], cam, budget or None)
+                same = agreement(room, big, views[:: CANDIDATES // 4], cam, budget)
                 report["map"][_row_key(cam, budget)] = {**t, "ratio": ratio, "triangle_ratio": tri_ratio,
-                                                        "triangles_per_px": budget, "map_vs_room": same}
+                                                        "triangles_per_px": budget or 0.0, "map_vs_room": same}
                 line = (f"{_row_key(cam, budget)}: room {t['room']['ms_per_view']:6.2f} ms/view, map "
                         f"{t['map']['ms_per_view']:6.2f} ms/view -> {ratio:.3f}x per candidate (triangles drawn "
                         f"{tri_ratio:.3f}x); map renders within 8 levels of the room's on "

@@ -5,8 +5,9 @@ whose queries carry ground truth).
     python benchmarks/plot_time_error.py A.json[:LABEL[:SET]] B.json[:LABEL[:SET]] ... --out time_error.png
 
 Each point is one set of one file (its label: LABEL, else the file's preset, and the set's
-name: SET, else the set's own name; a results file's set is its file name without SET); the x axis is the median seconds per query (log scale), the y axis the median position
-error (cm) with the median rotation error (deg) written beside the point. Points of one set
+name: SET, else the set's own name; a results file's set is its file name without SET); the x
+axis is the median seconds per query (log scale), the y axis the median position error (cm)
+with the median rotation error (deg) written beside the point. Points of one set
 share a colour, so that presets and schedules on the same queries compare at a glance. Only
 compare files whose seconds were taken at the same load (say which in the caption).
 """
