@@ -18,6 +18,7 @@ rule, without a budget. pyrender always draws full detail.
 
     python benchmarks/bench_render.py [--work runs/bench_render] [--poses 4] [--rounds 3]
         [--sides 120 240] [--triangles-per-px 0 1] [--skip-map] [--map-pyrender]
+        [--renderer-option budget_rule='"density"' --renderer-option chunk_halo=true ...]
 """
 from __future__ import annotations
 
@@ -163,14 +164,17 @@ def main() -> None:
                    help="detail budgets to measure at (0: the distance rule, no budget; the presets draw at 1)")
     p.add_argument("--skip-map", action="store_true")
     p.add_argument("--map-pyrender", action="store_true", help="also time pyrender on the 3x3 map (slow)")
+    p.add_argument("--renderer-option", action="append", default=[], metavar="KEY=JSON",
+                   help="batched renderer option, e.g. budget_rule='\"density\"' or chunk_halo=true (repeatable)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
+    opts = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.renderer_option)}
     rng = np.random.default_rng(0)
     args.work.mkdir(parents=True, exist_ok=True)
     cache = args.work / "lod_cache"
     print(f"{platform.node()} {platform.machine()}, {os.cpu_count()} cpus, load {os.getloadavg()[0]:.1f}; "
           f"{CANDIDATES} candidates around each of {args.poses} poses, {args.rounds} rounds", flush=True)
-    report: dict = {"scenes": {}, "map": {}}
+    report: dict = {"scenes": {}, "map": {}, "renderer_options": opts}
     # (short side, detail budget or None for the distance rule) of every measurement
     runs = [(side, budget or None) for side in args.sides for budget in args.triangles_per_px]
     for scene in args.scenes:
@@ -180,7 +184,7 @@ def main() -> None:
         else:
             mesh, views, cam0 = synthetic(scene, args.work, args.poses, rng)
         t0 = time.perf_counter()
-        batched = Renderer(mesh, lod_cache_dir=cache)
+        batched = Renderer(mesh, lod_cache_dir=cache, **opts)
         build_s = time.perf_counter() - t0
         ref = Renderer(mesh, backend="pyrender")
         inf = batched.info()
@@ -205,9 +209,9 @@ def main() -> None:
         if scene == "sun3d" and not args.skip_map:
             map_path = tiled_map(mesh, all_poses, info.get("up_axis", "y"), args.work)
             t0 = time.perf_counter()
-            big = Renderer(map_path, lod_cache_dir=cache)
+            big = Renderer(map_path, lod_cache_dir=cache, **opts)
             build_s = time.perf_counter() - t0
-            room = Renderer(mesh, lod_cache_dir=cache)
+            room = Renderer(mesh, lod_cache_dir=cache, **opts)
             rens = {"room": room, "map": big}
             if args.map_pyrender:
                 rens["room pyrender"] = Renderer(mesh, backend="pyrender")

@@ -10,7 +10,7 @@ import trimesh
 
 from mcloc_ros.geometry import invert_pose
 from mcloc_ros.render import Renderer
-from mcloc_ros.render.chunks import boxes_in_frusta, frustum_planes, partition
+from mcloc_ros.render.chunks import box_distances, boxes_in_frusta, frustum_planes, partition
 from mcloc_ros.render.lod import build_levels, content_key, decimate
 from mcloc_ros.render.meshdata import draw_groups
 from render_fixtures import agreement, edges, fuse_sun3d
@@ -65,20 +65,30 @@ def test_levels_are_cached_on_disk_by_content_and_budget(group, tmp_path):
     assert len(build_levels(group, min_triangles=10 * len(group.faces), cache_dir=tmp_path)) == 1
 
 
-def test_partition_keeps_every_face_once_inside_its_chunk_box(group):
+@pytest.mark.parametrize("halo", [False, True])
+def test_partition_keeps_every_face_inside_its_chunk_box(group, halo):
+    """Without the halo every face is in one chunk; with it, faces that cross a cell border are
+    also in the chunks they reach into, and no face is lost."""
     levels = [build_levels(group, min_triangles=10_000, cache_dir=None)]
     bounds = np.stack([group.positions.min(0), group.positions.max(0)]).astype(float)
-    out, chunks = partition(levels, bounds, 0.5)
+    out, chunks = partition(levels, bounds, 0.5, halo=halo)
     assert len(chunks) > 10
     for L, (before, after) in enumerate(zip(levels[0], out[0])):
-        np.testing.assert_array_equal(np.sort(after.faces, axis=None), np.sort(before.faces, axis=None))
+        if halo:
+            assert len(after.faces) > len(before.faces)
+            np.testing.assert_array_equal(np.unique(after.faces, axis=0), np.unique(before.faces, axis=0))
+        else:
+            np.testing.assert_array_equal(np.sort(after.faces, axis=None), np.sort(before.faces, axis=None))
         off = chunks.offsets[0][L]
         assert off[0] == 0 and off[-1] == len(after.faces)
         for c in range(0, len(chunks), 7):
-            v = after.positions[after.faces[off[c]:off[c + 1]]].reshape(-1, 3)
+            f = after.faces[off[c]:off[c + 1]]
+            assert len(np.unique(f, axis=0)) == len(f)  # a face at most once in a chunk
+            v = after.positions[f].reshape(-1, 3)
             if len(v):
                 assert np.all(v >= chunks.boxes[c, 0] - 1e-5) and np.all(v <= chunks.boxes[c, 1] + 1e-5)
-    assert chunks.triangles[0].sum() == len(group.faces)
+    assert chunks.triangles[0].sum() == len(out[0][0].faces)
+    assert (chunks.triangles[0].sum() > len(group.faces)) == halo
 
 
 @pytest.mark.parametrize("samples", [0, 4])
@@ -159,9 +169,9 @@ def test_frustum_culling_drops_unseen_chunks_without_changing_the_image(sun3d):
     np.testing.assert_array_equal(chunked.mask, whole.mask)
 
 
-def test_map_of_nine_rooms_costs_about_one_room(sun3d, tmp_path):
-    """The fused room repeated on a 3x3 grid (rooms side by side, a gap between them), the
-    views inside the centre room: what the views draw, not the map's size, sets the cost."""
+def _nine_rooms(sun3d) -> trimesh.Trimesh:
+    """The fused room repeated on a 3x3 grid (rooms side by side, a gap between them), so that
+    the views stay inside the centre room."""
     room = trimesh.load(str(sun3d["ply_colour"]), process=False)
     eyes = invert_pose(sun3d["views"])[:, :3, 3]
     lo = np.minimum(room.bounds[0], eyes.min(0))
@@ -170,15 +180,25 @@ def test_map_of_nine_rooms_costs_about_one_room(sun3d, tmp_path):
     assert sun3d["info"]["up_axis"] == "y"  # rooms side by side along x and z
     offsets = [np.array([i * step[0], 0.0, j * step[2]]) for i in (-1, 0, 1) for j in (-1, 0, 1)]
     nv = len(room.vertices)
-    big = trimesh.Trimesh(np.concatenate([room.vertices + o for o in offsets]),
-                          np.concatenate([room.faces + k * nv for k in range(9)]),
-                          vertex_colors=np.tile(room.visual.vertex_colors, (9, 1)), process=False)
+    return trimesh.Trimesh(np.concatenate([room.vertices + o for o in offsets]),
+                           np.concatenate([room.faces + k * nv for k in range(9)]),
+                           vertex_colors=np.tile(room.visual.vertex_colors, (9, 1)), process=False)
+
+
+@pytest.fixture(scope="module")
+def nine_rooms(sun3d):
+    return _nine_rooms(sun3d)
+
+
+def test_map_of_nine_rooms_costs_about_one_room(sun3d, nine_rooms):
+    """The views inside the centre room: what the views draw, not the map's size, sets the cost."""
     cam = sun3d["camera"].with_short_side(120)
-    with Renderer(room) as r:
+    with Renderer(sun3d["ply_colour"]) as r:
         one = r.render(sun3d["views"], cam)
         one_tris = r.last_stats["triangles"]
-    with Renderer(big) as r:
-        assert r.triangle_count == 9 * len(room.faces)
+        room_faces = r.triangle_count
+    with Renderer(nine_rooms) as r:
+        assert r.triangle_count == 9 * room_faces
         nine = r.render(sun3d["views"], cam)
         nine_tris = r.last_stats["triangles"]
     assert nine_tris < 1.5 * one_tris, (nine_tris / one_tris)
@@ -186,6 +206,59 @@ def test_map_of_nine_rooms_costs_about_one_room(sun3d, tmp_path):
     assert np.mean(nine.mask | ~one.mask) > 0.99  # the room is all there (its levels differ a little)
     close = np.abs(nine.rgb.astype(int) - one.rgb).max(axis=-1) <= 8  # the map's levels are its own
     assert np.mean(close[one.mask]) > 0.9
+
+
+def test_the_density_budget_rule_holds_a_map_to_the_budget_and_keeps_near_chunks_finer(sun3d, nine_rooms):
+    """The experimental budget rule "density" (levels to 1/512, the halo) at 1 triangle a pixel:
+    the map's views draw at most the budget, about what the room alone draws, and each view's
+    near chunks keep finer levels than its far ones (the default "floor" rule draws every chunk
+    a view sees at one floor level at least, so that the other rooms make the room coarser)."""
+    cam = sun3d["camera"].with_short_side(120)
+    views = sun3d["views"]
+    budget = 1.0 * cam.width * cam.height
+    opts = {"budget_rule": "density", "lod_max_levels": 10, "chunk_halo": True}
+    with Renderer(sun3d["ply_colour"], **opts) as r:
+        one = r.render(views, cam, max_triangles_per_px=1.0)
+        one_tris = r.last_stats["triangles"]
+    with Renderer(nine_rooms, **opts) as r:
+        nine = r.render(views, cam, max_triangles_per_px=1.0)
+        nine_tris = r.last_stats["triangles"]
+        eyes = invert_pose(views)[:, :3, 3]
+        seen = boxes_in_frusta(frustum_planes(views, cam, r.znear, r.zfar), r.chunks.boxes)
+        level = r._levels_for(eyes, cam, seen, 1.0)
+        near = box_distances(eyes, r.chunks.boxes) < 1.0
+    assert nine_tris <= budget * len(views), (nine_tris / len(views), budget)
+    assert nine_tris < 1.3 * one_tris, (nine_tris / one_tris)
+    both = [i for i in range(len(views)) if (seen[i] & near[i]).any() and (seen[i] & ~near[i]).any()]
+    assert len(both) >= len(views) // 2
+    assert all(level[i][seen[i] & near[i]].mean() < level[i][seen[i] & ~near[i]].mean() for i in both)
+    close = np.abs(nine.rgb.astype(int) - one.rgb).max(axis=-1) <= 8
+    assert np.mean(close[one.mask & nine.mask]) > 0.85
+    with pytest.raises(ValueError, match="budget_rule 'nearest'"):
+        Renderer(sun3d["ply_colour"], budget_rule="nearest")
+    with pytest.raises(ValueError, match="lod_max_levels 0"):
+        Renderer(sun3d["ply_colour"], lod_max_levels=0)
+
+
+def test_chunk_halo_closes_the_cracks_between_levels(sun3d):
+    """Chunks drawn at different levels leave cracks where their faces, assigned by centroid,
+    do not meet; with the halo each chunk also draws its neighbours' faces that reach into its
+    cell. Against the full mesh's silhouette, mixed levels (the density rule at a tight budget)
+    lose fewer pixels with the halo, and at one level everywhere the halo changes nothing."""
+    cam = sun3d["camera"].with_short_side(120)
+    views = sun3d["views"]
+    with Renderer(sun3d["ply_colour"], lod=False) as r:
+        full = r.render(views, cam)
+    lost, uniform = {}, {}
+    for halo in (False, True):
+        with Renderer(sun3d["ply_colour"], budget_rule="density", chunk_halo=halo) as r:
+            out = r.render(views, cam, max_triangles_per_px=0.5)
+            lost[halo] = float(np.mean(full.mask & ~out.mask))
+            r._levels_for = lambda eyes, camera, visible, budget=None, r=r: np.full((len(eyes), len(r.chunks)), 3)
+            uniform[halo] = r.render(views, cam)
+    assert lost[True] < 0.8 * lost[False], lost
+    assert np.mean(np.all(uniform[True].rgb == uniform[False].rgb, axis=-1)) > 0.999
+    np.testing.assert_array_equal(uniform[True].mask, uniform[False].mask)
 
 
 def test_baked_levels_keep_the_full_meshs_colours_under_a_tight_budget(sun3d, tmp_path):

@@ -3,10 +3,11 @@ texture array (one layer per view), one colour readback (moderngl over headless 
 
 Per call: the views' frusta select the map chunks they meet (per view); each (chunk, view)
 pair picks the coarsest level of detail whose triangles still put ``lod_triangles_per_pixel``
-triangles on each pixel of a surface facing the view at the chunk's nearest point. Every
-level of a group lives in one vertex and index buffer, so one glMultiDrawElementsIndirect
-draws all (chunk, level) ranges of the call front to back; each command's instances are the
-views that see the chunk at that level (a per-instance view index), and each view draws
+triangles on each pixel of a surface facing the view at the chunk's nearest point (lowered per
+view to meet a detail budget). Every level of a group lives in one vertex and index buffer, so
+one glMultiDrawElementsIndirect draws all (chunk, level) ranges of the call front to back
+(in the chunks' fixed order with the experimental halo); each command's instances are the views
+that see the chunk at that level (a per-instance view index), and each view draws
 into its own layer of a texture-array target (see shaders.py), so that a view renders the
 same whatever else is in its batch. Colour and coverage come back in one RGBA readback of the
 whole array (alpha = coverage); depth only when asked.
@@ -31,11 +32,13 @@ from . import _gl, shaders
 from .base import EGL_PACKAGES, Renderer, RendererError, RenderOutput
 from .chunks import box_distances, boxes_in_frusta, choose_cell_size, frustum_planes, partition
 from .bake import bake_levels, bakeable
-from .lod import build_levels, content_key, default_cache_dir
+from .lod import MAX_LEVELS, build_levels, content_key, default_cache_dir
 from .meshdata import DrawGroup, draw_groups
 
 __all__ = ["BatchedRenderer"]
 
+BUDGET_RULES = ("floor", "density")
+REGULAR_LEVELS = 7  # "density": levels 0..6 (to 1/64) for a view that fits in them; the deeper ones for maps
 MAX_VIEWS_PER_DRAW = 256  # per-view block: 256 x 96 bytes, well inside a 64 KiB uniform block
 MAX_PIXELS_PER_DRAW = 8 << 20  # a bigger batch is drawn in several
 # Contexts of renderers collected outside their thread (released at process exit).
@@ -125,8 +128,27 @@ class BatchedRenderer(Renderer):
     a vertex-coloured group (bake.py), so that coarser geometry keeps the map's appearance
     (False: the levels' own averaged vertex colours). lod_texture_from: the first level baked
     (the finer ones keep their averaged colours and shared vertices).
+    lod_max_levels: level 0 and up to this many - 1 halvings (7, the default: down to 1/64),
+    each of at least lod.MIN_LEVEL_TRIANGLES triangles. Under the "density" budget rule the
+    levels past REGULAR_LEVELS (1/64) serve only the views that would not fit even with every
+    chunk at 1/64 (a map's other rooms in view); the distance rule alone never draws them.
+    budget_rule: how a detail budget (render's max_triangles_per_px) is met. "floor" (the
+    default): one floor level per view, the finest at which all the chunks its frustum meets fit
+    (the coarsest if none does), where the distance rule would draw finer; whatever else is in
+    view (a map's other rooms) coarsens the room itself. "density" (experimental, not used by any
+    preset; docs/RESULTS.md, "A detail budget spent where the view needs it"): a view that would
+    draw more than the budget lowers the distance rule's density target for all its chunks, by
+    factors of sqrt(2), until what it draws fits; near chunks keep the detail their size on
+    screen asks for and far ones reach the coarsest level first, distances measured to the
+    chunk's own surface (Chunks.surface_boxes). With lod_max_levels=10 it holds the 3x3 map to
+    the room's cost, but on the real TUM set one hard query then converged 30 cm off.
     chunk_size_m: edge of the map chunks' grid cells (m), doubled until chunks hold at least
-    ``min_chunk_triangles`` triangles on average; small meshes are one chunk.
+    ``min_chunk_triangles`` triangles on average; small meshes are one chunk. chunk_halo
+    (experimental, default off): a chunk of a group with levels of detail also draws its
+    neighbours' faces that reach into its cell (chunks.partition), so that neighbours drawn at
+    different levels (the density rule mixes them within a view) leave no cracks between them;
+    the chunks are then drawn in a fixed order, not front to back, so that the overlaps resolve
+    the same whatever else is in the batch.
     pinned_memory: return rgb in page-locked (pinned) host memory (torch), so that a copy
     to CUDA can be non-blocking. device_index: EGL device (None: the default display).
     """
@@ -150,8 +172,11 @@ class BatchedRenderer(Renderer):
         lod_cache_dir: str | Path | None = None,
         lod_texture: bool = True,
         lod_texture_from: int = 1,
+        lod_max_levels: int = MAX_LEVELS,
+        budget_rule: str = "floor",
         chunk_size_m: float = 0.5,
         min_chunk_triangles: int = 500,
+        chunk_halo: bool = False,
         pinned_memory: bool = False,
         device_index: int | None = None,
     ) -> None:
@@ -161,23 +186,29 @@ class BatchedRenderer(Renderer):
             raise ValueError(f"invalid lod_triangles_per_pixel {lod_triangles_per_pixel!r}: must be > 0")
         if not chunk_size_m > 0:
             raise ValueError(f"invalid chunk_size_m {chunk_size_m!r}: must be > 0")
+        if budget_rule not in BUDGET_RULES:
+            raise ValueError(f"invalid budget_rule {budget_rule!r}: expected one of {', '.join(BUDGET_RULES)}")
+        if not (isinstance(lod_max_levels, int) and 1 <= lod_max_levels <= 16):
+            raise ValueError(f"invalid lod_max_levels {lod_max_levels!r}: expected an integer in 1..16")
         scene = self._init_common(mesh, shading, bg_color, znear, zfar)
         self._ctx = None
         self._targets: OrderedDict = OrderedDict()
         self.samples = int(samples)
         self.lod_triangles_per_pixel = float(lod_triangles_per_pixel)
+        self.budget_rule = budget_rule
+        self.chunk_halo = bool(chunk_halo)
         self.pinned_memory = bool(pinned_memory)
         self.last_stats: dict[str, Any] = {}
 
         # -- geometry: groups -> levels of detail -> chunks (all on the CPU, before any GL)
         groups = draw_groups(scene, self.shading)
         cache_dir = (Path(lod_cache_dir) if lod_cache_dir is not None else default_cache_dir()) if lod_cache else None
-        levels = [build_levels(g, lod_min_triangles, cache_dir) if lod else [g] for g in groups]
+        levels = [build_levels(g, lod_min_triangles, cache_dir, lod_max_levels) if lod else [g] for g in groups]
         if lod_texture:
             levels = [bake_levels(lv, content_key(lv[0]), cache_dir, lod_texture_from) if bakeable(lv) else lv
                       for lv in levels]
         cell = choose_cell_size(groups, self.bounds, chunk_size_m, min_chunk_triangles)
-        self._levels, self.chunks = partition(levels, self.bounds, cell)
+        self._levels, self.chunks = partition(levels, self.bounds, cell, halo=bool(chunk_halo))
         self.n_levels = max(len(lv) for lv in self._levels)
         self.level_triangles = [sum(len(lv[min(L, len(lv) - 1)].faces) for lv in self._levels)
                                 for L in range(self.n_levels)]
@@ -271,37 +302,77 @@ class BatchedRenderer(Renderer):
     def _levels_for(self, eyes: np.ndarray, camera: Camera, visible: np.ndarray,
                     max_triangles_per_px: float | None = None) -> np.ndarray:
         """(N, C) level of detail per view and chunk; ``visible`` (N, C): the chunks each view's
-        frustum meets (for the detail budget)."""
+        frustum meets (what the detail budget counts)."""
         C = len(self.chunks)
         if self.n_levels == 1:
             return np.zeros((len(eyes), C), dtype=np.int64)
-        d2 = box_distances(eyes, self.chunks.boxes) ** 2  # (N, C) m^2
-        # A surface facing the view at distance d covers area * f^2 / d^2 pixels, so level L puts
-        # d^2 * n_L / (area * f^2) triangles on a pixel: keep the coarsest level with >= target.
-        need = self.lod_triangles_per_pixel * self.chunks.area_m2 * float(camera.fx) * float(camera.fy)
-        level = np.zeros(d2.shape, dtype=np.int64)
-        for L in range(1, self.n_levels):
-            n_L = self.chunks.triangles[L]
-            level[(d2 * n_L[None] >= need[None]) & (n_L[None] > 0)] = L
-        if max_triangles_per_px is not None:
-            # The detail budget: each view's chunks no finer than the finest level at which all
-            # the chunks it sees hold at most the budget's triangles (the coarsest level if none).
-            seen = visible.astype(np.float64) @ self.chunks.triangles.T.astype(np.float64)  # (N, L)
-            fits = seen <= max_triangles_per_px * float(camera.width) * float(camera.height)
+        # A surface facing the view at distance d covers area * f^2 / d^2 pixels, and level L
+        # puts n_L of its triangles on them: draw the coarsest level that keeps at least
+        # lod_triangles_per_pixel triangles on each of those pixels.
+        # Distances to the chunk's own surface ("floor", the rule until stop 31: to all it draws).
+        boxes = self.chunks.boxes if self.budget_rule == "floor" else self.chunks.surface_boxes
+        d2 = box_distances(eyes, boxes) ** 2  # (N, C) m^2
+        need = self.lod_triangles_per_pixel * self.chunks.area_m2 * float(camera.fx) * float(camera.fy)  # (C,)
+        regular = min(self.n_levels, REGULAR_LEVELS) - 1
+        top = self.n_levels - 1 if self.budget_rule == "floor" else regular
+        level = self._coarsest_with(d2, need[None], top)
+        if max_triangles_per_px is None:
+            return level
+        cap = max_triangles_per_px * float(camera.width) * float(camera.height)
+        tri = self.chunks.triangles  # (L, C)
+        if self.budget_rule == "floor":
+            # No finer than the finest level at which all the chunks the view sees hold at most
+            # the budget's triangles (the coarsest level if none does).
+            seen = visible.astype(np.float64) @ tri.T.astype(np.float64)  # (N, L)
+            fits = seen <= cap
             floor = np.where(fits.any(axis=1), np.argmax(fits, axis=1), self.n_levels - 1)
-            level = np.maximum(level, floor[:, None])
+            return np.maximum(level, floor[:, None])
+        # "density": a view that would draw more than the budget lowers the density target for
+        # all its chunks until it fits. Over the regular levels (to 1/64) first; a view that does
+        # not fit even with every chunk at 1/64 (a map's other rooms in view) is planned over all
+        # the levels, down to 1/512, and everything at the coarsest if nothing fits.
+        cols = np.arange(C)[None]
+        drawn = lambda rows: (visible[rows] * tri[level[rows], cols]).sum(axis=1)  # noqa: E731
+        over = np.flatnonzero(drawn(slice(None)) > cap)
+        deep = over[(visible[over] * tri[regular][None]).sum(axis=1) > cap]
+        for rows, coarsest in ((np.setdiff1d(over, deep), regular), (deep, self.n_levels - 1)):
+            scale = 1.0
+            if coarsest > regular:
+                level[rows] = self._coarsest_with(d2[rows], need[None], coarsest)
+                rows = rows[drawn(rows) > cap]
+            while len(rows) and scale > 1e-6:
+                scale *= 0.5 ** 0.5
+                level[rows] = self._coarsest_with(d2[rows], scale * need[None], coarsest)
+                rows = rows[drawn(rows) > cap]
+            level[rows] = coarsest
+        return level
+
+    def _coarsest_with(self, d2: np.ndarray, need: np.ndarray, top: int) -> np.ndarray:
+        """(N, C) squared distances, (N or 1, C) density targets -> the coarsest level L <= top
+        whose n_L triangles keep d2 * n_L >= need (level 0 where none does)."""
+        level = np.zeros(d2.shape, dtype=np.int64)
+        for L in range(1, top + 1):
+            n_L = self.chunks.triangles[L][None]
+            level[(d2 * n_L >= need) & (n_L > 0)] = L
         return level
 
     def _plan(self, T: np.ndarray, camera: Camera, eyes: np.ndarray,
               max_triangles_per_px: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per group: (views (M,) int32, commands (K, 5) uint32) of the multi-draw: one command
         (count, instances, first index, base vertex, base instance) per (chunk, level) that some
-        view draws, nearest chunk first; its instances are views[base : base + instances]."""
+        view draws, nearest chunk first (with the halo: in the chunks' fixed order); its instances
+        are views[base : base + instances]."""
         planes = frustum_planes(T, camera, self.znear, self.zfar)
         visible = boxes_in_frusta(planes, self.chunks.boxes)  # (N, C)
         level = self._levels_for(eyes, camera, visible, max_triangles_per_px)
-        dist = np.where(visible, box_distances(eyes, self.chunks.boxes), np.inf).min(axis=0)
-        order = np.argsort(dist, kind="stable")  # front to back (early depth test)
+        if self.chunk_halo:
+            # The chunks some view sees, in their fixed order: a view's draw order, and so how the
+            # halo's overlaps (near depth ties) resolve, does not depend on the rest of its batch
+            # (front to back per call was measured no faster on llvmpipe).
+            order = np.flatnonzero(visible.any(axis=0))
+        else:
+            dist = np.where(visible, box_distances(eyes, self.chunks.boxes), np.inf).min(axis=0)
+            order = np.argsort(dist, kind="stable")  # front to back (early depth test)
         out = []
         for gi, per_level in enumerate(self._levels):
             gpu = self._gpu[gi]

@@ -20,15 +20,19 @@ __all__ = ["Chunks", "choose_cell_size", "partition", "frustum_planes", "boxes_i
 
 @dataclass
 class Chunks:
-    """boxes (C, 2, 3) world min / max (m); offsets[g][L] (C + 1,) face offsets of chunk c in
-    level L of group g; area_m2 (C,) surface of the decimatable faces at level 0;
-    triangles (n_levels, C) decimatable triangles per level (level index clamped per group)."""
+    """boxes (C, 2, 3) world min / max (m) of everything the chunk draws at any level (what
+    culling tests); surface_boxes (C, 2, 3) those of its own faces at level 0, the surface as
+    loaded (what the level of detail measures distances to: coarse levels' large triangles and
+    the halo reach out of the cell); offsets[g][L] (C + 1,) face offsets of chunk c in level L
+    of group g; area_m2 (C,) surface of the decimatable faces at level 0; triangles
+    (n_levels, C) decimatable triangles per level (level index clamped per group)."""
 
     cell_m: float
     boxes: np.ndarray
     offsets: list[list[np.ndarray]]
     area_m2: np.ndarray
     triangles: np.ndarray
+    surface_boxes: np.ndarray
 
     def __len__(self) -> int:
         return len(self.boxes)
@@ -65,9 +69,33 @@ def choose_cell_size(groups: list[DrawGroup], bounds: np.ndarray, chunk_size_m: 
     return max(cell, 1e-3)
 
 
-def partition(levels: list[list[DrawGroup]], bounds: np.ndarray, cell_m: float) -> tuple[list[list[DrawGroup]], Chunks]:
+def _halo_pairs(g: DrawGroup, cid: np.ndarray, origin: np.ndarray, cell_m: float, dims: np.ndarray,
+                occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(face, cell) pairs: every face in the cell of its centroid, and also in every other
+    occupied cell that its bounding box meets (the halo), so that a chunk drawn at one level
+    covers its whole cell even where its neighbour is drawn at another (no cracks between them)."""
+    tri = g.positions[g.faces]
+    lo = np.clip(np.floor((tri.min(axis=1) - origin) / cell_m).astype(np.int64), 0, dims - 1)
+    hi = np.clip(np.floor((tri.max(axis=1) - origin) / cell_m).astype(np.int64), 0, dims - 1)
+    multi = np.flatnonzero(np.any(hi > lo, axis=1))  # faces whose box crosses a cell border
+    span = hi[multi] - lo[multi] + 1  # (M, 3) cells along each axis
+    n = np.prod(span, axis=1)
+    which = np.repeat(np.arange(len(multi)), n)  # one row per (face, cell of its box)
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    sx, sy = span[which, 0], span[which, 1]
+    ijk = lo[multi[which]] + np.stack([k % sx, (k // sx) % sy, k // (sx * sy)], axis=1)
+    c = ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])
+    keep = (c != cid[multi[which]]) & np.isin(c, occupied)
+    return np.concatenate([np.arange(len(cid)), multi[which[keep]]]), np.concatenate([cid, c[keep]])
+
+
+def partition(levels: list[list[DrawGroup]], bounds: np.ndarray, cell_m: float,
+              halo: bool = False) -> tuple[list[list[DrawGroup]], Chunks]:
     """Sort the faces of every level of every group (``levels[g][L]``) by chunk; returns the
-    sorted groups (same nesting) and the Chunks."""
+    sorted groups (same nesting) and the Chunks. ``halo``: in a group with levels of detail, a
+    face whose bounding box meets other occupied cells is also listed in their chunks (see
+    _halo_pairs; a group of one level has no cracks to close: every face in one chunk, that of
+    its centroid, as without the halo)."""
     origin, dims = _grid(bounds, cell_m)
     ids = [[_cell_ids(_centroids(g), origin, cell_m, dims) for g in per_group] for per_group in levels]
     occupied = np.unique(np.concatenate([i for per_group in ids for i in per_group]))
@@ -75,15 +103,19 @@ def partition(levels: list[list[DrawGroup]], bounds: np.ndarray, cell_m: float) 
     n_levels = max(len(per_group) for per_group in levels)
     lo = np.full((C, 3), np.inf)
     hi = np.full((C, 3), -np.inf)
+    lo0 = np.full((C, 3), np.inf)
+    hi0 = np.full((C, 3), -np.inf)
     area = np.zeros(C)
     tris = np.zeros((n_levels, C), dtype=np.int64)
     out_levels, offsets = [], []
     for per_group, per_ids in zip(levels, ids):
         out_g, off_g = [], []
         for L, (g, cid) in enumerate(zip(per_group, per_ids)):
-            chunk = np.searchsorted(occupied, cid)
+            fidx, cells = (_halo_pairs(g, cid, origin, cell_m, dims, occupied) if halo and len(per_group) > 1
+                           else (np.arange(len(cid)), cid))
+            chunk = np.searchsorted(occupied, cells)
             order = np.argsort(chunk, kind="stable")
-            faces = np.ascontiguousarray(g.faces[order])
+            faces = np.ascontiguousarray(g.faces[fidx[order]])
             chunk = chunk[order]
             off = np.searchsorted(chunk, np.arange(C + 1)).astype(np.int64)
             tri = g.positions[faces]  # (F, 3, 3)
@@ -97,15 +129,27 @@ def partition(levels: list[list[DrawGroup]], bounds: np.ndarray, cell_m: float) 
                 counts = np.diff(off)
                 for k in range(L, n_levels if L == len(per_group) - 1 else L + 1):
                     tris[k] += counts
-                if L == 0:
-                    a = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-                    area += np.bincount(chunk, weights=a, minlength=C)
+            if L == 0 and len(cid):  # the chunk's own faces (those of its centroid cell): the surface as loaded
+                own = np.searchsorted(occupied, cid)
+                srt = np.argsort(own, kind="stable")
+                t0 = g.positions[g.faces[srt]]
+                firsts = np.flatnonzero(np.r_[True, own[srt][1:] != own[srt][:-1]])
+                cs = own[srt][firsts]
+                lo0[cs] = np.minimum(lo0[cs], np.minimum.reduceat(t0.min(axis=1), firsts, axis=0))
+                hi0[cs] = np.maximum(hi0[cs], np.maximum.reduceat(t0.max(axis=1), firsts, axis=0))
+                if g.decimatable:
+                    a = 0.5 * np.linalg.norm(np.cross(t0[:, 1] - t0[:, 0], t0[:, 2] - t0[:, 0]), axis=1)
+                    area += np.bincount(own[srt], weights=a, minlength=C)
             out_g.append(g.with_geometry(g.positions, faces, g.colours))
             off_g.append(off)
         out_levels.append(out_g)
         offsets.append(off_g)
     boxes = np.stack([lo, hi], axis=1)
-    return out_levels, Chunks(cell_m=float(cell_m), boxes=boxes, offsets=offsets, area_m2=area, triangles=tris)
+    empty = ~np.all(np.isfinite(lo0), axis=1)  # no face of its own at level 0: its drawn bounds
+    lo0[empty], hi0[empty] = lo[empty], hi[empty]
+    surface = np.stack([lo0, hi0], axis=1)
+    return out_levels, Chunks(cell_m=float(cell_m), boxes=boxes, offsets=offsets, area_m2=area, triangles=tris,
+                              surface_boxes=surface)
 
 
 def frustum_planes(cam_from_world: np.ndarray, camera: Camera, znear: float, zfar: float) -> np.ndarray:

@@ -26,7 +26,7 @@ __all__ = ["LOD_VERSION", "default_cache_dir", "content_key", "build_levels", "d
 
 LOD_VERSION = "lod-v1"  # bump when the decimation changes, so old cache files are not read
 MIN_LEVEL_TRIANGLES = 2000  # no level coarser than this
-MAX_LEVELS = 7  # level 0 (full) and up to 6 halvings (1/64)
+MAX_LEVELS = 7  # level 0 (full) and up to 6 halvings (1/64), by default
 
 
 def default_cache_dir() -> Path:
@@ -102,17 +102,18 @@ def _save(path: Path, g: DrawGroup) -> None:
     save_npz(path, arrays)
 
 
-def build_levels(group: DrawGroup, min_triangles: int, cache_dir: Path | None) -> list[DrawGroup]:
+def build_levels(group: DrawGroup, min_triangles: int, cache_dir: Path | None,
+                 max_levels: int = MAX_LEVELS) -> list[DrawGroup]:
     """[level 0 (the group itself), level 1 (~1/2 of the triangles), ...] for a decimatable
     group of at least ``min_triangles`` triangles, else [group]. Levels stop at
-    MIN_LEVEL_TRIANGLES or MAX_LEVELS. ``cache_dir``: where levels are read and written
-    (None: no disk cache)."""
+    MIN_LEVEL_TRIANGLES or ``max_levels`` levels. ``cache_dir``: where levels are read and
+    written (None: no disk cache)."""
     n0 = len(group.faces)
     if not group.decimatable or n0 < max(min_triangles, 2 * MIN_LEVEL_TRIANGLES):
         return [group]
     key = content_key(group) if cache_dir is not None else ""
     levels = [group]
-    for L in range(1, MAX_LEVELS):
+    for L in range(1, int(max_levels)):
         target = n0 >> L
         if target < MIN_LEVEL_TRIANGLES:
             break
