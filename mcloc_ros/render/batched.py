@@ -3,8 +3,8 @@ texture array (one layer per view), one colour readback (moderngl over headless 
 
 Per call: the views' frusta select the map chunks they meet (per view); each (chunk, view)
 pair picks the coarsest level of detail whose triangles still put ``lod_triangles_per_pixel``
-triangles on each pixel of a surface facing the view at the chunk's nearest point (lowered per
-view to meet a detail budget). Every level of a group lives in one vertex and index buffer, so
+triangles on each pixel of a surface facing the view at the chunk's nearest point (coarser
+where a view must meet a detail budget). Every level of a group lives in one vertex and index buffer, so
 one glMultiDrawElementsIndirect draws all (chunk, level) ranges of the call front to back
 (in the chunks' fixed order with the experimental halo); each command's instances are the views
 that see the chunk at that level (a per-instance view index), and each view draws
@@ -309,7 +309,8 @@ class BatchedRenderer(Renderer):
         # A surface facing the view at distance d covers area * f^2 / d^2 pixels, and level L
         # puts n_L of its triangles on them: draw the coarsest level that keeps at least
         # lod_triangles_per_pixel triangles on each of those pixels.
-        # Distances to the chunk's own surface ("floor", the rule until stop 31: to all it draws).
+        # Distances: "density" to the chunk's own surface, "floor" (the rule until stop 31) to the
+        # bounds of all it draws.
         boxes = self.chunks.boxes if self.budget_rule == "floor" else self.chunks.surface_boxes
         d2 = box_distances(eyes, boxes) ** 2  # (N, C) m^2
         need = self.lod_triangles_per_pixel * self.chunks.area_m2 * float(camera.fx) * float(camera.fy)  # (C,)
