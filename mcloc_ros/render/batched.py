@@ -337,14 +337,13 @@ class BatchedRenderer(Renderer):
         over = np.flatnonzero(drawn(slice(None)) > cap)
         deep = over[(visible[over] * tri[regular][None]).sum(axis=1) > cap]
         for rows, coarsest in ((np.setdiff1d(over, deep), regular), (deep, self.n_levels - 1)):
-            scale = 1.0
-            if coarsest > regular:
-                level[rows] = self._coarsest_with(d2[rows], need[None], coarsest)
-                rows = rows[drawn(rows) > cap]
-            while len(rows) and scale > 1e-6:
-                scale *= 0.5 ** 0.5
+            # The regular rows are over at scale 1 already (planned over the same levels above).
+            step = 0.5 ** 0.5
+            scale = 1.0 if coarsest > regular else step
+            while len(rows) and scale > 1e-6 * step:
                 level[rows] = self._coarsest_with(d2[rows], scale * need[None], coarsest)
                 rows = rows[drawn(rows) > cap]
+                scale *= step
             level[rows] = coarsest
         return level
 

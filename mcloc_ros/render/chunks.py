@@ -42,9 +42,16 @@ def _centroids(g: DrawGroup) -> np.ndarray:
     return g.positions[g.faces].mean(axis=1, dtype=np.float64)
 
 
-def _cell_ids(points: np.ndarray, origin: np.ndarray, cell_m: float, dims: np.ndarray) -> np.ndarray:
-    ijk = np.clip(np.floor((points - origin) / cell_m).astype(np.int64), 0, dims - 1)
+def _cell_ijk(points: np.ndarray, origin: np.ndarray, cell_m: float, dims: np.ndarray) -> np.ndarray:
+    return np.clip(np.floor((points - origin) / cell_m).astype(np.int64), 0, dims - 1)
+
+
+def _flat_ids(ijk: np.ndarray, dims: np.ndarray) -> np.ndarray:
     return ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])
+
+
+def _cell_ids(points: np.ndarray, origin: np.ndarray, cell_m: float, dims: np.ndarray) -> np.ndarray:
+    return _flat_ids(_cell_ijk(points, origin, cell_m, dims), dims)
 
 
 def _grid(bounds: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -75,8 +82,8 @@ def _halo_pairs(g: DrawGroup, cid: np.ndarray, origin: np.ndarray, cell_m: float
     occupied cell that its bounding box meets (the halo), so that a chunk drawn at one level
     covers its whole cell even where its neighbour is drawn at another (no cracks between them)."""
     tri = g.positions[g.faces]
-    lo = np.clip(np.floor((tri.min(axis=1) - origin) / cell_m).astype(np.int64), 0, dims - 1)
-    hi = np.clip(np.floor((tri.max(axis=1) - origin) / cell_m).astype(np.int64), 0, dims - 1)
+    lo = _cell_ijk(tri.min(axis=1), origin, cell_m, dims)
+    hi = _cell_ijk(tri.max(axis=1), origin, cell_m, dims)
     multi = np.flatnonzero(np.any(hi > lo, axis=1))  # faces whose box crosses a cell border
     span = hi[multi] - lo[multi] + 1  # (M, 3) cells along each axis
     n = np.prod(span, axis=1)
@@ -84,7 +91,7 @@ def _halo_pairs(g: DrawGroup, cid: np.ndarray, origin: np.ndarray, cell_m: float
     k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
     sx, sy = span[which, 0], span[which, 1]
     ijk = lo[multi[which]] + np.stack([k % sx, (k // sx) % sy, k // (sx * sy)], axis=1)
-    c = ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2])
+    c = _flat_ids(ijk, dims)
     keep = (c != cid[multi[which]]) & np.isin(c, occupied)
     return np.concatenate([np.arange(len(cid)), multi[which[keep]]]), np.concatenate([cid, c[keep]])
 
