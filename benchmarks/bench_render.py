@@ -16,8 +16,13 @@ batched backend draws each view with at most about that many triangles per pixel
 preset's stages do at 1: ``StageConf.map_triangles_per_px``); 0 is the renderer's own distance
 rule, without a budget. pyrender always draws full detail.
 
+Visibility (``--visibility``, the map case): which chunks each view actually shows (the
+renderer's chunk-id pass, at the distance rule's detail), and the triangles the budget rule
+would draw if it drew only those instead of every chunk whose box meets the frustum: the most
+that occlusion culling could save, for the room and for the map (triangle counts, not times).
+
     python benchmarks/bench_render.py [--work runs/bench_render] [--poses 4] [--rounds 3]
-        [--sides 120 240] [--triangles-per-px 0 1] [--skip-map] [--map-pyrender]
+        [--sides 120 240] [--triangles-per-px 0 1] [--skip-map] [--map-pyrender] [--visibility]
         [--renderer-option budget_rule='"density"' --renderer-option chunk_halo=true ...]
 """
 from __future__ import annotations
@@ -152,6 +157,28 @@ def agreement(ref: Renderer, other: Renderer, views: np.ndarray, cam: Camera, bu
             "mask_all": float((a.mask == b.mask).mean())}
 
 
+def visibility(renderer, views: np.ndarray, cam: Camera, budget: float | None) -> dict:
+    """Per view: the chunks whose boxes meet the frustum, the chunks its pixels show (chunk ids
+    at the distance rule's detail), and the median triangles the renderer's budget rule draws
+    over each set."""
+    from mcloc_ros.render.chunks import boxes_in_frusta, frustum_planes
+
+    eyes = invert_pose(views)[:, :3, 3]
+    in_frustum = boxes_in_frusta(frustum_planes(views, cam, renderer.znear, renderer.zfar), renderer.chunks.boxes)
+    shown = np.zeros_like(in_frustum)
+    for i in range(0, len(views), CANDIDATES):
+        ids = renderer.chunk_ids(views[i:i + CANDIDATES], cam)
+        for k, row in enumerate(ids.reshape(len(ids), -1)):
+            shown[i + k, np.unique(row[row >= 0])] = True
+    out = {}
+    cols = np.arange(len(renderer.chunks))[None]
+    for name, sel in (("frustum", in_frustum), ("shown", shown & in_frustum)):
+        level = renderer._levels_for(eyes, cam, sel, budget)
+        drawn = (sel * renderer.chunks.triangles[level, cols]).sum(axis=1)
+        out[name] = {"chunks_per_view": float(sel.sum(1).mean()), "triangles_per_view": float(np.median(drawn))}
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--work", type=Path, default=_repo() / "runs" / "bench_render")
@@ -164,6 +191,8 @@ def main() -> None:
                    help="detail budgets to measure at (0: the distance rule, no budget; the presets draw at 1)")
     p.add_argument("--skip-map", action="store_true")
     p.add_argument("--map-pyrender", action="store_true", help="also time pyrender on the 3x3 map (slow)")
+    p.add_argument("--visibility", action="store_true",
+                   help="the map case: what drawing only the chunks a view shows would draw (chunk-id pass)")
     p.add_argument("--renderer-option", action="append", default=[], metavar="KEY=JSON",
                    help="batched renderer option, e.g. budget_rule='\"density\"' or chunk_halo=true (repeatable)")
     p.add_argument("--json", type=Path, default=None)
@@ -237,6 +266,17 @@ def main() -> None:
                     line += (f"; pyrender room {t['room pyrender']['ms_per_view']:.1f}, map "
                              f"{t['map pyrender']['ms_per_view']:.1f} ms/view")
                 print(line, flush=True)
+                if args.visibility:
+                    vis = {k: visibility(rens[k], views, cam, budget) for k in ("room", "map")}
+                    report["map"][_row_key(cam, budget)]["visibility"] = vis
+                    for k, v in vis.items():
+                        print(f"  {k}: {v['frustum']['chunks_per_view']:.0f} chunks in the frustum, "
+                              f"{v['shown']['chunks_per_view']:.0f} shown; triangles drawn over those "
+                              f"{v['frustum']['triangles_per_view']:.0f}, over the shown only "
+                              f"{v['shown']['triangles_per_view']:.0f}", flush=True)
+                    ideal = vis["map"]["shown"]["triangles_per_view"] / vis["room"]["shown"]["triangles_per_view"]
+                    print(f"  map / room with only the shown chunks drawn (ideal occlusion culling): {ideal:.3f}x "
+                          "triangles", flush=True)
             for r in rens.values():
                 r.close()
     if args.json:

@@ -169,6 +169,34 @@ def test_frustum_culling_drops_unseen_chunks_without_changing_the_image(sun3d):
     np.testing.assert_array_equal(chunked.mask, whole.mask)
 
 
+def test_chunk_ids_name_the_chunk_each_pixel_shows(sun3d):
+    """The chunk-id pass draws what render draws: ids exactly on the render's mask, each pixel's
+    surface point (from the render's depth) inside the box of the chunk it names, and only
+    chunks whose boxes meet the view's frustum."""
+    cam = sun3d["camera"].with_short_side(120)
+    views = sun3d["views"][:6]
+    with Renderer(sun3d["ply_colour"], chunk_size_m=0.25, min_chunk_triangles=100) as r:
+        assert len(r.chunks) > 20
+        for budget in (None, 0.5):
+            out = r.render(views, cam, depth=True, max_triangles_per_px=budget)
+            ids = r.chunk_ids(views, cam, max_triangles_per_px=budget)
+            assert ids.shape == out.mask.shape and ids.dtype == np.int32
+            np.testing.assert_array_equal(ids >= 0, out.mask)
+            seen = boxes_in_frusta(frustum_planes(views, cam, r.znear, r.zfar), r.chunks.boxes)
+            for n in range(len(views)):
+                v, u = np.nonzero(out.mask[n])
+                z = out.depth[n][v, u]
+                pc = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], axis=1)
+                world = invert_pose(views[n])
+                pw = pc @ world[:3, :3].T + world[:3, 3]
+                box = r.chunks.boxes[ids[n][v, u]]
+                assert np.all((pw >= box[:, 0] - 0.01) & (pw <= box[:, 1] + 0.01))  # depth is 32-bit float
+                assert np.all(seen[n, np.unique(ids[n][v, u])])
+            assert len(np.unique(ids[ids >= 0])) > 10
+        with pytest.raises(ValueError, match="max_triangles_per_px 0"):
+            r.chunk_ids(views, cam, max_triangles_per_px=0)
+
+
 def _nine_rooms(sun3d) -> trimesh.Trimesh:
     """The fused room repeated on a 3x3 grid (rooms side by side, a gap between them), so that
     the views stay inside the centre room."""

@@ -199,7 +199,14 @@ class Renderer:
         reference, always draws full detail); None: the backend's own rule.
         Returns RenderOutput: rgb (N, H, W, 3) uint8, mask (N, H, W) bool.
         """
-        self._check_thread("render")
+        T, budget = self._check_call("render", cam_from_world, camera, max_triangles_per_px)
+        return self._render(T, camera, bool(depth), budget)
+
+    def _check_call(self, what: str, cam_from_world: np.ndarray, camera: Camera,
+                    max_triangles_per_px: float | None) -> tuple[np.ndarray, float | None]:
+        """The thread rule and the checks of a render call's arguments: (N, 4, 4) poses and the
+        budget as a float (or None)."""
+        self._check_thread(what)
         T = np.asarray(cam_from_world, dtype=float)
         if T.ndim not in (2, 3) or T.shape[-2:] != (4, 4):
             raise ValueError(f"cam_from_world must have shape (N, 4, 4) or (4, 4), got {T.shape}")
@@ -213,7 +220,7 @@ class Renderer:
             raise ValueError(f"camera size must be positive, got {camera.width}x{camera.height}")
         if max_triangles_per_px is not None and not (0 < float(max_triangles_per_px) < 1e9):
             raise ValueError(f"invalid max_triangles_per_px {max_triangles_per_px!r}: must be a finite value > 0")
-        return self._render(T, camera, bool(depth), None if max_triangles_per_px is None else float(max_triangles_per_px))
+        return T, None if max_triangles_per_px is None else float(max_triangles_per_px)
 
     def _render(self, cam_from_world: np.ndarray, camera: Camera, depth: bool,
                 max_triangles_per_px: float | None) -> RenderOutput:

@@ -101,12 +101,25 @@ class _GroupGPU:
             content.append((self.buffers[-1], "2f", "in_uv"))
         self.views = ctx.buffer(reserve=4096)
         self.commands = ctx.buffer(reserve=4096)
+        self.chunk_of = ctx.buffer(reserve=4096)  # per instance: the chunk (the id pass only)
         content.append((self.views, "1i/i", "in_view"))
         self.ibo = ctx.buffer(np.concatenate([lv.faces for lv in levels]).astype("u4").tobytes())
         self.vao = ctx.vertex_array(prog, content, index_buffer=self.ibo, index_element_size=4)
+        self.id_vao = None
 
-    def upload(self, views: np.ndarray, commands: np.ndarray) -> None:
-        for buf, data in ((self.views, views.astype("i4")), (self.commands, commands.astype("u4"))):
+    def id_array(self, ctx, prog):
+        """The vertex array of the chunk-id pass (built on first use)."""
+        if self.id_vao is None:
+            self.id_vao = ctx.vertex_array(prog, [(self.buffers[0], "3f", "in_pos"), (self.views, "1i/i", "in_view"),
+                                                  (self.chunk_of, "1i/i", "in_chunk")],
+                                           index_buffer=self.ibo, index_element_size=4)
+        return self.id_vao
+
+    def upload(self, views: np.ndarray, commands: np.ndarray, chunks: np.ndarray | None = None) -> None:
+        pairs = [(self.views, views.astype("i4")), (self.commands, commands.astype("u4"))]
+        if chunks is not None:
+            pairs.append((self.chunk_of, chunks.astype("i4")))
+        for buf, data in pairs:
             if buf.size < data.nbytes:
                 buf.orphan(max(data.nbytes, 2 * buf.size))
             buf.write(data.tobytes())
@@ -280,18 +293,27 @@ class BatchedRenderer(Renderer):
             self._progs[kind] = prog
         return self._progs[kind]
 
+    def _id_program(self):
+        if "id" not in self._progs:
+            prog = self._ctx.program(vertex_shader=shaders.id_vertex_shader(MAX_VIEWS_PER_DRAW),
+                                     fragment_shader=shaders.id_fragment_shader())
+            prog["Views"].binding = 0
+            self._progs["id"] = prog
+        return self._progs["id"]
+
     def info(self) -> dict[str, Any]:
         return {"backend": self.backend, "gl_vendor": self.gl_info["GL_VENDOR"],
                 "gl_renderer": self.gl_info["GL_RENDERER"], "gl_version": self.gl_info["GL_VERSION"],
                 "samples": self.samples, "chunks": len(self.chunks), "chunk_cell_m": self.chunks.cell_m,
                 "level_triangles": list(self.level_triangles)}
 
-    def _target(self, w: int, h: int, n: int) -> _Target:
-        key = (w, h, n)
+    def _target(self, w: int, h: int, n: int, samples: int | None = None) -> _Target:
+        samples = self.samples if samples is None else samples
+        key = (w, h, n, samples)
         if key in self._targets:
             self._targets.move_to_end(key)
             return self._targets[key]
-        target = _Target(self._ctx, w, h, n, self.samples)
+        target = _Target(self._ctx, w, h, n, samples)
         self._targets[key] = target
         while len(self._targets) > 4:
             _, old = self._targets.popitem(last=False)
@@ -357,11 +379,12 @@ class BatchedRenderer(Renderer):
         return level
 
     def _plan(self, T: np.ndarray, camera: Camera, eyes: np.ndarray,
-              max_triangles_per_px: float | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Per group: (views (M,) int32, commands (K, 5) uint32) of the multi-draw: one command
-        (count, instances, first index, base vertex, base instance) per (chunk, level) that some
-        view draws, nearest chunk first (with the halo: in the chunks' fixed order); its instances
-        are views[base : base + instances]."""
+              max_triangles_per_px: float | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per group: (views (M,) int32, commands (K, 5) uint32, chunks (M,) int32) of the
+        multi-draw: one command (count, instances, first index, base vertex, base instance) per
+        (chunk, level) that some view draws, nearest chunk first (with the halo: in the chunks'
+        fixed order); its instances are views[base : base + instances], each drawing chunk
+        chunks[base + i] (the chunk-id pass's per-instance attribute)."""
         planes = frustum_planes(T, camera, self.znear, self.zfar)
         visible = boxes_in_frusta(planes, self.chunks.boxes)  # (N, C)
         level = self._levels_for(eyes, camera, visible, max_triangles_per_px)
@@ -387,7 +410,7 @@ class BatchedRenderer(Renderer):
             sel &= (faces > 0)[:, :, None]
             c_idx, l_idx, views = np.nonzero(sel)
             if len(views) == 0:
-                out.append((np.zeros(0, np.int32), np.zeros((0, 5), np.uint32)))
+                out.append((np.zeros(0, np.int32), np.zeros((0, 5), np.uint32), np.zeros(0, np.int32)))
                 continue
             key = c_idx * nl + l_idx
             starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
@@ -395,7 +418,7 @@ class BatchedRenderer(Renderer):
             c_cmd, l_cmd = c_idx[starts], l_idx[starts]
             first = gpu.index_offset[l_cmd] + 3 * offs[l_cmd, order[c_cmd]]
             cmds = np.stack([3 * faces[c_cmd, l_cmd], counts, first, gpu.vertex_offset[l_cmd], starts], axis=1)
-            out.append((views.astype(np.int32), cmds.astype(np.uint32)))
+            out.append((views.astype(np.int32), cmds.astype(np.uint32), np.repeat(order[c_cmd], counts).astype(np.int32)))
         return out
 
     # -- rendering --------------------------------------------------------------------------------
@@ -432,10 +455,32 @@ class BatchedRenderer(Renderer):
 
     def _render_batch(self, T: np.ndarray, camera: Camera, rgb: np.ndarray, mask: np.ndarray,
                       depth_m: np.ndarray | None, stats: dict, max_triangles_per_px: float | None = None) -> None:
+        n = T.shape[0]
+        w, h = int(camera.width), int(camera.height)
+        eyes = invert_pose(T)[:, :3, 3]
+        plans = self._plan(T, camera, eyes, max_triangles_per_px)
+        target = self._target(w, h, n)
+        self._draw(T, camera, target, plans, stats)
+
+        target.layers.resolve(n)
+        target.layers.read_colour(target.buffer)  # (n, h, w, 4): all views in one readback
+        out = cv2.cvtColor(target.buffer.reshape(n * h, w, 4), cv2.COLOR_RGBA2RGB, dst=rgb.reshape(n * h, w, 3))
+        assert out.ctypes.data == rgb.ctypes.data  # written in place (pinned memory stays pinned)
+        np.greater_equal(target.buffer[..., 3], 128, out=mask)
+        if depth_m is not None:
+            d = np.empty((n, h, w), dtype=np.float32)
+            target.layers.read_depth(d)
+            zn, zf = self.znear, self.zfar
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = 2.0 * zn * zf / (zf + zn - (2.0 * d - 1.0) * (zf - zn))
+            depth_m[...] = np.where(d < 1.0, z, 0.0)
+
+    def _draw(self, T: np.ndarray, camera: Camera, target: _Target, plans: list, stats: dict | None,
+              ids: bool = False) -> None:
+        """Draw a batch's plans (_plan) into ``target``: colour, or chunk ids (``ids``)."""
         ctx, mgl = self._ctx, self._mgl
         n = T.shape[0]
         w, h = int(camera.width), int(camera.height)
-        target = self._target(w, h, n)
         world_from_cam = invert_pose(T)
         eyes = world_from_cam[:, :3, 3]
 
@@ -451,14 +496,18 @@ class BatchedRenderer(Renderer):
 
         target.fbo.use()
         ctx.viewport = (0, 0, w, h)
-        ctx.clear(*self.bg_color, 0.0, depth=1.0)
+        ctx.clear(*(0.0, 0.0, 0.0) if ids else self.bg_color, 0.0, depth=1.0)
         ctx.enable_only(mgl.DEPTH_TEST | (mgl.CULL_FACE if self._cull else 0))
         ctx.front_face = "cw"  # image rows run up the framebuffer: front faces wind clockwise
         ctx.cull_face = "back"
-        for gi, (views, cmds) in enumerate(self._plan(T, camera, eyes, max_triangles_per_px)):
+        for gi, (views, cmds, chunk_of) in enumerate(plans):
             if len(cmds) == 0:
                 continue
             gpu = self._gpu[gi]
+            if ids:
+                gpu.upload(views, cmds, chunk_of)
+                gpu.id_array(ctx, self._id_program()).render_indirect(gpu.commands, mgl.TRIANGLES, count=len(cmds))
+                continue
             gpu.upload(views, cmds)
             prog = gpu.vao.program
             if prog.get("factor", None) is not None:
@@ -467,21 +516,37 @@ class BatchedRenderer(Renderer):
                 self._textures[gi].use(location=0)
                 prog["tex"].value = 0
             gpu.vao.render_indirect(gpu.commands, mgl.TRIANGLES, count=len(cmds))
-            stats["commands"] += len(cmds)
-            stats["triangles"] += int((cmds[:, 0].astype(np.int64) // 3 * cmds[:, 1]).sum())
+            if stats is not None:
+                stats["commands"] += len(cmds)
+                stats["triangles"] += int((cmds[:, 0].astype(np.int64) // 3 * cmds[:, 1]).sum())
 
-        target.layers.resolve(n)
-        target.layers.read_colour(target.buffer)  # (n, h, w, 4): all views in one readback
-        out = cv2.cvtColor(target.buffer.reshape(n * h, w, 4), cv2.COLOR_RGBA2RGB, dst=rgb.reshape(n * h, w, 3))
-        assert out.ctypes.data == rgb.ctypes.data  # written in place (pinned memory stays pinned)
-        np.greater_equal(target.buffer[..., 3], 128, out=mask)
-        if depth_m is not None:
-            d = np.empty((n, h, w), dtype=np.float32)
-            target.layers.read_depth(d)
-            zn, zf = self.znear, self.zfar
-            with np.errstate(divide="ignore", invalid="ignore"):
-                z = 2.0 * zn * zf / (zf + zn - (2.0 * d - 1.0) * (zf - zn))
-            depth_m[...] = np.where(d < 1.0, z, 0.0)
+    # -- chunk ids -----------------------------------------------------------------------------
+    def chunk_ids(self, cam_from_world: np.ndarray, camera: Camera,
+                  max_triangles_per_px: float | None = None) -> np.ndarray:
+        """(N, 4, 4) OpenCV cam_from_world -> (N, H, W) int32: the map chunk (index into
+        ``chunks``) whose surface each pixel shows, -1 on the background. The chunks and their
+        levels of detail are those :meth:`render` draws at the same budget, so the ids cover
+        exactly the pixels of its mask (no MSAA). What a view actually sees of the map, chunk
+        by chunk: the measure of occlusion culling (benchmarks/bench_render.py --visibility)."""
+        T, budget = self._check_call("chunk_ids", cam_from_world, camera, max_triangles_per_px)
+        w, h = int(camera.width), int(camera.height)
+        out = np.empty((len(T), h, w), dtype=np.int32)
+        per_draw = max(1, min(self.max_views, self.max_layers, MAX_PIXELS_PER_DRAW // (w * h)))
+        try:
+            with self._ctx:
+                for s in range(0, len(T), per_draw):
+                    e = min(len(T), s + per_draw)
+                    eyes = invert_pose(T[s:e])[:, :3, 3]
+                    target = self._target(w, h, e - s, samples=0)  # ids must not be averaged
+                    self._draw(T[s:e], camera, target, self._plan(T[s:e], camera, eyes, budget), None, ids=True)
+                    target.layers.read_colour(target.buffer)
+                    b = target.buffer.astype(np.int32)
+                    out[s:e] = (b[..., 0] | (b[..., 1] << 8) | (b[..., 2] << 16)) - 1
+        except RendererError:
+            raise
+        except Exception as err:
+            raise RendererError(f"rendering chunk ids failed: {type(err).__name__}: {err}") from err
+        return out
 
     # -- lifetime ----------------------------------------------------------------------------
     def close(self) -> None:

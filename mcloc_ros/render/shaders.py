@@ -17,7 +17,7 @@ of the fixed light rig of base.baked_grey, rounded to 8 bits as the face colours
 """
 from __future__ import annotations
 
-__all__ = ["vertex_shader", "fragment_shader"]
+__all__ = ["vertex_shader", "fragment_shader", "id_vertex_shader", "id_fragment_shader"]
 
 _VIEWS = """
 layout(std140) uniform Views {
@@ -136,3 +136,34 @@ void main() { frag = vec4(clamp((factor * texture(tex, v_uv)).rgb, 0.0, 1.0), 1.
 }
 """
     raise ValueError(f"no fragment shader for kind {kind!r} with shading {shading!r}")
+
+
+def id_vertex_shader(max_views: int) -> str:
+    """The chunk-id pass (occlusion culling's visibility samples): positions only, and per
+    instance the view and the chunk its command draws."""
+    return f"""#version 330 core
+#extension GL_ARB_shader_viewport_layer_array : require
+#define MAX_VIEWS {max_views}
+{_VIEWS}
+in vec3 in_pos;
+in int in_view;
+in int in_chunk;
+flat out int v_chunk;
+void main() {{
+    v_chunk = in_chunk;
+    gl_Layer = in_view;
+    gl_Position = clip_from_world[in_view] * vec4(in_pos, 1.0);
+}}
+"""
+
+
+def id_fragment_shader() -> str:
+    """Chunk index + 1 in the RGB bytes (little end first), alpha 1: exact in an RGBA8 target."""
+    return """#version 330 core
+flat in int v_chunk;
+out vec4 frag;
+void main() {
+    int v = v_chunk + 1;
+    frag = vec4(float(v & 255), float((v >> 8) & 255), float((v >> 16) & 255), 255.0) / 255.0;
+}
+"""
