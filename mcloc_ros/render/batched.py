@@ -10,7 +10,8 @@ one glMultiDrawElementsIndirect draws all (chunk, level) ranges of the call fron
 that see the chunk at that level (a per-instance view index), and each view draws
 into its own layer of a texture-array target (see shaders.py), so that a view renders the
 same whatever else is in its batch. Colour and coverage come back in one RGBA readback of the
-whole array (alpha = coverage); depth only when asked.
+whole array (alpha = coverage); depth only when asked. The same plan can draw, instead of
+colour, the index of the chunk each pixel shows (chunk_ids: a measuring tool).
 
 OpenGL conventions stay in here, in shaders.py and in _gl.py: the projection maps OpenCV
 pixels (centres at integers) to window coordinates (centres at i + 0.5) with image rows
@@ -526,8 +527,9 @@ class BatchedRenderer(Renderer):
         """(N, 4, 4) OpenCV cam_from_world -> (N, H, W) int32: the map chunk (index into
         ``chunks``) whose surface each pixel shows, -1 on the background. The chunks and their
         levels of detail are those :meth:`render` draws at the same budget, so the ids cover
-        exactly the pixels of its mask (no MSAA). What a view actually sees of the map, chunk
-        by chunk: the measure of occlusion culling (benchmarks/bench_render.py --visibility)."""
+        exactly the pixels of its mask (that of a render without MSAA: the ids are drawn with
+        one sample). What a view actually sees of the map, chunk by chunk: the measure of
+        occlusion culling (benchmarks/bench_render.py --visibility)."""
         T, budget = self._check_call("chunk_ids", cam_from_world, camera, max_triangles_per_px)
         w, h = int(camera.width), int(camera.height)
         out = np.empty((len(T), h, w), dtype=np.int32)

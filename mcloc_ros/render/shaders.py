@@ -139,8 +139,8 @@ void main() { frag = vec4(clamp((factor * texture(tex, v_uv)).rgb, 0.0, 1.0), 1.
 
 
 def id_vertex_shader(max_views: int) -> str:
-    """The chunk-id pass (occlusion culling's visibility samples): positions only, and per
-    instance the view and the chunk its command draws."""
+    """The chunk-id pass (BatchedRenderer.chunk_ids): positions only, and per instance the view
+    and the chunk its command draws."""
     return f"""#version 330 core
 #extension GL_ARB_shader_viewport_layer_array : require
 #define MAX_VIEWS {max_views}
