@@ -166,10 +166,8 @@ def visibility(renderer, views: np.ndarray, cam: Camera, budget: float | None) -
     eyes = invert_pose(views)[:, :3, 3]
     in_frustum = boxes_in_frusta(frustum_planes(views, cam, renderer.znear, renderer.zfar), renderer.chunks.boxes)
     shown = np.zeros_like(in_frustum)
-    for i in range(0, len(views), CANDIDATES):
-        ids = renderer.chunk_ids(views[i:i + CANDIDATES], cam)
-        for k, row in enumerate(ids.reshape(len(ids), -1)):
-            shown[i + k, np.unique(row[row >= 0])] = True
+    for n, row in enumerate(renderer.chunk_ids(views, cam).reshape(len(views), -1)):  # batched inside
+        shown[n, np.unique(row[row >= 0])] = True
     out = {}
     cols = np.arange(len(renderer.chunks))[None]
     for name, sel in (("frustum", in_frustum), ("shown", shown & in_frustum)):

@@ -429,23 +429,30 @@ class BatchedRenderer(Renderer):
             raise RendererError(f"a {w}x{h} px render is larger than this OpenGL's GL_MAX_TEXTURE_SIZE "
                                 f"{self.max_texture_px}")
         n = T.shape[0]
-        per_draw = max(1, min(self.max_views, self.max_layers, MAX_PIXELS_PER_DRAW // (w * h)))
         rgb = self._alloc_rgb((n, h, w, 3))
         mask = np.empty((n, h, w), dtype=bool)
         depth_m = np.empty((n, h, w), dtype=np.float32) if depth else None
         stats = {"views": n, "commands": 0, "triangles": 0, "chunks": len(self.chunks)}
+        def batch(s: int, e: int) -> None:
+            self._render_batch(T[s:e], camera, rgb[s:e], mask[s:e], None if depth_m is None else depth_m[s:e], stats,
+                               max_triangles_per_px)
+
+        self._in_batches(n, w, h, batch, "rendering")
+        self.last_stats = stats
+        return RenderOutput(rgb, mask, depth_m)
+
+    def _in_batches(self, n: int, w: int, h: int, batch, what: str) -> None:
+        """batch(s, e) for consecutive ranges of the n views, each as many as one draw holds, in
+        the renderer's context; errors other than RendererError come back as RendererError."""
+        per_draw = max(1, min(self.max_views, self.max_layers, MAX_PIXELS_PER_DRAW // (w * h)))
         try:
             with self._ctx:
                 for s in range(0, n, per_draw):
-                    e = min(n, s + per_draw)
-                    self._render_batch(T[s:e], camera, rgb[s:e], mask[s:e],
-                                       None if depth_m is None else depth_m[s:e], stats, max_triangles_per_px)
+                    batch(s, min(n, s + per_draw))
         except RendererError:
             raise
         except Exception as err:
-            raise RendererError(f"rendering failed: {type(err).__name__}: {err}") from err
-        self.last_stats = stats
-        return RenderOutput(rgb, mask, depth_m)
+            raise RendererError(f"{what} failed: {type(err).__name__}: {err}") from err
 
     def _alloc_rgb(self, shape: tuple[int, ...]) -> np.ndarray:
         if self.pinned_memory:
@@ -458,10 +465,10 @@ class BatchedRenderer(Renderer):
                       depth_m: np.ndarray | None, stats: dict, max_triangles_per_px: float | None = None) -> None:
         n = T.shape[0]
         w, h = int(camera.width), int(camera.height)
-        eyes = invert_pose(T)[:, :3, 3]
-        plans = self._plan(T, camera, eyes, max_triangles_per_px)
+        world_from_cam = invert_pose(T)
+        plans = self._plan(T, camera, world_from_cam[:, :3, 3], max_triangles_per_px)
         target = self._target(w, h, n)
-        self._draw(T, camera, target, plans, stats)
+        self._draw(T, world_from_cam, camera, target, plans, stats)
 
         target.layers.resolve(n)
         target.layers.read_colour(target.buffer)  # (n, h, w, 4): all views in one readback
@@ -476,13 +483,13 @@ class BatchedRenderer(Renderer):
                 z = 2.0 * zn * zf / (zf + zn - (2.0 * d - 1.0) * (zf - zn))
             depth_m[...] = np.where(d < 1.0, z, 0.0)
 
-    def _draw(self, T: np.ndarray, camera: Camera, target: _Target, plans: list, stats: dict | None,
-              ids: bool = False) -> None:
-        """Draw a batch's plans (_plan) into ``target``: colour, or chunk ids (``ids``)."""
+    def _draw(self, T: np.ndarray, world_from_cam: np.ndarray, camera: Camera, target: _Target, plans: list,
+              stats: dict | None, ids: bool = False) -> None:
+        """Draw a batch's plans (_plan) into ``target``: colour, or chunk ids (``ids``).
+        ``world_from_cam``: the inverse of the batch's poses ``T``."""
         ctx, mgl = self._ctx, self._mgl
         n = T.shape[0]
         w, h = int(camera.width), int(camera.height)
-        world_from_cam = invert_pose(T)
         eyes = world_from_cam[:, :3, 3]
 
         # Per-view block (std140): clip_from_world, eye, optical axis.
@@ -533,21 +540,17 @@ class BatchedRenderer(Renderer):
         T, budget = self._check_call("chunk_ids", cam_from_world, camera, max_triangles_per_px)
         w, h = int(camera.width), int(camera.height)
         out = np.empty((len(T), h, w), dtype=np.int32)
-        per_draw = max(1, min(self.max_views, self.max_layers, MAX_PIXELS_PER_DRAW // (w * h)))
-        try:
-            with self._ctx:
-                for s in range(0, len(T), per_draw):
-                    e = min(len(T), s + per_draw)
-                    eyes = invert_pose(T[s:e])[:, :3, 3]
-                    target = self._target(w, h, e - s, samples=0)  # ids must not be averaged
-                    self._draw(T[s:e], camera, target, self._plan(T[s:e], camera, eyes, budget), None, ids=True)
-                    target.layers.read_colour(target.buffer)
-                    b = target.buffer.astype(np.int32)
-                    out[s:e] = (b[..., 0] | (b[..., 1] << 8) | (b[..., 2] << 16)) - 1
-        except RendererError:
-            raise
-        except Exception as err:
-            raise RendererError(f"rendering chunk ids failed: {type(err).__name__}: {err}") from err
+
+        def batch(s: int, e: int) -> None:
+            world_from_cam = invert_pose(T[s:e])
+            target = self._target(w, h, e - s, samples=0)  # ids must not be averaged
+            plans = self._plan(T[s:e], camera, world_from_cam[:, :3, 3], budget)
+            self._draw(T[s:e], world_from_cam, camera, target, plans, None, ids=True)
+            target.layers.read_colour(target.buffer)
+            b = target.buffer.astype(np.int32)
+            out[s:e] = (b[..., 0] | (b[..., 1] << 8) | (b[..., 2] << 16)) - 1
+
+        self._in_batches(len(T), w, h, batch, "rendering chunk ids")
         return out
 
     # -- lifetime ----------------------------------------------------------------------------
