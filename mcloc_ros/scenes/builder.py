@@ -8,14 +8,14 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from .textures import _u8
+from .textures import u8
 
 _ATLAS_WIDTH = 2048
 _PAD = 8
 
 
 @dataclass
-class _Builder:
+class Builder:
     tiles: list[np.ndarray] = field(default_factory=list)
     quads: list[tuple[np.ndarray, int, tuple[float, float, float, float]]] = field(default_factory=list)
     solids: list[list[list[float]]] = field(default_factory=list)
@@ -23,7 +23,7 @@ class _Builder:
     def tile(self, img: np.ndarray) -> int:
         """Add an image (uint8, or float in [0, 1]) to the atlas; returns its tile index."""
         img = np.asarray(img)
-        self.tiles.append(np.ascontiguousarray(img if img.dtype == np.uint8 else _u8(img)))
+        self.tiles.append(np.ascontiguousarray(img if img.dtype == np.uint8 else u8(img)))
         return len(self.tiles) - 1
 
     def plain(self, rgb: Any) -> int:

@@ -5,7 +5,7 @@ import numpy as np
 import trimesh
 
 from ..geometry import Camera, look_at
-from .layout import ROOM_SIZE_M, STREET_LENGTH_M, _check_kind
+from .layout import ROOM_SIZE_M, STREET_LENGTH_M, check_kind
 
 
 def default_camera(width: int = 320, height: int = 240, hfov_deg: float = 65.0) -> Camera:
@@ -22,7 +22,7 @@ def sample_camera_poses(kind: str, n: int, rng: np.random.Generator) -> np.ndarr
     |x| <= 1.5, |y| <= 1.0 (clear of furniture), looking across the room at least 2.5 m
     towards the walls and furniture, pitch about -20..5 deg.
     """
-    _check_kind(kind)
+    check_kind(kind)
     if int(n) < 0:
         raise ValueError(f"invalid number of poses {n}")
     n = int(n)

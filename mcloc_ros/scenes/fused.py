@@ -35,7 +35,7 @@ import numpy as np
 from ..geometry import Camera, invert_pose, look_at
 from .appearance import domain_shift
 from .cameras import default_camera
-from .layout import _check_kind
+from .layout import check_kind
 
 __all__ = ["FUSED_KINDS", "SensorConf", "SENSORS", "FUSION_DEFAULTS", "sensor_camera", "sensor_depth",
            "fusion_trajectory", "mapping_pose_error", "fused_mesh_checks", "make_fused_scene", "split_fused_kind"]
@@ -178,7 +178,7 @@ def fusion_trajectory(kind: str, n: int, rng: np.random.Generator) -> np.ndarray
     and back at y = -1.5 m, over the middle 24 m, looking between ahead and the near facade
     (yaw 5-85 deg off the walking direction), pitch 0..10 deg, 1.4-1.6 m high.
     """
-    _check_kind(kind)
+    check_kind(kind)
     n = int(n)
     if n < 2:
         raise ValueError(f"a trajectory needs at least 2 poses, got {n}")
@@ -299,7 +299,7 @@ def make_fused_scene(
     from ..render import Renderer
     from ..rgbd import RGBDError
     from ..tools.mesh_from_rgbd import main as mesh_from_rgbd
-    from .make import _free_offsets, build_scene
+    from .make import build_scene, free_offsets
 
     base = split_fused_kind(kind)
     d = FUSION_DEFAULTS[base]
@@ -377,7 +377,7 @@ def make_fused_scene(
     held = np.array([int(n.split("-")[1]) for n in info["held_out_frames"]])
     pick = held[np.round(np.linspace(0, len(held) - 1, int(n_queries))).astype(int)]
     gt = traj[pick]
-    init = _free_offsets(scene, gt, rng_init, init_trans_m, init_rot_deg)
+    init = free_offsets(scene, gt, rng_init, init_trans_m, init_rot_deg)
     qcam = default_camera(width, height)
     queries = []
     with Renderer(out / "mesh_truth.glb") as r:

@@ -9,6 +9,6 @@ FACADE_MIN_Y_M = 7.0
 ROOM_SIZE_M = (6.0, 5.0, 2.8)
 
 
-def _check_kind(kind: str) -> None:
+def check_kind(kind: str) -> None:
     if kind not in SCENE_KINDS:
         raise ValueError(f"invalid scene kind {kind!r}: expected one of {', '.join(SCENE_KINDS)}")

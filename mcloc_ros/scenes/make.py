@@ -11,9 +11,9 @@ from PIL import Image
 from ..geometry import Camera, invert_pose, offset_poses
 from .appearance import domain_shift
 from .cameras import default_camera, is_free, sample_camera_poses
-from .layout import QUERY_APPEARANCES, _check_kind
-from .room import _room
-from .street import _street
+from .layout import QUERY_APPEARANCES, check_kind
+from .room import build_room
+from .street import build_street
 from .variants import colour_only, raw_geometry
 
 
@@ -23,12 +23,12 @@ def build_scene(kind: str = "street", seed: int = 0) -> trimesh.Scene:
     ``scene.metadata["mcloc"]`` holds the kind, layout sizes and the axis-aligned boxes of
     solid objects (``solids``: [[min xyz], [max xyz]], used to keep cameras out of them).
     """
-    _check_kind(kind)
+    check_kind(kind)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0 if kind == "street" else 1]))
-    return _street(rng) if kind == "street" else _room(rng)
+    return build_street(rng) if kind == "street" else build_room(rng)
 
 
-def _free_offsets(scene, true_wfc, rng, trans_m, rot_deg, tries: int = 200) -> np.ndarray:
+def free_offsets(scene, true_wfc, rng, trans_m, rot_deg, tries: int = 200) -> np.ndarray:
     """offset_poses one query at a time, redrawing the direction until the start is in free space."""
     out = np.zeros_like(true_wfc)
     for i, T in enumerate(true_wfc):
@@ -67,7 +67,7 @@ def make_scene(
     from ..queries import Query, pose_to_json, save_queries
     from ..render import Renderer
 
-    _check_kind(kind)
+    check_kind(kind)
     if query_appearance not in QUERY_APPEARANCES:
         raise ValueError(f"invalid query_appearance {query_appearance!r}: expected one of {', '.join(QUERY_APPEARANCES)}")
     if int(n_queries) < 1:
@@ -98,7 +98,7 @@ def make_scene(
     raw.to_mesh().export(out / "mesh_raw.ply")
 
     gt = sample_camera_poses(kind, int(n_queries), rng_pose)
-    init = _free_offsets(scene, gt, rng_init, init_trans_m, init_rot_deg)
+    init = free_offsets(scene, gt, rng_init, init_trans_m, init_rot_deg)
     mesh_file = {"textured": "mesh.glb", "colour": "mesh_colour.ply", "raw": "mesh_raw.ply"}[query_appearance]
     queries = []
     iterator = range(len(gt))
