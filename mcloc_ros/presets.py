@@ -4,7 +4,7 @@ Every setting is a field of a frozen dataclass with its unit in the name; ``to_f
 ``replace_flat()`` map them one to one onto flat dotted keys (``stages.0.steps``,
 ``beams``) as used by ROS parameters and YAML, and unknown keys are an error.
 
-Presets (see ALGORITHM.md; noise scales are for a prior of the stated quality and are
+Presets (see docs/ALGORITHM.md; noise scales are for a prior of the stated quality and are
 rescaled from the prior covariance when one is given):
     standalone  prior from image retrieval (metres, tens of degrees): deep -> mid -> fine, then
                 Gauss-Newton from the fine beams' poses, then each result restarted by Gauss-Newton
@@ -167,7 +167,7 @@ class RefinerConf:
     join_minima_within_deg: float = 0.0  # ... and this close (rotation, deg): then the minimum joins the covariance's
                                       # spread (which then reaches it) instead of making the result ambiguous (0:
                                       # never, the default: on TUM from 1 m it also published a wrong landing whose
-                                      # rival lay 3 cm away in the same wrong basin, docs/RESULTS.md)
+                                      # rival lay 3 cm away in the same wrong basin, docs/DECISIONS.md#join-minima)
     ridge_probes: int = 3             # ... unless no ridge parts them: poses probed on the straight path between
                                       # the two (0: none); a path where no probe scores worse than the worse end is
                                       # one valley, whose length joins the covariance
@@ -342,17 +342,8 @@ def _as_bool(key: str, value: Any) -> bool:
     raise ValueError(f"{key}: expected a boolean, got {value!r}")
 
 
-# Odometry-like priors (a few cm, a degree or two) solved for instead of searched: Gauss-
-# Newton on the features, one render per start and step, deep to shallow. Two starts (the
-# prior and one that moves the first stage's image by 8 px); converged needs both to meet and
-# the step still left at the result to move the image by less than converge_spread_px. 4 + 5 + 8
-# steps at most: from 5 cm / 1 deg on the real scenes and on the real bags with odometry within
-# 2 mm / 0.02 deg of 3 starts of 6 + 8 + 8 steps (the schedule before) in 0.6-0.75x the time,
-# about 1 s a frame on the 700k-triangle SUN3D mesh (a 2-core AMD EPYC); 4 fine steps instead
-# of 8 reached 0.9 s but cost the TUM bag 0.16 deg of rotation (docs/RESULTS.md). Only for
-# frames with odometry: from a constant-velocity prediction (decimetres off) it settled in wrong
-# minima that drew all its starts, flagged converged, on the real TUM bag; the tracker runs the
-# beams of the tracking preset for such frames.
+# Odometry-like priors (a few cm, a degree or two) solved for by Gauss-Newton on the features; only
+# for frames with odometry (see docs/DECISIONS.md#align and #tracking-preset).
 # Gauss-Newton's fine stage: up to 8 steps at the fine level @240 px. align's last stage, and the
 # stage that the standalone and tracking presets solve after their beams (align_stages) and the
 # refine preset ends with.
@@ -374,25 +365,13 @@ _ALIGN = RefinerConf(
     ),
     beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
     converge_spread_px=1.0, ridge_probes=0, min_agree=2,
-    # converged also needs the result to be a minimum: 12 probes one fine feature cell (4 px at the
-    # fine stage) away, each pose axis both ways, all score higher. From 0.3 m / 10 deg, far
-    # outside this start uncertainty, Gauss-Newton had stalled on flat stretches of the score with
-    # tiny steps and both starts agreeing: flagged converged 15-30 cm off; the probes find the
-    # lower side. At 2 px the rise at right landings was as small as 0.003 and one frame of the
-    # TUM bag was lost for a probe 0.0003 lower. About 0.65 s a frame on the SUN3D 1 cm mesh
-    # (docs/RESULTS.md).
+    # converged also needs the result to be a minimum: 12 probes 4 px away all score higher
+    # (see docs/DECISIONS.md#minimum-probe).
     minimum_probe_px=4.0,
 )
 
-# Every stage of every preset renders its candidates at a detail budget of 1 triangle a pixel of
-# its image (StageConf.map_triangles_per_px): the renderer's levels of detail, with the full
-# mesh's colours baked into them (render/bake.py). Against the distance rule with averaged
-# colours (the code before), same runs: SUN3D 1 cm mesh align 0.47x, tracking 0.45x, standalone
-# 0.44x the time; TUM align 0.38x, refine 0.40x, standalone 0.38x; medians within 2 mm and
-# 0.06 deg, TUM refine 2 more of 37 flagged, one TUM standalone wrong basin (58 cm) converged
-# where the run before had flagged it by a beam as good (docs/RESULTS.md). Averaged colours at
-# that budget had cost rotation; baked ones match the full mesh's render on 88-98 % of the
-# pixels (averaged: 43-80 %).
+# Every stage renders at a detail budget of 1 triangle a pixel of its image, with baked colours
+# (see docs/DECISIONS.md#detail-budget).
 PRESETS: dict[str, RefinerConf] = {
     # Prior from image retrieval: decimetres to a metre, up to tens of degrees off. Deep
     # features first for a wide basin, then mid, then fine at twice the working resolution.
@@ -403,105 +382,48 @@ PRESETS: dict[str, RefinerConf] = {
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
                       widen_factor=2.0, start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, image_shaped_beams=2,
                       map_triangles_per_px=1.0, beams_kept=6),
-            # The fine beams at 180 px, Gauss-Newton after them at 240: the beams find the fine
-            # basin, the solver settles in it at the full fine resolution. Against beams at 240 px,
-            # same seeds, from 0.3 m / 10 deg (TUM 13, SUN3D 10) and 1 m / 30 deg (TUM 37, two
-            # seeds): the queries that landed with both ended at the same median error (1.19 against
-            # 1.20 cm, 0.40 against 0.42 deg, 76 queries); from 1 m, over 74 starts, 74 % within
-            # (10 cm, 5 deg) with both, 81.0 against 80.7 % of the converged inside their 95 %
-            # ellipsoid. The fine beams take about half their time (0.68x on the SUN3D 1 cm mesh),
-            # 0.86-0.94x a query. At 120 px TUM's rotation was worse (median 0.33 -> 0.45 deg;
-            # docs/RESULTS.md).
+            # The fine beams at 180 px, Gauss-Newton after them at 240 (see docs/DECISIONS.md#fine-stage).
             StageConf(steps=15, level="fine", short_side_px=180, candidates_per_beam=12, widen_factor=2.0,
                       start_spread_px=16.0, min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
-            # Then Gauss-Newton from each fine beam's best pose (align_stages): the beams' noise
-            # settles about a minimum, the solver goes down into it. From 0.3 m / 10 deg every real
-            # query ended at the same or a lower score, SUN3D 3.2 -> 2.0 cm, TUM 1.0 -> 1.1 cm /
-            # 0.47 -> 0.41 deg, for 2-5 s a query. Solving instead of the fine beams (or the mid
-            # ones too) ended most TUM queries at higher scores: Gauss-Newton stops in the fine
-            # score's ripples that the beams' noise steps over (docs/RESULTS.md).
+            # Then Gauss-Newton from each fine beam's best pose (see docs/DECISIONS.md#solved-fine).
             _SOLVED_FINE,
-            # Then a restart of each of those three results, as the refine preset polishes a good
-            # pose: Gauss-Newton down the levels again (coarse, mid, fine) from the result and two
-            # starts that move the coarse image by 8 px; each beam keeps the lowest of its starts
-            # and of its result before. From 1 m / 30 deg the beams had ended converged 5-30 cm off
-            # where the truth scored lower at every level, a coarse basin away (the coarse beams
-            # stop on their budget, still moving). TUM from 1 m / 30 deg, three seeds (111 starts,
-            # solved again from the saved beam results): 72 -> 82 % within (10 cm, 5 deg), 82.7 ->
-            # 88.5 % of the converged inside their 95 % ellipsoid, 10 -> 4 failures published; from
-            # 0.3 m / 10 deg (TUM, SUN3D), SUN3D from 1 m and the synthetic street and room: medians
-            # within 2 mm and 0.04 deg; about 7 % of a query (docs/RESULTS.md).
+            # Then a restart of each result down the levels from 3 starts about it, as refine polishes a
+            # pose; each beam keeps the lowest (see docs/DECISIONS.md#restart).
             dataclasses.replace(_SOLVED_COARSE, restart_starts=2),
             _SOLVED_MID,
             _SOLVED_FINE,
         ),
-        # A portfolio of start widths: 12 beams at the start uncertainty's width and 12 whose noise
-        # starts within 24 px of image motion (a sixth of the first stage's 160 x 120 image). After
-        # 8 coarse steps the 12 lowest scores search on (successive halving), then the 6 lowest
-        # go on to the mid stage and the 3 lowest of those to the fine stage. Narrow starts land
-        # TUM from 0.3 m / 10 deg, wide ones SUN3D from 1 m / 30 deg; neither width alone did
-        # both. From 1 m / 30 deg a TUM query lands when one beam of the coarse stage finds the
-        # truth's basin (mostly exactly one did): 12 coarse beams instead of 6 took TUM from 46 %
-        # to 57 % within (10 cm, 5 deg) (seed 1: 43 to 51 %), 24 halved to 12 after 8 steps to
-        # 68 % (seed 1: 76 %) (docs/RESULTS.md).
+        # Two start widths of 12 beams, halved after 8 coarse steps, 6 into mid, 3 into fine (see
+        # docs/DECISIONS.md#start-widths and #coarse-beams).
         beams=12, start_caps_px="0,24", last_stage_beams=3, align_stages=4,
-        # A result is vouched for only when it beats every other beam's minimum outside its
-        # ellipsoid by more than 6 % of its score (or one valley joins them). Judged again on
-        # TUM's rows from 1 m / 30 deg (two seeds, 12 coarse beams), this flagged 12 of 16 and 14
-        # of 18 failures instead of 8 and 10; from 0.3 m / 10 deg it cost 3 of 33 right landings
-        # (another minimum a few cm away, behind a ridge, less than 6 % worse); SUN3D's verdicts
-        # and both real bags did not change (docs/RESULTS.md).
+        # Another beam's minimum within 6 % of the winner's score makes the result ambiguous (see
+        # docs/DECISIONS.md#ambiguity).
         ambiguity_rel_score=0.06,
-        # And only when no pose one standard deviation of its covariance away (its 12 sigma points)
-        # scores lower: the covariance promises that the truth lies about the result. TUM from 1 m /
-        # 30 deg, three seeds (solved again from the saved beam results): every converged failure
-        # (8.9 cm to 1.30 m off) had such a pose, 1 of 83 right landings did; published failures
-        # 4 -> 0, inside the 95 % ellipsoid 77 / 87 -> 76 / 82. TUM and SUN3D from 0.3 m, SUN3D from
-        # 1 m, street and room: no verdict changed. Probes along the pose axes 4 px away (align's
-        # minimum_probe_px) flagged none of them (docs/RESULTS.md).
+        # No pose one standard deviation away (the covariance's 12 sigma points) may score lower (see
+        # docs/DECISIONS.md#sigma-points).
         cov_probe_sigma=1.0,
     ),
-    # Prior from odometry between consecutive frames: centimetres to decimetres. At 8 + 8 steps
-    # the search was still descending when its budget ended (synthetic room from 0.1 m / 2 deg:
-    # none of 5 converged); the early stop ends a stage as soon as it has settled.
+    # Prior from odometry between consecutive frames: centimetres to decimetres; the early stop ends
+    # a stage once it has settled (see docs/DECISIONS.md#tracking-gn).
     "tracking": RefinerConf(
         stages=(
             StageConf(steps=15, level="mid", extra_levels="fine", short_side_px=120, candidates_per_beam=12,
                       min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
             StageConf(steps=15, level="fine", short_side_px=240, candidates_per_beam=12, widen_factor=2.0,
                       min_steps=3, stop_spread_px=0.75, map_triangles_per_px=1.0),
-            # Then Gauss-Newton from each beam's best pose, as in the standalone preset. Ended on the
-            # fine beams' budget, three frames of the real TUM bag (seed 1) were lost as still
-            # searching (noise 2.9-3.6 px > converge_spread_px) though their beams were in the right
-            # basin: solved, they end 0.3-1.1 cm off at lower scores. TUM bag 36 -> 37 and 33 -> 37
-            # of 37 published (seeds 0, 1), 89 % and 95 % inside their 95 % ellipsoid; SUN3D's bag
-            # unchanged; tracking frames 1.15-1.25x the time (docs/RESULTS.md).
+            # Then Gauss-Newton from each beam's best pose, as in the standalone preset (see
+            # docs/DECISIONS.md#tracking-gn).
             _SOLVED_FINE,
         ),
         align_stages=1,
         beams=2, default_trans_std_m=0.1, default_vert_std_m=0.03, default_rot_std_deg=2.0,
-        # A track's frames start within centimetres of the truth: a second as-good minimum a few cm
-        # away is how loose the pose is there, not another place. Within 10 cm / 5 deg (the scale at
-        # which a result counts as right) it joins the covariance instead of losing the frame. On
-        # the real TUM bag without odometry (the frames this preset runs), 33 -> 36 of 37 frames
-        # published, 36 / 36 inside their 95 % ellipsoid; the lost frames had had such rivals 2.6-5.2
-        # cm / 1.8-3.6 deg away, and three of their four results were 1.3-1.5 cm off. A second seed
-        # lost frames another way (34 -> 33: still searching, which the Gauss-Newton stage above
-        # fixed); 67 -> 69 of 74 over both, within a bag's run-to-run spread. Not in the standalone
-        # preset: from 1 m / 30 deg two beams also ended 3 cm apart in one wrong basin
-        # (docs/RESULTS.md).
+        # An as-good minimum within 10 cm / 5 deg joins the covariance instead of losing the frame (see
+        # docs/DECISIONS.md#join-minima).
         join_minima_within_m=0.1, join_minima_within_deg=5.0,
     ),
-    # Post-processing of a good pose (a structure-based localizer, a tracked pose): up to about
-    # 0.1 m / 5 deg off, solved for like ``align`` (Gauss-Newton on the features) with this start
-    # uncertainty, from 3 starts (2 must meet) and up to 6 + 8 + 8 steps: the schedule it was
-    # measured with (align's before its shorter tracking schedule). From exactly 0.1 m / 5 deg
-    # without prior covariance the beam search it replaced (2 beams, 15 + 15 steps of 12
-    # candidates) ended TUM at 1.7 cm / 0.51 deg (13 of 18 converged), SUN3D at 3.6 cm / 0.81 deg
-    # (7 of 10), the synthetic street at 12.1 cm and the room at 6.5 cm (9 of 20 farther than
-    # they started); Gauss-Newton at 1.4 cm / 0.36 deg (18 converged, 16 inside their 95 %
-    # ellipsoid), 2.3 cm / 0.70 deg (10, 10), 0.1 cm and 0.4 cm, none farther, in a tenth of the
-    # time (docs/RESULTS.md). Like ``align``, not for starts decimetres off.
+    # Post-processing of a good pose (a structure-based localizer, a tracked pose), up to about
+    # 0.1 m / 5 deg off: Gauss-Newton like ``align`` with this start uncertainty, 3 starts (2 must
+    # meet), 6 + 8 + 8 steps; not for starts decimetres off (see docs/DECISIONS.md#refine).
     "refine": dataclasses.replace(
         _ALIGN, beams=3, default_vert_std_m=0.05, default_rot_std_deg=5.0,
         stages=(_SOLVED_COARSE, _SOLVED_MID, _SOLVED_FINE)),
