@@ -1,9 +1,9 @@
 """The renderer interface shared by every backend: errors, the output record, mesh loading,
 input checks and the EGL thread rule.
 
-``Renderer(mesh, ..., backend="batched")`` constructs the backend named by ``backend``
-(see :data:`BACKENDS`); every backend takes OpenCV cameras and returns the same
-:class:`RenderOutput`. OpenGL conventions (camera axes, framebuffer rows, the half-pixel
+:class:`RendererBase` is the interface; ``Renderer(mesh, ..., backend="batched")``
+(:mod:`.factory`) constructs the backend named by ``backend`` (see :data:`BACKENDS`); every
+backend takes OpenCV cameras and returns the same :class:`RenderOutput`. OpenGL conventions (camera axes, framebuffer rows, the half-pixel
 offset between OpenGL window coordinates and OpenCV pixels) stay inside the backends.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ import trimesh
 
 from ..geometry import Camera
 
-__all__ = ["MeshLoadError", "RendererError", "RenderOutput", "Renderer", "load_mesh", "SHADINGS", "BACKENDS",
+__all__ = ["MeshLoadError", "RendererError", "RenderOutput", "RendererBase", "load_mesh", "SHADINGS", "BACKENDS",
            "DEFAULT_BACKEND"]
 
 SHADINGS = ("auto", "flat", "lit", "baked")
@@ -122,47 +122,13 @@ def baked_grey(face_normals: np.ndarray) -> np.ndarray:
     return np.clip(0.8 * shade * 255 + 0.5, 0, 255).astype(np.uint8)
 
 
-def _backend_class(backend: str) -> type:
-    if backend == "batched":
-        from .batched import BatchedRenderer
-
-        return BatchedRenderer
-    if backend == "pyrender":
-        from .pyrender_backend import PyrenderRenderer
-
-        return PyrenderRenderer
-    raise ValueError(f"invalid renderer backend {backend!r}: expected one of {', '.join(BACKENDS)}")
-
-
-class Renderer:
-    """Renders a mesh at OpenCV camera poses; one GL context per renderer, reused across calls.
-
-    ``Renderer(mesh, shading="auto", bg_color=(0, 0, 0), znear=0.05, zfar=1000.0,
-    cull_faces=False, backend="batched", **backend_options)`` builds the named backend:
-    "batched" (all views of a call in one instanced draw, level of detail and map chunks;
-    :class:`mcloc_ros.render.batched.BatchedRenderer`) or "pyrender" (the reference, one view
-    at a time; :class:`mcloc_ros.render.pyrender_backend.PyrenderRenderer`).
-
-    mesh: path, trimesh.Scene or trimesh.Trimesh (world units, usually metres).
-    shading: "flat" (unlit, the texture / vertex / face colours as they are; a material's
-    colour factor is ignored where it has a texture), "lit" (uniform grey, lit by a headlight
-    that follows the camera, so that the shape of raw geometry shows), "baked" (uniform grey
-    shaded per face by a fixed, view-independent light rig and rendered unlit: as fast as
-    "flat") or "auto" (flat when any geometry has colours, else lit).
-    bg_color: RGB in [0, 1] for pixels where nothing is hit. znear, zfar: clip planes (m).
-    cull_faces: skip back faces (faster; needs consistent winding). Off by default, so that
-    walls seen from either side render.
-
-    Create it in the thread that renders: EGL contexts are bound to their thread; any other
-    thread gets a RendererError.
+class RendererBase:
+    """The interface every backend implements (see :class:`mcloc_ros.render.Renderer`, the
+    factory that builds one): renders a mesh at OpenCV camera poses with one GL context per
+    renderer, reused across calls; the common arguments' checks and the EGL thread rule.
     """
 
     backend = "abstract"
-
-    def __new__(cls, *args: Any, backend: str = DEFAULT_BACKEND, **kwargs: Any) -> "Renderer":
-        if cls is Renderer:
-            cls = _backend_class(backend)
-        return super().__new__(cls)
 
     def _init_common(self, mesh: Any, shading: str, bg_color, znear: float, zfar: float) -> trimesh.Scene:
         """Validate the common arguments, load the mesh, resolve the shading; returns the scene."""
@@ -243,7 +209,7 @@ class Renderer:
                 "renderer belongs to the thread that created it (EGL contexts are bound to their "
                 "thread): create the Renderer in the thread that renders")
 
-    def __enter__(self) -> "Renderer":
+    def __enter__(self) -> "RendererBase":
         return self
 
     def __exit__(self, *exc: object) -> None:

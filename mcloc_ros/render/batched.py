@@ -29,12 +29,13 @@ import numpy as np
 import trimesh
 
 from ..geometry import Camera, invert_pose
-from . import _gl, shaders
-from .base import EGL_PACKAGES, Renderer, RendererError, RenderOutput
+from ._gl import LayeredTarget
+from .base import EGL_PACKAGES, RendererBase, RendererError, RenderOutput
 from .chunks import box_distances, boxes_in_frusta, choose_cell_size, frustum_planes, partition
 from .bake import bake_levels, bakeable
 from .lod import MAX_LEVELS, build_levels, content_key, default_cache_dir
 from .meshdata import DrawGroup, draw_groups
+from .shaders import fragment_shader, id_fragment_shader, id_vertex_shader, vertex_shader
 
 __all__ = ["BatchedRenderer"]
 
@@ -74,7 +75,7 @@ class _Target:
     framebuffer that draws into it, and the readback buffer."""
 
     def __init__(self, ctx, w: int, h: int, n: int, samples: int) -> None:
-        self.layers = _gl.LayeredTarget(w, h, n, samples)
+        self.layers = LayeredTarget(w, h, n, samples)
         self.fbo = ctx.detect_framebuffer(self.layers.draw_fbo)
         self.size = (w, h)
         self.buffer = np.empty((n, h, w, 4), dtype=np.uint8)
@@ -126,8 +127,8 @@ class _GroupGPU:
             buf.write(data.tobytes())
 
 
-class BatchedRenderer(Renderer):
-    """Batched backend of :class:`mcloc_ros.render.Renderer` (the default).
+class BatchedRenderer(RendererBase):
+    """Batched backend of :class:`mcloc_ros.render.Renderer` (the default; built by it).
 
     Options beyond the common ones (see Renderer):
     samples: MSAA samples per pixel (0 = none, the default: 4x MSAA costs about 2.5x on
@@ -288,16 +289,16 @@ class BatchedRenderer(Renderer):
 
     def _program(self, kind: str):
         if kind not in self._progs:
-            prog = self._ctx.program(vertex_shader=shaders.vertex_shader(kind, MAX_VIEWS_PER_DRAW),
-                                     fragment_shader=shaders.fragment_shader(kind, self.shading, MAX_VIEWS_PER_DRAW))
+            prog = self._ctx.program(vertex_shader=vertex_shader(kind, MAX_VIEWS_PER_DRAW),
+                                     fragment_shader=fragment_shader(kind, self.shading, MAX_VIEWS_PER_DRAW))
             prog["Views"].binding = 0
             self._progs[kind] = prog
         return self._progs[kind]
 
     def _id_program(self):
         if "id" not in self._progs:
-            prog = self._ctx.program(vertex_shader=shaders.id_vertex_shader(MAX_VIEWS_PER_DRAW),
-                                     fragment_shader=shaders.id_fragment_shader())
+            prog = self._ctx.program(vertex_shader=id_vertex_shader(MAX_VIEWS_PER_DRAW),
+                                     fragment_shader=id_fragment_shader())
             prog["Views"].binding = 0
             self._progs["id"] = prog
         return self._progs["id"]

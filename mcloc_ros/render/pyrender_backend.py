@@ -17,7 +17,7 @@ import numpy as np
 import trimesh
 
 from ..geometry import Camera, invert_pose, opengl_from_opencv_pose
-from .base import (EGL_PACKAGES, Renderer, RendererError, RenderOutput, baked_grey, scene_geometries)
+from .base import EGL_PACKAGES, RendererBase, RendererError, RenderOutput, baked_grey, scene_geometries
 
 __all__ = ["PyrenderRenderer"]
 
@@ -64,7 +64,7 @@ def _delete_context(gl: Any) -> None:
     gl._renderer = gl._platform = None
 
 
-class PyrenderRenderer(Renderer):
+class PyrenderRenderer(RendererBase):
     """pyrender backend of :class:`mcloc_ros.render.Renderer` (the reference): one
     OffscreenRenderer (one EGL context) reused across calls and sizes, one view per draw."""
 
