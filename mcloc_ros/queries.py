@@ -17,9 +17,27 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import Camera, pose_from_pq, pose_to_pq
+from .geometry import Camera, pose_from_pq, pose_to_pq, up_vector
 
-__all__ = ["QueryError", "Query", "load_queries", "save_queries", "pose_to_json", "pose_from_json", "load_image"]
+__all__ = ["QueryError", "Query", "load_queries", "save_queries", "pose_to_json", "pose_from_json", "load_image",
+           "prior_covariance"]
+
+
+def prior_covariance(trans_m: float, rot_deg: float, up: str, vert_ratio: float = 0.1) -> np.ndarray:
+    """(6, 6) covariance (x, y, z, rot_x, rot_y, rot_z; m^2, rad^2) matching an offset of
+    ``trans_m`` (mostly horizontal, vertical std ``vert_ratio`` of horizontal) and ``rot_deg``
+    about a random axis: the std per horizontal axis is trans_m / sqrt(2), per rotation axis
+    rot / sqrt(3), so that the expected norms equal the offsets."""
+    u = up_vector(up)
+    s_h = trans_m / np.sqrt(2.0)
+    P_up = np.outer(u, u)
+    cov_t = s_h ** 2 * (np.eye(3) - P_up) + (vert_ratio * s_h) ** 2 * P_up
+    s_r = np.deg2rad(rot_deg) / np.sqrt(3.0)
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = cov_t
+    cov[3:, 3:] = s_r ** 2 * np.eye(3)
+    # Keep it invertible when trans_m or rot_deg is zero.
+    return cov + 1e-12 * np.eye(6)
 
 
 class QueryError(ValueError):

@@ -11,9 +11,8 @@ import numpy as np
 from ..geometry import invert_pose, offset_poses, pose_errors, rotvec_to_matrix, up_vector
 from ..metrics import THRESHOLDS, summarize_errors, summarize_set
 from ..presets import RefinerConf, StageConf, get_preset
-from ..queries import load_image
+from ..queries import load_image, prior_covariance
 from ..refiner import Refiner, feature_distance, resize_image
-from ..tools.make_queries import prior_covariance
 from .scene import BenchScene
 
 __all__ = [

@@ -123,8 +123,8 @@ def _rgbd(name: str, frames: Path, work: Path, width: int, height: int, seed: in
     """A real RGB-D scene as a user builds it: mesh-from-rgbd at its defaults (every 5th frame
     held out), simplified to ``simplify_to`` triangles for the CPU render budget (0 keeps all),
     queries = the held-out frames at the scene's start error."""
-    from ..tools.make_queries import main as make_queries
-    from ..tools.mesh_from_rgbd import main as mesh_from_rgbd
+    from ..realsets import fuse_rgbd_mesh as mesh_from_rgbd
+    from ..realsets import make_query_set as make_queries
 
     d = work / name
     mesh = d / "mesh.ply"

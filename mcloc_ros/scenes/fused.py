@@ -255,6 +255,109 @@ def fused_mesh_checks(truth_mesh: str | Path, fused_mesh: str | Path, poses: np.
             "n_views": int(len(poses)), "max_depth_m": float(max_depth_m)}
 
 
+def _check_fused_options(n_frames: int, exclude_every: int, n_queries: int, init_trans_m: float,
+                         init_rot_deg: float) -> None:
+    """ValueError for an option of :func:`make_fused_scene` out of its range."""
+    if int(exclude_every) < 2:
+        raise ValueError(f"invalid exclude_every {exclude_every}: need >= 2 (every N-th pose is a query)")
+    n_held = n_frames // int(exclude_every)
+    if int(n_queries) < 1 or int(n_queries) > n_held:
+        raise ValueError(f"invalid n_queries {n_queries}: need 1 .. {n_held} ({n_frames} poses, every "
+                         f"{exclude_every}-th held out)")
+    if init_trans_m < 0 or init_rot_deg < 0:
+        raise ValueError(f"invalid initial error {init_trans_m} m / {init_rot_deg} deg: must be >= 0")
+
+
+def _clear_fused_out(out: Path, overwrite: bool) -> None:
+    """FileExistsError where ``out`` holds a fused scene's files and not ``overwrite``; else
+    remove its images/ and frames/ and make an empty images/."""
+    files = ["mesh.ply", "mesh.ply.json", "mesh_raw.ply", "mesh_truth.glb", "queries.json", "scene.json", "images",
+             "frames"]
+    existing = [f for f in files if (out / f).exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"'{out}' already holds {', '.join(existing)}; pass overwrite=True (--overwrite) "
+                              "to replace them")
+    for f in ("images", "frames"):
+        if (out / f).exists():
+            shutil.rmtree(out / f)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+
+
+def _fuse_sensor_frames(kind: str, out: Path, traj: np.ndarray, mapped: np.ndarray, sensor: SensorConf,
+                        rng_sensor: np.random.Generator, rng_colour: np.random.Generator, colour_shift: float,
+                        voxel_m: float, exclude_every: int, simplify_to: int, keep_frames: bool,
+                        progress: bool) -> tuple[dict, float]:
+    """Render the sensor frames at the true poses ``traj`` (N, 4, 4), write them (SUN3D layout,
+    poses ``mapped``) into OUT/frames or a temporary folder, fuse them into OUT/mesh.ply;
+    returns the mesh sidecar and the seconds the frames took."""
+    from PIL import Image
+    from tqdm import tqdm
+
+    from ..realsets import fuse_rgbd_mesh
+    from ..render import Renderer
+    from ..rgbd import RGBDError
+
+    n_frames = len(traj)
+    cam = sensor_camera(sensor)
+    t0 = time.perf_counter()
+    tmp = None
+    frames_dir = out / "frames"
+    if not keep_frames:
+        tmp = tempfile.TemporaryDirectory(prefix="mcloc_fused_")
+        frames_dir = Path(tmp.name)
+    frames_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        np.savetxt(frames_dir / "camera-intrinsics.txt", cam.K)
+        it = tqdm(range(0, n_frames, 8), desc=f"sensor frames ({kind})", unit="batch", disable=not progress)
+        with Renderer(out / "mesh_truth.glb") as r:
+            for i0 in it:
+                batch = _render(r, traj[i0:i0 + 8], cam, True)
+                for k in range(len(batch.rgb)):
+                    i = i0 + k
+                    depth = sensor_depth(batch.depth[k], cam, rng_sensor, sensor)
+                    colour = domain_shift(batch.rgb[k], rng_colour, colour_shift)
+                    name = f"frame-{i:06d}"
+                    Image.fromarray(colour).save(frames_dir / f"{name}.color.png", compress_level=1)
+                    Image.fromarray(np.round(depth * 1000.0).astype(np.uint16)).save(
+                        frames_dir / f"{name}.depth.png", compress_level=1)
+                    np.savetxt(frames_dir / f"{name}.pose.txt", mapped[i])
+        sensor_s = time.perf_counter() - t0
+        try:
+            info = fuse_rgbd_mesh(frames_dir, frames_dir / "camera-intrinsics.txt", out / "mesh.ply",
+                                  voxel_m=voxel_m, exclude_every=int(exclude_every), max_depth_m=sensor.max_depth_m,
+                                  simplify_to=simplify_to, overwrite=True, progress=progress)
+        except RGBDError as err:
+            raise ValueError(f"fusing the {kind} scene failed: {err}") from err
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    return info, sensor_s
+
+
+def _write_fused_queries(out: Path, kind: str, traj: np.ndarray, pick: np.ndarray, gt: np.ndarray,
+                         init: np.ndarray, qcam: Camera, rng_shift: np.random.Generator,
+                         domain_shift_strength: float) -> Path:
+    """Render the query images (textured, at ``traj[pick]``, then domain_shift) and write
+    OUT/queries.json; returns its path."""
+    from PIL import Image
+
+    from ..queries import Query, pose_to_json, save_queries
+    from ..render import Renderer
+
+    queries = []
+    with Renderer(out / "mesh_truth.glb") as r:
+        for j, i in enumerate(pick):
+            rgb = _render(r, traj[i][None], qcam, False).rgb[0]
+            img = domain_shift(rgb, rng_shift, domain_shift_strength)
+            path = out / "images" / f"query_{j:03d}.png"
+            Image.fromarray(img).save(path)
+            queries.append(Query(path, qcam, init[j], {"name": f"{kind}_{j:03d}", "frame": f"frame-{int(i):06d}",
+                                                       "gt_world_from_cam": pose_to_json(gt[j])}))
+    qpath = out / "queries.json"
+    save_queries(qpath, queries)
+    return qpath
+
+
 def make_fused_scene(
     kind: str,
     out_dir: str | Path,
@@ -292,13 +395,7 @@ def make_fused_scene(
     the true trajectory with a smooth error of ``pose_error_m`` / ``pose_error_deg`` std
     (:func:`mapping_pose_error`; the frames' pose.txt hold these); queries keep the exact truth.
     """
-    from PIL import Image
-    from tqdm import tqdm
-
-    from ..queries import Query, pose_to_json, save_queries
-    from ..render import Renderer
-    from ..rgbd import RGBDError
-    from ..tools.mesh_from_rgbd import main as mesh_from_rgbd
+    from ..geometry import pose_errors
     from .make import build_scene, free_offsets
 
     base = split_fused_kind(kind)
@@ -306,25 +403,9 @@ def make_fused_scene(
     n_frames = int(d["n_frames"] if n_frames is None else n_frames)
     voxel_m = float(d["voxel_m"] if voxel_m is None else voxel_m)
     sensor = sensor or SENSORS[base]
-    if int(exclude_every) < 2:
-        raise ValueError(f"invalid exclude_every {exclude_every}: need >= 2 (every N-th pose is a query)")
-    n_held = n_frames // int(exclude_every)
-    if int(n_queries) < 1 or int(n_queries) > n_held:
-        raise ValueError(f"invalid n_queries {n_queries}: need 1 .. {n_held} ({n_frames} poses, every "
-                         f"{exclude_every}-th held out)")
-    if init_trans_m < 0 or init_rot_deg < 0:
-        raise ValueError(f"invalid initial error {init_trans_m} m / {init_rot_deg} deg: must be >= 0")
+    _check_fused_options(n_frames, exclude_every, n_queries, init_trans_m, init_rot_deg)
     out = Path(out_dir)
-    files = ["mesh.ply", "mesh.ply.json", "mesh_raw.ply", "mesh_truth.glb", "queries.json", "scene.json", "images",
-             "frames"]
-    existing = [f for f in files if (out / f).exists()]
-    if existing and not overwrite:
-        raise FileExistsError(f"'{out}' already holds {', '.join(existing)}; pass overwrite=True (--overwrite) "
-                              "to replace them")
-    for f in ("images", "frames"):
-        if (out / f).exists():
-            shutil.rmtree(out / f)
-    (out / "images").mkdir(parents=True, exist_ok=True)
+    _clear_fused_out(out, overwrite)
 
     ss = np.random.SeedSequence([int(seed), 0 if base == "street" else 1, 11])
     rng_traj, rng_sensor, rng_colour, rng_init, rng_shift, rng_map = (np.random.default_rng(s) for s in ss.spawn(6))
@@ -332,45 +413,12 @@ def make_fused_scene(
     scene.export(out / "mesh_truth.glb")
     traj = fusion_trajectory(base, n_frames, rng_traj)
     mapped = mapping_pose_error(traj, rng_map, pose_error_m, pose_error_deg)
-    cam = sensor_camera(sensor)
-    t0 = time.perf_counter()
-    tmp = None
-    frames_dir = out / "frames"
-    if not keep_frames:
-        tmp = tempfile.TemporaryDirectory(prefix="mcloc_fused_")
-        frames_dir = Path(tmp.name)
-    frames_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        np.savetxt(frames_dir / "camera-intrinsics.txt", cam.K)
-        it = tqdm(range(0, n_frames, 8), desc=f"sensor frames ({kind})", unit="batch", disable=not progress)
-        with Renderer(out / "mesh_truth.glb") as r:
-            for i0 in it:
-                batch = _render(r, traj[i0:i0 + 8], cam, True)
-                for k in range(len(batch.rgb)):
-                    i = i0 + k
-                    depth = sensor_depth(batch.depth[k], cam, rng_sensor, sensor)
-                    colour = domain_shift(batch.rgb[k], rng_colour, colour_shift)
-                    name = f"frame-{i:06d}"
-                    Image.fromarray(colour).save(frames_dir / f"{name}.color.png", compress_level=1)
-                    Image.fromarray(np.round(depth * 1000.0).astype(np.uint16)).save(
-                        frames_dir / f"{name}.depth.png", compress_level=1)
-                    np.savetxt(frames_dir / f"{name}.pose.txt", mapped[i])
-        sensor_s = time.perf_counter() - t0
-        try:
-            info = mesh_from_rgbd(frames_dir, frames_dir / "camera-intrinsics.txt", out / "mesh.ply",
-                                  voxel_m=voxel_m, exclude_every=int(exclude_every), max_depth_m=sensor.max_depth_m,
-                                  simplify_to=simplify_to, overwrite=True, progress=progress)
-        except RGBDError as err:
-            raise ValueError(f"fusing the {kind} scene failed: {err}") from err
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+    info, sensor_s = _fuse_sensor_frames(kind, out, traj, mapped, sensor, rng_sensor, rng_colour, colour_shift,
+                                         voxel_m, exclude_every, simplify_to, keep_frames, progress)
     import trimesh
 
     fused = trimesh.load(out / "mesh.ply", process=False)
     trimesh.Trimesh(fused.vertices, fused.faces, process=False).export(out / "mesh_raw.ply")
-
-    from ..geometry import pose_errors
 
     fused_idx = np.array([int(n.split("-")[1]) for n in info["fused_frames"]])
     pe_t, pe_r = pose_errors(mapped[fused_idx], traj[fused_idx])
@@ -379,17 +427,7 @@ def make_fused_scene(
     gt = traj[pick]
     init = free_offsets(scene, gt, rng_init, init_trans_m, init_rot_deg)
     qcam = default_camera(width, height)
-    queries = []
-    with Renderer(out / "mesh_truth.glb") as r:
-        for j, i in enumerate(pick):
-            rgb = _render(r, traj[i][None], qcam, False).rgb[0]
-            img = domain_shift(rgb, rng_shift, domain_shift_strength)
-            path = out / "images" / f"query_{j:03d}.png"
-            Image.fromarray(img).save(path)
-            queries.append(Query(path, qcam, init[j], {"name": f"{kind}_{j:03d}", "frame": f"frame-{int(i):06d}",
-                                                       "gt_world_from_cam": pose_to_json(gt[j])}))
-    qpath = out / "queries.json"
-    save_queries(qpath, queries)
+    qpath = _write_fused_queries(out, kind, traj, pick, gt, init, qcam, rng_shift, domain_shift_strength)
     checks = fused_mesh_checks(out / "mesh_truth.glb", out / "mesh.ply", gt, qcam, sensor.max_depth_m)
     meta = {
         "kind": kind, "base_kind": base, "seed": int(seed), "up": "z", "units": "m",

@@ -1,21 +1,15 @@
 """``mcloc mesh-from-rgbd``: TSDF-fuse posed RGB-D frames (SUN3D or TUM RGB-D layout) into a coloured PLY.
 
-Writes MESH.ply and the sidecar MESH.ply.json (layout, fused and held-out frame names, voxel
-size, frame and triangle counts, world up axis, the held-out frames' distance to the mesh,
-TUM association counts) read by ``mcloc make-queries``. The defaults are the same for both
-layouts: what a user gets without tuning.
+The command-line adapter of :func:`mcloc_ros.realsets.fuse_rgbd_mesh` (MESH.ply and the
+sidecar MESH.ply.json read by ``mcloc make-queries``).
 """
 from __future__ import annotations
 
 import argparse
-import json
-import time
 from pathlib import Path
 
-import numpy as np
-
-from ..rgbd import (RGBDError, estimate_up_axis, frames_to_mesh_distance, fuse_tsdf, load_sequence,
-                    read_intrinsics, simplify_mesh, split_every)
+from ..realsets import fuse_rgbd_mesh
+from ..rgbd import RGBDError
 
 __all__ = ["add_arguments", "run", "main"]
 
@@ -23,62 +17,9 @@ __all__ = ["add_arguments", "run", "main"]
 def main(frames: str | Path, intrinsics: str | Path | None, out: str | Path, voxel_m: float = 0.02,
          exclude_every: int = 0, max_depth_m: float = 6.0, simplify_to: int = 0,
          overwrite: bool = False, progress: bool = True) -> dict:
-    """Fuse the frames of ``frames`` (SUN3D or TUM folder, detected; minus every
-    ``exclude_every``-th, the held-out queries) into ``out`` (PLY, world frame of the poses,
-    metres, vertex colours); ``intrinsics`` None: the folder's camera-intrinsics.txt (or the
-    one beside it). Returns the sidecar dict."""
-    out = Path(out)
-    info_path = Path(str(out) + ".json")
-    if out.suffix.lower() != ".ply":
-        raise RGBDError(f"output mesh '{out}' must end in .ply")
-    for p in (out, info_path):
-        if p.exists() and not overwrite:
-            raise FileExistsError(f"'{p}' exists; pass --overwrite to replace it")
-    seq = load_sequence(frames)
-    if intrinsics is None:
-        if seq.intrinsics is None:
-            raise RGBDError(f"no camera-intrinsics.txt in or beside '{frames}'; pass the K file (--intrinsics)")
-        intrinsics = seq.intrinsics
-    K = read_intrinsics(intrinsics)
-    all_frames = seq.frames
-    fused, held = split_every(all_frames, exclude_every)
-    t0 = time.perf_counter()
-    mesh = fuse_tsdf(fused, K, voxel_m=voxel_m, max_depth_m=max_depth_m, progress=progress)
-    n_full = len(mesh.faces)
-    if simplify_to and simplify_to < n_full:
-        mesh = simplify_mesh(mesh, simplify_to)
-    seconds = time.perf_counter() - t0
-    up, up_angle = estimate_up_axis(np.stack([f.world_from_cam() for f in all_frames]))
-    # Agreement of the held-out frames' depth with the mesh's surface (renderer-free check).
-    held_dist = [float(np.median(d)) if d.size else float("nan")
-                 for d in frames_to_mesh_distance(mesh, held, K, stride=8, max_depth_m=max_depth_m)]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(out)
-    info = {
-        "mesh": out.name,
-        "layout": seq.layout,
-        "frames_dir": str(Path(frames).resolve()),
-        "intrinsics": str(Path(intrinsics).resolve()),
-        "voxel_m": voxel_m,
-        "max_depth_m": max_depth_m,
-        "exclude_every": exclude_every,
-        "n_frames": len(all_frames),
-        "n_fused": len(fused),
-        "fused_frames": [f.name for f in fused],
-        "held_out_frames": [f.name for f in held],
-        "n_triangles": int(len(mesh.faces)),
-        "n_triangles_before_simplify": int(n_full),
-        "n_vertices": int(len(mesh.vertices)),
-        "bounds_m": np.asarray(mesh.bounds).tolist(),
-        "up_axis": up,
-        "up_axis_angle_deg": up_angle,
-        "held_out_median_dist_to_mesh_m": held_dist,
-        "held_out_dist_median_m": float(np.nanmedian(held_dist)) if held_dist else None,
-        "frames": seq.stats,
-        "seconds": seconds,
-    }
-    info_path.write_text(json.dumps(info, indent=1))
-    return info
+    """:func:`mcloc_ros.realsets.fuse_rgbd_mesh` (same arguments); returns the sidecar dict."""
+    return fuse_rgbd_mesh(frames, intrinsics, out, voxel_m=voxel_m, exclude_every=exclude_every,
+                          max_depth_m=max_depth_m, simplify_to=simplify_to, overwrite=overwrite, progress=progress)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

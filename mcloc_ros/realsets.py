@@ -1,0 +1,369 @@
+"""Real query sets from posed RGB-D frames (SUN3D or TUM RGB-D layout): the mesh fused from
+them and the queries of the frames held out of the fusion.
+
+:func:`fuse_rgbd_mesh` (``mcloc mesh-from-rgbd``) writes MESH.ply and the sidecar MESH.ply.json
+(layout, fused and held-out frame names, voxel size, frame and triangle counts, world up axis,
+the held-out frames' distance to the mesh, TUM association counts). The defaults are the same
+for both layouts: what a user gets without tuning.
+
+:func:`make_query_set` (``mcloc make-queries``) reads that sidecar and writes, for the held-out
+frames: OUT/queries.json (``mcloc refine`` format, plus ``gt_world_from_cam``, ``name``,
+``stamp``, ``up_axis`` and, unless ``with_prior_covariance=False``, ``prior_covariance`` per
+query), OUT/images/*.png resized to ``width x height``, OUT/gt.tum and OUT/initial.tum (TUM
+trajectories, stamps in seconds: TUM's own, SUN3D frame number / rate), OUT/info.json
+(settings, layout, realised start errors) and, with ``bag=True``, OUT/bag (rosbag2: images,
+camera info, priors, ground truth; with ``bag_odom_drift`` also /odom, a drifting odometry of
+the camera over every posed frame of the sequence, the error model of ``mcloc make-bag``
+(:mod:`mcloc_ros.odometry`) scaled by the value; with ``bag_prior_every=N`` a prior on every
+N-th held-out frame only, as a retrieval node that answers now and then).
+
+Initial poses, one of:
+* exact offsets: the true pose moved by exactly ``trans_m`` and rotated by exactly
+  ``rot_deg`` (:func:`mcloc_ros.geometry.offset_poses`, seeded), the vertical part of the move
+  Gaussian with the prior covariance's vertical std (``gaussian_vertical``: until 2026-12-17
+  the scaled direction put some starts, the first of every set among them, beyond the
+  covariance's 99.9 % bound, where a correct landing fails the prior gate);
+* retrieval-like (``prior_from_neighbour_s=S``): the pose of the fused (mapping) frame
+  nearest in time to S seconds before or after the query (direction drawn per query,
+  seeded; the other one where the sequence ends), as an image-retrieval prior would give.
+  The prior covariance is then matched to the set's median realised start error.
+"""
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .geometry import Camera, offset_poses, pose_errors, up_vector
+from .metrics import write_tum
+from .queries import Query, pose_to_json, prior_covariance, save_queries
+from .rgbd import (RGBDError, estimate_up_axis, frames_to_mesh_distance, fuse_tsdf, load_sequence,
+                   read_intrinsics, simplify_mesh, split_every)
+
+__all__ = ["fuse_rgbd_mesh", "make_query_set", "neighbour_priors"]
+
+
+def fuse_rgbd_mesh(frames: str | Path, intrinsics: str | Path | None, out: str | Path, voxel_m: float = 0.02,
+                   exclude_every: int = 0, max_depth_m: float = 6.0, simplify_to: int = 0,
+                   overwrite: bool = False, progress: bool = True) -> dict:
+    """Fuse the frames of ``frames`` (SUN3D or TUM folder, detected; minus every
+    ``exclude_every``-th, the held-out queries) into ``out`` (PLY, world frame of the poses,
+    metres, vertex colours); ``intrinsics`` None: the folder's camera-intrinsics.txt (or the
+    one beside it). Returns the sidecar dict."""
+    out = Path(out)
+    info_path = Path(str(out) + ".json")
+    if out.suffix.lower() != ".ply":
+        raise RGBDError(f"output mesh '{out}' must end in .ply")
+    for p in (out, info_path):
+        if p.exists() and not overwrite:
+            raise FileExistsError(f"'{p}' exists; pass --overwrite to replace it")
+    seq = load_sequence(frames)
+    if intrinsics is None:
+        if seq.intrinsics is None:
+            raise RGBDError(f"no camera-intrinsics.txt in or beside '{frames}'; pass the K file (--intrinsics)")
+        intrinsics = seq.intrinsics
+    K = read_intrinsics(intrinsics)
+    all_frames = seq.frames
+    fused, held = split_every(all_frames, exclude_every)
+    t0 = time.perf_counter()
+    mesh = fuse_tsdf(fused, K, voxel_m=voxel_m, max_depth_m=max_depth_m, progress=progress)
+    n_full = len(mesh.faces)
+    if simplify_to and simplify_to < n_full:
+        mesh = simplify_mesh(mesh, simplify_to)
+    seconds = time.perf_counter() - t0
+    up, up_angle = estimate_up_axis(np.stack([f.world_from_cam() for f in all_frames]))
+    # Agreement of the held-out frames' depth with the mesh's surface (renderer-free check).
+    held_dist = [float(np.median(d)) if d.size else float("nan")
+                 for d in frames_to_mesh_distance(mesh, held, K, stride=8, max_depth_m=max_depth_m)]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    mesh.export(out)
+    info = {
+        "mesh": out.name,
+        "layout": seq.layout,
+        "frames_dir": str(Path(frames).resolve()),
+        "intrinsics": str(Path(intrinsics).resolve()),
+        "voxel_m": voxel_m,
+        "max_depth_m": max_depth_m,
+        "exclude_every": exclude_every,
+        "n_frames": len(all_frames),
+        "n_fused": len(fused),
+        "fused_frames": [f.name for f in fused],
+        "held_out_frames": [f.name for f in held],
+        "n_triangles": int(len(mesh.faces)),
+        "n_triangles_before_simplify": int(n_full),
+        "n_vertices": int(len(mesh.vertices)),
+        "bounds_m": np.asarray(mesh.bounds).tolist(),
+        "up_axis": up,
+        "up_axis_angle_deg": up_angle,
+        "held_out_median_dist_to_mesh_m": held_dist,
+        "held_out_dist_median_m": float(np.nanmedian(held_dist)) if held_dist else None,
+        "frames": seq.stats,
+        "seconds": seconds,
+    }
+    info_path.write_text(json.dumps(info, indent=1))
+    return info
+
+
+def neighbour_priors(query_stamps_s: np.ndarray, map_stamps_s: np.ndarray, offset_s: float,
+                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """For each query stamp (Q,), the index into ``map_stamps_s`` (M,) of the mapping frame
+    nearest to ``stamp -offset_s`` or ``stamp + offset_s`` (direction drawn per query; the
+    other direction where the first target lies beyond the map's span), and the realised
+    time offsets map - query (Q,) in seconds."""
+    q = np.asarray(query_stamps_s, dtype=float)
+    m = np.asarray(map_stamps_s, dtype=float)
+    if m.size == 0:
+        raise RGBDError("no fused (mapping) frames to take neighbour priors from")
+    if not offset_s > 0:
+        raise ValueError(f"prior_from_neighbour_s must be positive, got {offset_s}")
+    sign = np.where(rng.random(q.size) < 0.5, -1.0, 1.0)
+    target = q + sign * offset_s
+    beyond = (target < m.min()) | (target > m.max())
+    target = np.where(beyond, q - sign * offset_s, target)
+    idx = np.argmin(np.abs(m[None, :] - target[:, None]), axis=1)
+    return idx, m[idx] - q
+
+
+def _resize(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+    from PIL import Image
+
+    if (rgb.shape[1], rgb.shape[0]) == (width, height):
+        return rgb
+    return np.asarray(Image.fromarray(rgb).resize((width, height), Image.Resampling.BOX))
+
+
+def _check_options(trans_m: float, rot_deg: float, width: int, height: int, rate_hz: float | None,
+                   prior_from_neighbour_s: float | None, bag_odom_drift: float | None,
+                   bag_prior_every: int) -> None:
+    """ValueError for an option of :func:`make_query_set` out of its range."""
+    if trans_m < 0 or rot_deg < 0:
+        raise ValueError(f"offsets must be >= 0, got trans_m={trans_m}, rot_deg={rot_deg}")
+    if width <= 0 or height <= 0:
+        raise ValueError(f"invalid output size {width}x{height}")
+    if rate_hz is not None and not rate_hz > 0:
+        raise ValueError(f"rate_hz must be positive, got {rate_hz}")
+    if prior_from_neighbour_s is not None and not prior_from_neighbour_s > 0:
+        raise ValueError(f"prior_from_neighbour_s must be positive seconds, got {prior_from_neighbour_s}")
+    if bag_odom_drift is not None and not (bag_odom_drift >= 0 and np.isfinite(bag_odom_drift)):
+        raise ValueError(f"bag_odom_drift must be a finite value >= 0, got {bag_odom_drift}")
+    if int(bag_prior_every) != bag_prior_every or bag_prior_every < 1:
+        raise ValueError(f"bag_prior_every must be an integer >= 1, got {bag_prior_every}")
+
+
+def _read_mesh_info(mesh_info: Path) -> tuple[dict, list[str]]:
+    """The sidecar of ``mcloc mesh-from-rgbd`` and its held-out frame names (RGBDError: none)."""
+    try:
+        info_in = json.loads(mesh_info.read_text())
+        held_names = list(info_in["held_out_frames"])
+    except OSError as err:
+        raise RGBDError(f"cannot read mesh info '{mesh_info}': {err}") from err
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise RGBDError(f"mesh info '{mesh_info}' has no 'held_out_frames' list: {err}") from err
+    if not held_names:
+        raise RGBDError(f"mesh info '{mesh_info}' lists no held-out frames (fuse with --exclude-every N)")
+    return info_in, held_names
+
+
+def _held_frames(seq, held_names: list[str], mesh_info: Path, frames: str | Path) -> tuple[dict, list]:
+    """The sequence's frames by name and the held-out ones, in stamp order."""
+    by_name = {f.name: f for f in seq.frames}
+    missing = [n for n in held_names if n not in by_name]
+    if missing:
+        raise RGBDError(f"held-out frame {missing[0]!r} of '{mesh_info}' is not in '{frames}'")
+    held = sorted((by_name[n] for n in held_names), key=lambda f: f.stamp_s)
+    return by_name, held
+
+
+def _intrinsics_path(intrinsics: str | Path | None, info_in: dict, seq, mesh_info: Path,
+                     frames: str | Path) -> Path:
+    """The K file: ``intrinsics``, else the sidecar's, else the sequence's own."""
+    if intrinsics:
+        return Path(intrinsics)
+    if info_in.get("intrinsics"):
+        return Path(info_in["intrinsics"])
+    if seq.intrinsics is not None:
+        return seq.intrinsics
+    raise RGBDError(f"no intrinsics: mesh info '{mesh_info}' names none and '{frames}' has no "
+                    "camera-intrinsics.txt in or beside it (pass --intrinsics)")
+
+
+def _starts(gt: np.ndarray, stamps: np.ndarray, rng: np.random.Generator, trans_m: float, rot_deg: float,
+            up: str, prior_from_neighbour_s: float | None, info_in: dict, by_name: dict, mesh_info: Path,
+            frames: str | Path) -> tuple[np.ndarray, np.ndarray, dict | None]:
+    """Initial poses (Q, 4, 4), their prior covariance (6, 6) and, for neighbour priors, the
+    neighbour record of info.json (None for exact offsets)."""
+    if prior_from_neighbour_s is None:
+        init = offset_poses(gt, rng, trans_m, rot_deg, up=up, gaussian_vertical=True)
+        cov = prior_covariance(trans_m, rot_deg, up)
+        return init, cov, None
+    fused_names = [n for n in info_in.get("fused_frames", []) if n in by_name]
+    if not fused_names:
+        raise RGBDError(f"mesh info '{mesh_info}' lists no fused frames of '{frames}' to take neighbour "
+                        "priors from")
+    fused = sorted((by_name[n] for n in fused_names), key=lambda f: f.stamp_s)
+    idx, dt = neighbour_priors(stamps, np.array([f.stamp_s for f in fused]), prior_from_neighbour_s, rng)
+    init = np.stack([fused[i].world_from_cam() for i in idx])
+    te, re = pose_errors(init, gt)
+    cov = prior_covariance(float(np.median(te)), float(np.median(re)), up)
+    neighbour = {"offset_s": float(prior_from_neighbour_s), "frames": [fused[i].name for i in idx],
+                 "dt_s": dt.tolist()}
+    return init, cov, neighbour
+
+
+def _write_queries(out: Path, held: list, init: np.ndarray, gt: np.ndarray, K: np.ndarray, width: int,
+                   height: int, up: str, neighbour: dict | None, cov: np.ndarray, with_prior_covariance: bool,
+                   progress: bool) -> tuple[list[Query], list[tuple[np.ndarray, Camera]]]:
+    """Resize and save the held-out images into OUT/images; returns the queries and, per
+    query, the (resized image, camera) for the bag."""
+    from PIL import Image
+    from tqdm import tqdm
+
+    img_dir = out / "images"
+    img_dir.mkdir(parents=True, exist_ok=True)
+    queries, bag_frames = [], []
+    for k, (f, T0, Tgt) in enumerate(tqdm(list(zip(held, init, gt)), desc="queries", unit="frame",
+                                          disable=not progress)):
+        rgb = f.color()
+        cam = Camera.from_K(K, rgb.shape[1], rgb.shape[0]).scaled(width, height)
+        small = _resize(rgb, width, height)
+        img_path = img_dir / f"{f.name}.png"
+        Image.fromarray(small).save(img_path)
+        extra = {"name": f.name, "stamp": float(f.stamp_s), "gt_world_from_cam": pose_to_json(Tgt), "up_axis": up}
+        if neighbour is not None:
+            extra["prior_frame"] = neighbour["frames"][k]
+        if with_prior_covariance:
+            extra["prior_covariance"] = [float(v) for v in cov.ravel()]
+        queries.append(Query(img_path, cam, T0, extra))
+        bag_frames.append((small, cam))
+    return queries, bag_frames
+
+
+def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | Path, trans_m: float = 0.3,
+                   rot_deg: float = 10.0, seed: int = 0, width: int = 320, height: int = 240,
+                   up_axis: str = "auto", bag: bool = False, rate_hz: float | None = None,
+                   intrinsics: str | Path | None = None, with_prior_covariance: bool = True,
+                   prior_from_neighbour_s: float | None = None, bag_odom_drift: float | None = None,
+                   bag_prior_every: int = 1, overwrite: bool = False, progress: bool = True) -> dict:
+    """Write the queries of the held-out frames of ``mesh_info`` into ``out``; returns info.
+
+    ``frames`` None: the sidecar's ``frames_dir``. ``rate_hz``: SUN3D stamps (default
+    30 Hz; TUM frames have their own). ``with_prior_covariance=False`` writes no
+    ``prior_covariance`` (and all-zero = unknown covariances in the bag's priors), as a user
+    with a retrieval prior runs it. ``prior_from_neighbour_s``: retrieval-like starts (see
+    the module docstring) instead of the exact ``trans_m`` / ``rot_deg`` offsets.
+    ``bag_odom_drift``: /odom in the bag (None: none; 0: exact; 1: make-bag's error model);
+    ``bag_prior_every``: priors on every N-th held-out frame of the bag (the queries keep all)."""
+    out = Path(out)
+    mesh_info = Path(mesh_info)
+    _check_options(trans_m, rot_deg, width, height, rate_hz, prior_from_neighbour_s, bag_odom_drift,
+                   bag_prior_every)
+    info_in, held_names = _read_mesh_info(mesh_info)
+    if frames is None:
+        if not info_in.get("frames_dir"):
+            raise RGBDError(f"mesh info '{mesh_info}' names no frames_dir; pass the frames folder (--frames)")
+        frames = info_in["frames_dir"]
+    qpath = out / "queries.json"
+    if qpath.exists() and not overwrite:
+        raise FileExistsError(f"'{qpath}' exists; pass --overwrite to replace it")
+
+    seq = load_sequence(frames, rate_hz=rate_hz)
+    if info_in.get("layout") and info_in["layout"] != seq.layout:
+        raise RGBDError(f"'{frames}' is a {seq.layout} folder but mesh info '{mesh_info}' was fused from a "
+                        f"{info_in['layout']} folder")
+    all_frames = seq.frames
+    by_name, held = _held_frames(seq, held_names, mesh_info, frames)
+    k_path = _intrinsics_path(intrinsics, info_in, seq, mesh_info, frames)
+    K = read_intrinsics(k_path)
+
+    if up_axis == "auto":
+        up = info_in.get("up_axis") or estimate_up_axis(np.stack([f.world_from_cam() for f in all_frames]))[0]
+    else:
+        up_vector(up_axis)  # validates
+        up = up_axis
+    gt = np.stack([f.world_from_cam() for f in held])
+    stamps = np.array([f.stamp_s for f in held])
+    rng = np.random.default_rng(seed)
+    init, cov, neighbour = _starts(gt, stamps, rng, trans_m, rot_deg, up, prior_from_neighbour_s, info_in, by_name,
+                                   mesh_info, frames)
+    t_err, r_err = pose_errors(init, gt)
+
+    queries, bag_frames = _write_queries(out, held, init, gt, K, width, height, up, neighbour, cov,
+                                         with_prior_covariance, progress)
+    save_queries(qpath, queries)
+    write_tum(out / "gt.tum", stamps, gt)
+    write_tum(out / "initial.tum", stamps, init)
+
+    mesh_path = mesh_info.parent / info_in.get("mesh", mesh_info.name[:-len(".json")])
+    info = {
+        "queries": qpath.name, "gt_tum": "gt.tum", "initial_tum": "initial.tum",
+        "mesh": str(mesh_path.resolve()), "layout": seq.layout, "frames_dir": str(Path(frames).resolve()),
+        "intrinsics": str(k_path.resolve()), "n_queries": len(held), "names": [f.name for f in held],
+        "start": "neighbour" if neighbour else "offset",
+        "trans_m": None if neighbour else trans_m, "rot_deg": None if neighbour else rot_deg,
+        "neighbour": neighbour,
+        "start_trans_m": {"median": float(np.median(t_err)), "max": float(np.max(t_err)), "all": t_err.tolist()},
+        "start_rot_deg": {"median": float(np.median(r_err)), "max": float(np.max(r_err)), "all": r_err.tolist()},
+        "prior_covariance": with_prior_covariance, "seed": seed, "width": width, "height": height,
+        "up_axis": up, "rate_hz": seq.stats.get("rate_hz"), "frames": seq.stats, "bag": None,
+    }
+    if bag:
+        _write_bag(out, info, seq, held, all_frames, bag_frames, gt, init, cov if with_prior_covariance else None,
+                   up, seed, bag_odom_drift, bag_prior_every, overwrite)
+    (out / "info.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+def _write_bag(out: Path, info: dict[str, Any], seq, held: list, all_frames: list,
+               bag_frames: list[tuple[np.ndarray, Camera]], gt: np.ndarray, init: np.ndarray,
+               prior_cov: np.ndarray | None, up: str, seed: int, bag_odom_drift: float | None,
+               bag_prior_every: int, overwrite: bool) -> None:
+    """OUT/bag (mcap) of the held-out frames (see the module docstring); fills ``info``'s
+    ``bag``, ``bag_prior_every`` and, with odometry, ``bag_odom``."""
+    from .bagio import BagFrame, PoseStamp, Sequence, write_sequence
+
+    ns = [_stamp_ns(f, seq.layout) for f in held]
+    every = int(bag_prior_every)
+    odom, twist_cov = [], None
+    if bag_odom_drift is not None:
+        from .bagio import ODOM_FRAME
+        from .odometry import OdomModel, odom_twist_covariance, simulate_odometry
+
+        # The camera's odometry over every posed frame (fused and held out, in stamp
+        # order): the odometry's own rate is the sequence's frame rate.
+        posed = sorted(all_frames, key=lambda f: f.stamp_s)
+        T_true = np.stack([f.world_from_cam() for f in posed])
+        t_s = np.array([f.stamp_s for f in posed])
+        model = OdomModel()
+        odom_T, odom_C, drawn = simulate_odometry(T_true, t_s, up, np.random.default_rng([seed, 1]), model,
+                                                  float(bag_odom_drift))
+        odom = [PoseStamp(_stamp_ns(f, seq.layout), T, C, ODOM_FRAME) for f, T, C in zip(posed, odom_T, odom_C)]
+        rate = (len(t_s) - 1) / max(float(t_s[-1] - t_s[0]), 1e-9)
+        speed = float(np.sum(np.linalg.norm(np.diff(T_true[:, :3, 3], axis=0), axis=1))) / max(
+            float(t_s[-1] - t_s[0]), 1e-9)
+        d = float(bag_odom_drift)
+        twist_cov = odom_twist_covariance(model, drawn, speed, rate, d)
+        info["bag_odom"] = {"drift": d, "n": len(odom), "rate_hz": rate, **drawn,
+                            "final_error_m": float(np.linalg.norm(odom_T[-1, :3, 3] - T_true[-1, :3, 3]))}
+    seq_out = Sequence(
+        frames=[BagFrame(n, rgb, cam, Tg) for n, (rgb, cam), Tg in zip(ns, bag_frames, gt)],
+        odom=odom,
+        priors=[PoseStamp(n, T, prior_cov) for k, (n, T) in enumerate(zip(ns, init)) if k % every == 0],
+        ground_truth=[PoseStamp(n, T) for n, T in zip(ns, gt)],
+    )
+    write_sequence(out / "bag", seq_out, storage="mcap", overwrite=overwrite, odom_twist_covariance=twist_cov)
+    info["bag"] = "bag"
+    info["bag_prior_every"] = every
+
+
+def _stamp_ns(frame, layout: str) -> int:
+    """Integer nanoseconds of a frame's stamp; TUM stamps from their decimal text (no float
+    rounding at 1e9 s), SUN3D from number / rate."""
+    name = frame.name
+    if layout == "tum" and re.fullmatch(r"\d+(\.\d+)?", name):
+        whole, _, frac = name.partition(".")
+        return int(whole) * 1_000_000_000 + int((frac + "000000000")[:9])
+    return int(round(frame.stamp_s * 1e9))
