@@ -81,8 +81,10 @@ QUERY_SETS = (
     QuerySet("room", "synthetic", "room", "1.5 m / 10 deg", "room/mesh.glb", "room/queries.json", "standalone"),
 )
 BAG_SETS = (
-    BagSet("sun3d_bag", "real", "SUN3D study room", "priors 0.1 m / 5 deg, every 7th frame", "sun3d/mesh.ply", "sun3d/q01/bag"),
-    BagSet("tum_bag", "real", "TUM fr3 teddy", "priors 0.1 m / 5 deg, every 4th frame", "tum/mesh.ply", "tum/q01/bag"),
+    BagSet("sun3d_bag", "real", "SUN3D study room", "priors 0.1 m / 5 deg, every 7th frame", "sun3d/mesh.ply",
+           "sun3d/q01/bag"),
+    BagSet("tum_bag", "real", "TUM fr3 teddy", "priors 0.1 m / 5 deg, every 4th frame", "tum/mesh.ply",
+           "tum/q01/bag"),
     BagSet("street_bag", "synthetic", "street", "make-bag priors", "street/mesh.glb", "bag"),
 )
 ALL_KEYS = tuple(s.key for s in QUERY_SETS + BAG_SETS)
