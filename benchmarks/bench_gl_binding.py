@@ -20,7 +20,8 @@ import trimesh  # noqa: E402
 
 from mcloc_ros.geometry import Camera, invert_pose, look_at, perturb_poses  # noqa: E402
 from mcloc_ros.render import shaders  # noqa: E402
-from mcloc_ros.render.batched import MAX_VIEWS_PER_DRAW, clip_from_cam  # noqa: E402
+from mcloc_ros.render.batched import MAX_VIEWS_PER_DRAW  # noqa: E402
+from mcloc_ros.render.gl_resources import clip_from_cam  # noqa: E402
 from mcloc_ros.render.meshdata import draw_groups  # noqa: E402
 
 SMALL_DRAWS = 400
@@ -53,7 +54,7 @@ class ModernGL:
     def __init__(self, g, size, n):
         import moderngl
 
-        from mcloc_ros.render import _gl
+        from mcloc_ros.render import glcalls
 
         self.mgl = moderngl
         self.ctx = moderngl.create_standalone_context(backend="egl", require=430)
@@ -72,7 +73,7 @@ class ModernGL:
         self.ubo = ctx.buffer(reserve=MAX_VIEWS_PER_DRAW * 96)
         # moderngl has no depth texture arrays: the layered target's textures come from raw GL
         # (allocation only; every per-frame call below goes through moderngl).
-        self.target = _gl.LayeredTarget(size[0], size[1], n, 0)
+        self.target = glcalls.LayeredTarget(size[0], size[1], n, 0)
         self.fbo = ctx.detect_framebuffer(self.target.fbo)
         self.size = size
         self.buf = np.empty((n, size[1], size[0], 4), np.uint8)

@@ -160,19 +160,17 @@ def agreement(ref: Renderer, other: Renderer, views: np.ndarray, cam: Camera, bu
 def visibility(renderer, views: np.ndarray, cam: Camera, budget: float | None) -> dict:
     """Per view: the chunks whose boxes meet the frustum, the chunks its pixels show (chunk ids
     at the distance rule's detail), and the median triangles the renderer's budget rule draws
-    over each set."""
-    from mcloc_ros.render.chunks import boxes_in_frusta, frustum_planes
-
+    over each set (its draw planner, render.plan.DrawPlanner)."""
+    planner = renderer.planner
     eyes = invert_pose(views)[:, :3, 3]
-    in_frustum = boxes_in_frusta(frustum_planes(views, cam, renderer.znear, renderer.zfar), renderer.chunks.boxes)
+    in_frustum = planner.visible(views, cam, renderer.znear, renderer.zfar)
     shown = np.zeros_like(in_frustum)
     for n, row in enumerate(renderer.chunk_ids(views, cam).reshape(len(views), -1)):  # batched inside
         shown[n, np.unique(row[row >= 0])] = True
     out = {}
-    cols = np.arange(len(renderer.chunks))[None]
     for name, sel in (("frustum", in_frustum), ("shown", shown & in_frustum)):
-        level = renderer._levels_for(eyes, cam, sel, budget)
-        drawn = (sel * renderer.chunks.triangles[level, cols]).sum(axis=1)
+        level = planner.levels_for(eyes, cam, sel, budget)
+        drawn = planner.triangles_drawn(level, sel)
         out[name] = {"chunks_per_view": float(sel.sum(1).mean()), "triangles_per_view": float(np.median(drawn))}
     return out
 

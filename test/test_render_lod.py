@@ -253,7 +253,7 @@ def test_the_density_budget_rule_holds_a_map_to_the_budget_and_keeps_near_chunks
         nine_tris = r.last_stats["triangles"]
         eyes = invert_pose(views)[:, :3, 3]
         seen = boxes_in_frusta(frustum_planes(views, cam, r.znear, r.zfar), r.chunks.boxes)
-        level = r._levels_for(eyes, cam, seen, 1.0)
+        level = r.planner.levels_for(eyes, cam, seen, 1.0)
         near = box_distances(eyes, r.chunks.boxes) < 1.0
     assert nine_tris <= budget * len(views), (nine_tris / len(views), budget)
     assert nine_tris < 1.3 * one_tris, (nine_tris / one_tris)
@@ -282,7 +282,8 @@ def test_chunk_halo_closes_the_cracks_between_levels(sun3d):
         with Renderer(sun3d["ply_colour"], budget_rule="density", chunk_halo=halo) as r:
             out = r.render(views, cam, max_triangles_per_px=0.5)
             lost[halo] = float(np.mean(full.mask & ~out.mask))
-            r._levels_for = lambda eyes, camera, visible, budget=None, r=r: np.full((len(eyes), len(r.chunks)), 3)
+            r.planner.levels_for = (lambda eyes, camera, visible, budget=None, r=r:
+                                    np.full((len(eyes), len(r.chunks)), 3))
             uniform[halo] = r.render(views, cam)
     assert lost[True] < 0.8 * lost[False], lost
     assert np.mean(np.all(uniform[True].rgb == uniform[False].rgb, axis=-1)) > 0.999

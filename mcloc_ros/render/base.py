@@ -3,8 +3,9 @@ input checks and the EGL thread rule.
 
 :class:`RendererBase` is the interface; ``Renderer(mesh, ..., backend="batched")``
 (:mod:`.factory`) constructs the backend named by ``backend`` (see :data:`BACKENDS`); every
-backend takes OpenCV cameras and returns the same :class:`RenderOutput`. OpenGL conventions (camera axes, framebuffer rows, the half-pixel
-offset between OpenGL window coordinates and OpenCV pixels) stay inside the backends.
+backend takes OpenCV cameras and returns the same :class:`RenderOutput`. OpenGL conventions
+(camera axes, framebuffer rows, the half-pixel offset between OpenGL window coordinates and
+OpenCV pixels) stay inside the backends.
 """
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The few raw OpenGL calls the batched backend needs beside moderngl: layered (texture-array)
+"""The few raw OpenGL calls the batched backend needs beside moderngl (its GL resources,
+gl_resources.py, and benchmarks/bench_gl_binding.py use them): layered (texture-array)
 depth and multisample attachments, per-layer resolves and whole-array readbacks.
 
 Functions come from eglGetProcAddress, so they dispatch to the context current in this
