@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import io
 import shutil
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -277,30 +277,10 @@ def _prepare_target(path: Path, overwrite: bool) -> None:
         raise BagError(f"refusing to overwrite '{path}': it is not a rosbag2 folder (no metadata.yaml)")
 
 
-def write_sequence(
-    path: str | Path,
-    seq: Sequence,
-    storage: Literal["mcap", "sqlite3"] = "mcap",
-    image_format: Literal["raw", "jpeg", "png"] = "raw",
-    overwrite: bool = False,
-    odom_twist_covariance: np.ndarray | None = None,
-) -> Path:
-    """Write ``seq`` as a rosbag2 (version 9) folder at ``path``; returns the path.
-
-    Images go to /camera/image_raw (``image_format="raw"``, rgb8) or, compressed, to
-    /camera/image_raw/compressed; a CameraInfo per frame; /odom, /prior_pose and
-    /ground_truth from the pose lists. ``odom_twist_covariance`` (6, 6) goes into every
-    Odometry twist (zeros, "unknown", by default). Raises BagError naming the bad value.
-    """
-    from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.rosbag2.errors import WriterError
-
-    path = Path(path)
-    if storage not in _STORAGES:
-        raise BagError(f"unknown storage {storage!r}: expected one of {', '.join(_STORAGES)}")
-    if image_format not in _IMAGE_FORMATS:
-        raise BagError(f"unknown image_format {image_format!r}: expected one of {', '.join(_IMAGE_FORMATS)}")
-    twist_cov = _cov36(odom_twist_covariance, "odom_twist_covariance")
+def _checked_ground_truth(seq: Sequence) -> list[PoseStamp]:
+    """BagError for a frame whose image is not (H, W, 3) uint8 of its camera's size or a stamp
+    that is not a non-negative integer (ns); returns the ground truth to write (the frames'
+    ``gt_world_from_cam`` where ``seq.ground_truth`` is empty)."""
     for i, fr in enumerate(seq.frames):
         rgb = np.asarray(fr.rgb)
         c = fr.camera
@@ -314,10 +294,15 @@ def write_sequence(
     bad = [s for s in all_stamps if int(s) != s or s < 0]
     if bad:
         raise BagError(f"stamps must be non-negative integers in ns, got {bad[0]!r}")
+    return gt
 
-    ts = get_typestore()
+
+def _message_factories(ts: Any, seq: Sequence, gt: list[PoseStamp], image_format: str,
+                       twist_cov: np.ndarray) -> tuple[Callable[[int], Any], ...]:
+    """Index -> message functions for the images, camera infos, odometry, priors and ground
+    truth of ``seq`` (``ts``: the rosbags typestore); poses and covariances are checked when a
+    message is made (BagError)."""
     T = ts.types
-    img_topic, img_type = (IMAGE_TOPIC, IMAGE_T) if image_format == "raw" else (COMPRESSED_IMAGE_TOPIC, COMPRESSED_T)
 
     # (stamp, topic order, index) -> message factory; built lazily so that only one image is
     # serialised at a time.
@@ -367,6 +352,39 @@ def write_sequence(
         o = gt[i]
         return T[POSE_T](header=_header(ts, o.stamp_ns, o.frame_id),
                          pose=_pose_msg(ts, _check_pose(o.world_from_cam, f"ground truth {i}")))
+
+    return image_msg, info_msg, odom_msg, prior_msg, gt_msg
+
+
+def write_sequence(
+    path: str | Path,
+    seq: Sequence,
+    storage: Literal["mcap", "sqlite3"] = "mcap",
+    image_format: Literal["raw", "jpeg", "png"] = "raw",
+    overwrite: bool = False,
+    odom_twist_covariance: np.ndarray | None = None,
+) -> Path:
+    """Write ``seq`` as a rosbag2 (version 9) folder at ``path``; returns the path.
+
+    Images go to /camera/image_raw (``image_format="raw"``, rgb8) or, compressed, to
+    /camera/image_raw/compressed; a CameraInfo per frame; /odom, /prior_pose and
+    /ground_truth from the pose lists. ``odom_twist_covariance`` (6, 6) goes into every
+    Odometry twist (zeros, "unknown", by default). Raises BagError naming the bad value.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.errors import WriterError
+
+    path = Path(path)
+    if storage not in _STORAGES:
+        raise BagError(f"unknown storage {storage!r}: expected one of {', '.join(_STORAGES)}")
+    if image_format not in _IMAGE_FORMATS:
+        raise BagError(f"unknown image_format {image_format!r}: expected one of {', '.join(_IMAGE_FORMATS)}")
+    twist_cov = _cov36(odom_twist_covariance, "odom_twist_covariance")
+    gt = _checked_ground_truth(seq)
+
+    ts = get_typestore()
+    img_topic, img_type = (IMAGE_TOPIC, IMAGE_T) if image_format == "raw" else (COMPRESSED_IMAGE_TOPIC, COMPRESSED_T)
+    image_msg, info_msg, odom_msg, prior_msg, gt_msg = _message_factories(ts, seq, gt, image_format, twist_cov)
 
     # Validate poses and covariances before anything is created on disk.
     for i in range(len(seq.odom)):

@@ -88,8 +88,13 @@ def _tracker_default(name: str) -> Any:
 
 def base_specs() -> list[ParamSpec]:
     """The node's own parameters (without the per-role refiner keys)."""
+    return (_map_specs() + _frame_specs() + _input_specs() + _output_specs() + _initial_pose_specs()
+            + _tracker_specs())
+
+
+def _map_specs() -> list[ParamSpec]:
+    """Map and network: mesh, up axis, backbone, device."""
     t = _tracker_default
-    presets = tuple(preset_names())
     S = ParamSpec
     return [
         # --- map, network
@@ -101,6 +106,13 @@ def base_specs() -> list[ParamSpec]:
           "(needs checkpoint)", choices=("efficientnet-lite0", "resnet18")),
         S("checkpoint", "", "weights file for the backbone; empty: the bundled weights"),
         S("device", "cpu", "torch device: cpu, cuda or cuda:N"),
+    ]
+
+
+def _frame_specs() -> list[ParamSpec]:
+    """Frames (REP-105, names as in nav2_amcl) and the camera extrinsic."""
+    S = ParamSpec
+    return [
         # --- frames (REP-105, names as in nav2_amcl)
         S("global_frame_id", "map", "frame of the mesh, the priors, initialpose and the published pose"),
         S("odom_frame_id", "odom", "odometry frame: map->odom is published between global_frame_id and this"),
@@ -113,11 +125,25 @@ def base_specs() -> list[ParamSpec]:
         S("prior_pose_frame", "base", "which frame's pose prior_pose carries (the message has no child frame): "
           "base (base_frame_id, like initialpose) or camera (the image's optical frame, e.g. a retrieval node's "
           "camera pose, or bags from 'mcloc make-bag')", choices=("base", "camera")),
+    ]
+
+
+def _input_specs() -> list[ParamSpec]:
+    """Image inputs."""
+    S = ParamSpec
+    return [
         # --- inputs
         S("image_transport", "raw", "raw: subscribe to image; compressed: to image/compressed", choices=("raw", "compressed")),
         S("rectified_input", False, "the image is already rectified (image_rect): use camera_info P, no distortion"),
         S("input_settle_s", 0.05, "wait this long after an image arrives, then take the newest one, so that its "
           "prior / odometry arrive too (s)", (0.0, 10.0), when="runtime"),
+    ]
+
+
+def _output_specs() -> list[ParamSpec]:
+    """Lifecycle and outputs."""
+    S = ParamSpec
+    return [
         # --- lifecycle, outputs
         S("autostart", False, "configure and activate by itself at start (for 'ros2 run'; leave false under a "
           "lifecycle manager)", when="start"),
@@ -129,6 +155,13 @@ def base_specs() -> list[ParamSpec]:
         S("publish_debug_image", False, "publish ~/debug_image: the render at the estimate blended with the image",
           when="runtime"),
         S("diagnostics_period_s", 1.0, "period of /diagnostics (s)", (0.05, 3600.0), when="start"),
+    ]
+
+
+def _initial_pose_specs() -> list[ParamSpec]:
+    """Initial pose (nav2_amcl names) and the saved pose."""
+    S = ParamSpec
+    return [
         # --- initial pose (nav2_amcl names), saved pose
         S("set_initial_pose", False, "relocalize around initial_pose.{x, y, z, yaw} at activation (and after a reset)",
           when="runtime"),
@@ -142,6 +175,15 @@ def base_specs() -> list[ParamSpec]:
           "($ROS_HOME defaults to ~/.ros)", when="runtime"),
         S("initialize_at_saved_pose", False, "relocalize around the saved pose at activation (when set_initial_pose "
           "is false)", when="runtime"),
+    ]
+
+
+def _tracker_specs() -> list[ParamSpec]:
+    """Tracker, gate, relocalization and the two roles' presets."""
+    t = _tracker_default
+    presets = tuple(preset_names())
+    S = ParamSpec
+    return [
         # --- tracker
         S("prior_tolerance_s", t("prior_tolerance_s"), "a prior_pose within this many seconds of an image stamp is "
           "its prior", (0.0, 3600.0), when="runtime"),

@@ -138,24 +138,9 @@ def _check_out(out: Path, overwrite: bool) -> None:
         raise FileExistsError(f"'{existing[0]}' exists; pass --overwrite to replace it")
 
 
-def main(
-    gt: str | Path,
-    est: str | Path,
-    out: str | Path,
-    max_dt_s: float = 0.02,
-    results: str | Path | None = None,
-    est_topic: str = EST_TOPIC,
-    gt_topic: str = GT_TOPIC,
-    overwrite: bool = False,
-) -> dict[str, Any]:
-    """Evaluate ``est`` against ``gt``; writes OUT/metrics.json and the two PNG plots and
-    returns the metrics dict. Raises EvaluateError for unusable inputs, FileExistsError when
-    outputs exist and ``overwrite`` is False."""
-    out = Path(out)
-    if not (max_dt_s >= 0):
-        raise EvaluateError(f"max_dt_s must be >= 0, got {max_dt_s!r}")
-    _check_out(out, overwrite)
-    g = load_trajectory(gt, gt_topic)
+def _load_estimate(est: str | Path, est_topic: str) -> Trajectory:
+    """The estimate: a TUM file, or a bag's ``est_topic`` (the default topic falls back to
+    the node's other pose topic names when the bag lacks it)."""
     est_p = Path(est)
     if est_topic == EST_TOPIC and est_p.exists() and is_bag(est_p):
         try:
@@ -164,11 +149,14 @@ def main(
             raise EvaluateError(str(err)) from err
         if EST_TOPIC not in have:
             est_topic = next((t for t in EST_TOPIC_FALLBACKS if t in have), est_topic)
-    e = load_trajectory(est, est_topic)
-    if len(g) == 0:
-        raise EvaluateError(f"ground truth {g.source} holds no poses")
-    gi, ej = associate(g.stamps_ns, e.stamps_ns, max_dt_s)
+    return load_trajectory(est, est_topic)
 
+
+def _paired_covariances(e: Trajectory, ej: np.ndarray, results: str | Path | None
+                        ) -> tuple[np.ndarray | None, str | None]:
+    """(P, 6, 6) covariances of the paired estimates ``e[ej]`` (NaN where a results entry has
+    none) from the estimate's messages or ``results``, and where they came from; (None, None)
+    without either."""
     covs, cov_source = None, None
     if e.covariances is not None:
         covs, cov_source = e.covariances[ej], f"{e.source} messages"
@@ -182,15 +170,14 @@ def main(
             ei, rj = associate(e.stamps_ns[ej], r_ns, 1e-6)
             covs[ei] = r_cov[rj]
         cov_source = str(results)
+    return covs, cov_source
 
-    summ = summarize_errors(e.poses[ej], g.poses[gi]) if gi.size else summarize_errors(
-        np.zeros((0, 4, 4)), np.zeros((0, 4, 4)))
-    t_err, r_err = np.asarray(summ["trans_m"]), np.asarray(summ["rot_deg"])
-    full_t = np.full(len(g), np.inf)
-    full_r = np.full(len(g), np.inf)
-    full_t[gi], full_r[gi] = t_err, r_err
-    keys = list(summ["recall"])
 
+def _calibration(e: Trajectory, g: Trajectory, gi: np.ndarray, ej: np.ndarray, covs: np.ndarray | None,
+                 cov_source: str | None, results: str | Path | None
+                 ) -> tuple[dict[str, Any], np.ndarray, dict[str, Any] | None]:
+    """The calibration record of metrics.json, the squared 6-dof Mahalanobis distance per
+    paired frame (NaN without a covariance) and the reported sigmas (None without covariances)."""
     calib: dict[str, Any] = {"fraction": None, "n": 0, "source": cov_source, "reason": None,
                              "chi2_6dof_95": CHI2_6DOF_95}
     d2_all = np.full(gi.size, np.nan)
@@ -213,6 +200,43 @@ def main(
                          median_mahalanobis_sq=float(np.median(d2)),
                          fraction_3dof=float(np.mean(d3 <= CHI2_3DOF_95)), chi2_3dof_95=CHI2_3DOF_95)
             sigma = reported_sigma(e.poses[ej][have], g.poses[gi][have], covs[have])
+    return calib, d2_all, sigma
+
+
+def main(
+    gt: str | Path,
+    est: str | Path,
+    out: str | Path,
+    max_dt_s: float = 0.02,
+    results: str | Path | None = None,
+    est_topic: str = EST_TOPIC,
+    gt_topic: str = GT_TOPIC,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Evaluate ``est`` against ``gt``; writes OUT/metrics.json and the two PNG plots and
+    returns the metrics dict. Raises EvaluateError for unusable inputs, FileExistsError when
+    outputs exist and ``overwrite`` is False."""
+    out = Path(out)
+    if not (max_dt_s >= 0):
+        raise EvaluateError(f"max_dt_s must be >= 0, got {max_dt_s!r}")
+    _check_out(out, overwrite)
+    g = load_trajectory(gt, gt_topic)
+    e = _load_estimate(est, est_topic)
+    if len(g) == 0:
+        raise EvaluateError(f"ground truth {g.source} holds no poses")
+    gi, ej = associate(g.stamps_ns, e.stamps_ns, max_dt_s)
+
+    covs, cov_source = _paired_covariances(e, ej, results)
+
+    summ = summarize_errors(e.poses[ej], g.poses[gi]) if gi.size else summarize_errors(
+        np.zeros((0, 4, 4)), np.zeros((0, 4, 4)))
+    t_err, r_err = np.asarray(summ["trans_m"]), np.asarray(summ["rot_deg"])
+    full_t = np.full(len(g), np.inf)
+    full_r = np.full(len(g), np.inf)
+    full_t[gi], full_r[gi] = t_err, r_err
+    keys = list(summ["recall"])
+
+    calib, d2_all, sigma = _calibration(e, g, gi, ej, covs, cov_source, results)
 
     metrics: dict[str, Any] = {
         "gt": g.source,

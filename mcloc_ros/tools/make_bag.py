@@ -196,6 +196,52 @@ def _dir_bytes(p: Path) -> int:
     return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
 
 
+def _check_options(frames: int, batch: int, rate_hz: float, speed_mps: float, prior_period_s: float,
+                   prior_trans_std_m: float, prior_rot_std_deg: float, odom_drift: float, domain_shift: float,
+                   odom_rate_hz: float | None) -> float:
+    """MakeBagError for an option of :func:`main` out of its range; returns the odometry rate (Hz)."""
+    for name, v in (("frames", frames), ("batch", batch)):
+        if int(v) < 1:
+            raise MakeBagError(f"{name} must be >= 1, got {v!r}")
+    for name, v in (("rate_hz", rate_hz), ("speed_mps", speed_mps), ("prior_period_s", prior_period_s)):
+        if not (v > 0 and np.isfinite(v)):
+            raise MakeBagError(f"{name} must be a positive number, got {v!r}")
+    for name, v in (("prior_trans_std_m", prior_trans_std_m), ("prior_rot_std_deg", prior_rot_std_deg),
+                    ("odom_drift", odom_drift), ("domain_shift", domain_shift)):
+        if not (v >= 0 and np.isfinite(v)):
+            raise MakeBagError(f"{name} must be >= 0, got {v!r}")
+    odom_rate = 2.0 * rate_hz if odom_rate_hz is None else float(odom_rate_hz)
+    if not odom_rate > 0:
+        raise MakeBagError(f"odom_rate_hz must be > 0, got {odom_rate_hz!r}")
+    return odom_rate
+
+
+def _render_images(mesh: Path, camera: Camera, T_img: np.ndarray, frames: int, batch: int,
+                   shift_rng: np.random.Generator, domain_shift: float, progress: bool
+                   ) -> tuple[list[np.ndarray], float]:
+    """Render the (N, 4, 4) world_from_cam poses ``T_img`` in batches, then the domain shift;
+    returns the (H, W, 3) images and the seconds it took."""
+    from tqdm import tqdm
+
+    from ..render import Renderer
+    from ..scenes import domain_shift as shift
+
+    t_r = time.perf_counter()
+    rgbs: list[np.ndarray] = []
+    renderer = Renderer(mesh)
+    try:
+        with tqdm(total=frames, desc="make-bag render", unit="frame", disable=not progress) as bar:
+            for i in range(0, frames, batch):
+                res = renderer.render(invert_pose(T_img[i:i + batch]), camera)
+                for rgb in res.rgb:
+                    rgbs.append(shift(rgb, shift_rng, strength=domain_shift) if domain_shift > 0 else rgb)
+                bar.update(len(res.rgb))
+    finally:
+        renderer.close()
+    render_s = time.perf_counter() - t_r
+    return rgbs, render_s
+
+
 def main(
     scene: str | Path,
     out: str | Path,
@@ -221,22 +267,9 @@ def main(
 ) -> MakeBagReport:
     """Render and write the bag (see the module docstring); returns a MakeBagReport.
     Raises MakeBagError for a bad scene folder or option, BagError when ``out`` exists."""
-    from tqdm import tqdm
-
     out = Path(out)
-    for name, v in (("frames", frames), ("batch", batch)):
-        if int(v) < 1:
-            raise MakeBagError(f"{name} must be >= 1, got {v!r}")
-    for name, v in (("rate_hz", rate_hz), ("speed_mps", speed_mps), ("prior_period_s", prior_period_s)):
-        if not (v > 0 and np.isfinite(v)):
-            raise MakeBagError(f"{name} must be a positive number, got {v!r}")
-    for name, v in (("prior_trans_std_m", prior_trans_std_m), ("prior_rot_std_deg", prior_rot_std_deg),
-                    ("odom_drift", odom_drift), ("domain_shift", domain_shift)):
-        if not (v >= 0 and np.isfinite(v)):
-            raise MakeBagError(f"{name} must be >= 0, got {v!r}")
-    odom_rate = 2.0 * rate_hz if odom_rate_hz is None else float(odom_rate_hz)
-    if not odom_rate > 0:
-        raise MakeBagError(f"odom_rate_hz must be > 0, got {odom_rate_hz!r}")
+    odom_rate = _check_options(frames, batch, rate_hz, speed_mps, prior_period_s, prior_trans_std_m,
+                               prior_rot_std_deg, odom_drift, domain_shift, odom_rate_hz)
     if out.exists() and not overwrite:
         raise BagError(f"bag '{out}' exists already; pass --overwrite to replace it")
     info = load_scene_info(scene)
@@ -263,22 +296,7 @@ def main(
     img_ns = t0_ns + np.round(t_img * 1e9).astype(np.int64)
     odom_ns = t0_ns + np.round(t_odom * 1e9).astype(np.int64)
 
-    from ..render import Renderer
-    from ..scenes import domain_shift as shift
-
-    t_r = time.perf_counter()
-    rgbs: list[np.ndarray] = []
-    renderer = Renderer(info.mesh)
-    try:
-        with tqdm(total=frames, desc="make-bag render", unit="frame", disable=not progress) as bar:
-            for i in range(0, frames, batch):
-                res = renderer.render(invert_pose(T_img[i:i + batch]), camera)
-                for rgb in res.rgb:
-                    rgbs.append(shift(rgb, shift_rng, strength=domain_shift) if domain_shift > 0 else rgb)
-                bar.update(len(res.rgb))
-    finally:
-        renderer.close()
-    render_s = time.perf_counter() - t_r
+    rgbs, render_s = _render_images(info.mesh, camera, T_img, frames, batch, shift_rng, domain_shift, progress)
 
     twist_cov = odom_twist_covariance(odom_model, drawn, speed_mps * (1.0 + drawn["scale_error"]), odom_rate, odom_drift)
     seq = Sequence(

@@ -134,12 +134,7 @@ def main(
         raise ValueError(f"start_offset_s must be >= 0, got {start_offset_s!r}")
     if depth < 1:
         raise ValueError(f"depth must be >= 1, got {depth!r}")
-    info = bag_topics(bag)
-    if topics:
-        missing = [t for t in topics if t not in info]
-        if missing:
-            raise BagError(f"bag '{bag}' has no topic {missing[0]!r}; it has {', '.join(sorted(info))}")
-        info = {t: info[t] for t in topics}
+    info = _topics_to_play(bag, topics)
     classes = {t: message_class(s.msgtype) for t, s in info.items()}
     Clock = _clock_class() if clock else None
     stop = stop_event or threading.Event()
@@ -168,59 +163,15 @@ def main(
                 f"rate {rate:g}{', looped' if loop else ''}")
         _wait_for_subscribers(list(pubs.values()), wait_for_subscribers_s, settle_s, stop)
 
-        def publish_clock(bag_ns: int) -> None:
-            if clock_pub is not None and Clock is not None:
-                from builtin_interfaces.msg import Time
-
-                sec, nsec = divmod(int(bag_ns), 1_000_000_000)
-                clock_pub.publish(Clock(clock=Time(sec=sec, nanosec=nsec)))
-                stats.clock_msgs += 1
-
+        publish_clock = _clock_publisher(clock_pub, Clock, stats)
         if progress:
             from tqdm import tqdm
 
             total = sum(s.count for s in info.values())
             bar = tqdm(total=None if loop else total, unit="msg", desc=f"play {bag.name}")
-        while not stop.is_set():
-            t_loop0 = time.monotonic()
-            first_ns: int | None = None
-            last_ns = start_ns
-            for msg in iter_raw(bag, list(info)):
-                if msg.timestamp_ns < start_ns:
-                    continue
-                if first_ns is None:  # the schedule starts with the first message read
-                    first_ns = msg.timestamp_ns
-                    t_loop0 = time.monotonic()
-                target = t_loop0 + (msg.timestamp_ns - first_ns) / 1e9 / rate
-                if not _sleep_until(target, stop, rate, first_ns, t_loop0,
-                                    publish_clock if clock_pub is not None else None, clock_hz):
-                    break
-                publish_clock(msg.timestamp_ns)
-                pubs[msg.topic].publish(msg.data)
-                if stats.first_publish_monotonic_s is None:
-                    stats.first_publish_monotonic_s = time.monotonic()
-                stats.max_late_s = max(stats.max_late_s, time.monotonic() - target)
-                stats.counts[msg.topic] += 1
-                stats.wall_s = time.monotonic() - stats.first_publish_monotonic_s
-                last_ns = msg.timestamp_ns
-                if bar is not None:
-                    bar.update(1)
-            else:
-                stats.loops += 1
-            if first_ns is not None:
-                stats.bag_span_s = max(stats.bag_span_s, (last_ns - first_ns) / 1e9)
-            if not loop or (max_loops is not None and stats.loops >= max_loops):
-                break
-        # Let reliable subscribers acknowledge the last messages before the writers go away.
-        from rclpy.duration import Duration
-
-        for p in pubs.values():
-            if p.get_subscription_count() > 0:
-                p.wait_for_all_acked(Duration(seconds=2.0))
-        # Best-effort readers (sensor-data QoS) send no acknowledgements: linger so that the
-        # last samples leave this process before its writers are destroyed.
-        if not stop.is_set():
-            time.sleep(settle_s)
+        _play_loops(bag, info, pubs, start_ns, rate, loop, max_loops, stop, stats, bar, publish_clock,
+                    clock_pub is not None, clock_hz)
+        _drain(pubs, stop, settle_s)
     except KeyboardInterrupt:
         stats.interrupted = True
     finally:
@@ -232,6 +183,80 @@ def main(
     if stop.is_set():
         stats.interrupted = True
     return stats
+
+
+def _topics_to_play(bag: Path, topics: list[str] | None) -> dict[str, Any]:
+    """The bag's topics (name -> info), only ``topics`` where given (BagError: one is missing)."""
+    info = bag_topics(bag)
+    if topics:
+        missing = [t for t in topics if t not in info]
+        if missing:
+            raise BagError(f"bag '{bag}' has no topic {missing[0]!r}; it has {', '.join(sorted(info))}")
+        info = {t: info[t] for t in topics}
+    return info
+
+
+def _clock_publisher(clock_pub: Any, Clock: type | None, stats: PlayStats) -> Callable[[int], None]:
+    """A function publishing bag time (ns) on /clock, counted in ``stats`` (no-op without a publisher)."""
+    def publish_clock(bag_ns: int) -> None:
+        if clock_pub is not None and Clock is not None:
+            from builtin_interfaces.msg import Time
+
+            sec, nsec = divmod(int(bag_ns), 1_000_000_000)
+            clock_pub.publish(Clock(clock=Time(sec=sec, nanosec=nsec)))
+            stats.clock_msgs += 1
+
+    return publish_clock
+
+
+def _play_loops(bag: Path, info: dict[str, Any], pubs: dict[str, Any], start_ns: int, rate: float, loop: bool,
+                max_loops: int | None, stop: threading.Event, stats: PlayStats, bar: Any,
+                publish_clock: Callable[[int], None], clock_on: bool, clock_hz: float) -> None:
+    """Publish the bag's messages from ``start_ns`` on schedule, once or (``loop``) until
+    stopped or ``max_loops`` passes; counts into ``stats``; /clock while waiting if ``clock_on``."""
+    while not stop.is_set():
+        t_loop0 = time.monotonic()
+        first_ns: int | None = None
+        last_ns = start_ns
+        for msg in iter_raw(bag, list(info)):
+            if msg.timestamp_ns < start_ns:
+                continue
+            if first_ns is None:  # the schedule starts with the first message read
+                first_ns = msg.timestamp_ns
+                t_loop0 = time.monotonic()
+            target = t_loop0 + (msg.timestamp_ns - first_ns) / 1e9 / rate
+            if not _sleep_until(target, stop, rate, first_ns, t_loop0, publish_clock if clock_on else None,
+                                clock_hz):
+                break
+            publish_clock(msg.timestamp_ns)
+            pubs[msg.topic].publish(msg.data)
+            if stats.first_publish_monotonic_s is None:
+                stats.first_publish_monotonic_s = time.monotonic()
+            stats.max_late_s = max(stats.max_late_s, time.monotonic() - target)
+            stats.counts[msg.topic] += 1
+            stats.wall_s = time.monotonic() - stats.first_publish_monotonic_s
+            last_ns = msg.timestamp_ns
+            if bar is not None:
+                bar.update(1)
+        else:
+            stats.loops += 1
+        if first_ns is not None:
+            stats.bag_span_s = max(stats.bag_span_s, (last_ns - first_ns) / 1e9)
+        if not loop or (max_loops is not None and stats.loops >= max_loops):
+            break
+
+
+def _drain(pubs: dict[str, Any], stop: threading.Event, settle_s: float) -> None:
+    """Before the writers go away: wait for reliable subscribers' acknowledgements, then linger."""
+    from rclpy.duration import Duration
+
+    for p in pubs.values():
+        if p.get_subscription_count() > 0:
+            p.wait_for_all_acked(Duration(seconds=2.0))
+    # Best-effort readers (sensor-data QoS) send no acknowledgements: linger so that the
+    # last samples leave this process before its writers are destroyed.
+    if not stop.is_set():
+        time.sleep(settle_s)
 
 
 def _first_messages(bag: Path, topics: list[str]) -> list[Any]:
