@@ -44,11 +44,23 @@ def _import_pyrender():
     return pyrender
 
 
-def _delete_context(gl: Any) -> None:
-    """Free an OffscreenRenderer's GL objects and its EGL context, but keep the EGL display:
-    pyrender's own delete() calls eglTerminate on the display that every context of the
-    process shares, which breaks all other live renderers (EGL_BAD_DISPLAY)."""
+# -- pyrender internals ---------------------------------------------------------------------
+def _offscreen_internals(gl: Any, op: str) -> None:
+    """The one place this backend reaches into pyrender's private attributes
+    (OffscreenRenderer._platform and ._renderer, EGLPlatform._egl_display and ._egl_context):
+    pyrender (1.0.1) has no public call for either job.
+
+    op "make_current": make the OffscreenRenderer ``gl``'s GL context current in this thread.
+    op "delete": free its GL objects and its EGL context, but keep the EGL display: pyrender's
+    own delete() calls eglTerminate on the display that every context of the process shares,
+    which breaks all other live renderers (EGL_BAD_DISPLAY).
+    """
     platform = gl._platform
+    if op == "make_current":
+        platform.make_current()
+        return
+    if op != "delete":
+        raise ValueError(f"invalid op {op!r}: expected 'make_current' or 'delete'")
     if type(platform).__name__ != "EGLPlatform":
         gl.delete()
         return
@@ -147,7 +159,7 @@ class PyrenderRenderer(RendererBase):
         self._check_thread("info")
         from OpenGL import GL
 
-        self._gl._platform.make_current()
+        _offscreen_internals(self._gl, "make_current")
         return {"backend": self.backend, "gl_vendor": GL.glGetString(GL.GL_VENDOR).decode(),
                 "gl_renderer": GL.glGetString(GL.GL_RENDERER).decode(),
                 "gl_version": GL.glGetString(GL.GL_VERSION).decode()}
@@ -190,7 +202,7 @@ class PyrenderRenderer(RendererBase):
         self._closed = True
         if self._gl is not None:
             gl, self._gl = self._gl, None
-            _delete_context(gl)
+            _offscreen_internals(gl, "delete")
 
     def __del__(self) -> None:
         # Free GL resources only from the owning thread. Collected elsewhere, leak the context
