@@ -5,7 +5,8 @@ a backend of the one interface (:class:`RendererBase`, :mod:`.base`); they sit s
 
 - ``batched`` (default, :mod:`.batched`): moderngl over headless EGL; all views of a call in
   one multi-draw per draw group into a texture array (a layer per view), level of detail per view and chunk
-  (:mod:`.lod`), map chunks culled per view by its frustum (:mod:`.chunks`), one RGBA readback.
+  (:mod:`.lod`), map chunks culled per view by its frustum (:mod:`.chunks`), planned GL-free
+  (:mod:`.plan`), GL resources in :mod:`.gl_resources` and :mod:`.glcalls`, one RGBA readback.
 - ``pyrender`` (:mod:`.pyrender_backend`): the reference, one view at a time.
 
 Mesh loading and the draw groups both backends read are in :mod:`.base` and :mod:`.meshdata`.
