@@ -13,6 +13,7 @@ Convention:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,16 @@ __all__ = [
     "look_at",
     "validate_pose",
     "validate_covariance",
+    "slerp",
+    "interpolate_pose",
+    "camera_motion",
+    "map_from_odom",
+    "skew",
+    "unit_up",
+    "rotation_about",
+    "rotation_angle",
+    "signed_angle",
+    "complete_planar_pose",
 ]
 
 # Right-multiplying a world_from_cam (OpenCV axes) by this gives world_from_cam (OpenGL axes):
@@ -391,3 +402,85 @@ def validate_covariance(cov: np.ndarray, what: str = "covariance", rtol: float =
         raise error(f"{what}: not positive definite (smallest eigenvalue {ev.min():.3g}), "
                     f"diagonal {np.diag(cov).tolist()}")
     return cov
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions (x, y, z, w), shortest path, a in [0, 1]."""
+    q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
+    d = float(np.dot(q0, q1))
+    if d < 0.0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + a * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = math.acos(min(1.0, d))
+    return (math.sin((1 - a) * th) * q0 + math.sin(a * th) * q1) / math.sin(th)
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, a: float) -> np.ndarray:
+    """(4, 4) poses -> pose at fraction ``a``: linear position, slerp rotation."""
+    q = slerp(matrix_to_quat(T0[:3, :3]), matrix_to_quat(T1[:3, :3]), a)
+    return make_pose(quat_to_matrix(q), (1 - a) * T0[:3, 3] + a * T1[:3, 3])
+
+
+def camera_motion(odom_from_base_0: np.ndarray, odom_from_base_1: np.ndarray, base_from_cam: np.ndarray) -> np.ndarray:
+    """cam0_from_cam1 = (odom_from_base_0 base_from_cam)^-1 odom_from_base_1 base_from_cam."""
+    c0 = odom_from_base_0 @ base_from_cam
+    c1 = odom_from_base_1 @ base_from_cam
+    return invert_pose(c0) @ c1
+
+
+def map_from_odom(world_from_base: np.ndarray, odom_from_base: np.ndarray) -> np.ndarray:
+    """AMCL's map->odom: world_from_odom = world_from_base(t) odom_from_base(t)^-1, both (4, 4) at
+    the same stamp t."""
+    return np.asarray(world_from_base, dtype=float) @ invert_pose(odom_from_base)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(3,) vector -> (3, 3) cross-product matrix: skew(v) @ w = v x w."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def unit_up(up: str | np.ndarray) -> np.ndarray:
+    """An up axis name (see :func:`up_vector`) or a (3,) vector -> (3,) unit vector."""
+    u = up_vector(up) if isinstance(up, str) else np.asarray(up, dtype=float)
+    return u / np.linalg.norm(u)
+
+
+def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle_rad`` about the unit ``axis`` (right hand)."""
+    return rotvec_to_matrix(np.asarray(axis, dtype=float) * float(angle_rad))
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle (rad, in [0, pi]) of a (3, 3) rotation, from its trace."""
+    return float(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))))
+
+
+def signed_angle(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> float:
+    """Angle (rad) about ``u`` from the horizontal part of ``a`` to that of ``b``."""
+    P = np.eye(3) - np.outer(u, u)
+    a, b = P @ a, P @ b
+    return math.atan2(float(u @ np.cross(a, b)), float(a @ b))
+
+
+def complete_planar_pose(world_from_base: np.ndarray, reference: np.ndarray | None,
+                         up: str | np.ndarray = "z", error: type[Exception] = ValueError) -> np.ndarray:
+    """A 2-D base pose (position and heading of its x axis; height, roll, pitch unknown) made
+    6-DoF: height along ``up`` and tilt from ``reference`` (e.g. the tracked base pose), or
+    a level base at the given height without one. (4, 4) in, (4, 4) out; raises ``error``
+    when the pose's x axis is vertical."""
+    T = np.asarray(world_from_base, dtype=float)
+    u = unit_up(up)
+    x = T[:3, 0] - (T[:3, 0] @ u) * u
+    if np.linalg.norm(x) < 1e-6:
+        raise error(f"2-D pose: its x axis {T[:3, 0].tolist()} is vertical, it has no heading")
+    if reference is None:
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(u, x), u], axis=1)
+        return make_pose(R, T[:3, 3])
+    ref = np.asarray(reference, dtype=float)
+    yaw = signed_angle(ref[:3, 0], T[:3, 0], u)
+    R = rotation_about(u, yaw) @ ref[:3, :3]
+    p = T[:3, 3] + (float(ref[:3, 3] @ u) - float(T[:3, 3] @ u)) * u
+    return make_pose(R, p)

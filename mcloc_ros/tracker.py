@@ -50,8 +50,10 @@ from typing import Any, Callable, Mapping, Protocol
 import numpy as np
 
 from . import geometry
-from .geometry import Camera, invert_pose, make_pose, matrix_to_quat, quat_to_matrix
+from .geometry import (Camera, camera_motion, complete_planar_pose, interpolate_pose, invert_pose, make_pose,
+                       rotation_about, rotation_angle, unit_up)
 from .refiner import RefineCancelled
+from .uncertainty import base_to_cam, cam_to_base, floor_covariance, is_planar, planar_covariance, position_heading_std
 
 __all__ = [
     "TrackerState",
@@ -62,18 +64,8 @@ __all__ = [
     "Tracker",
     "LocalizerLike",
     "frame_seed",
-    "interpolate_pose",
-    "slerp",
-    "camera_motion",
     "validate_pose",
     "validate_covariance",
-    "floor_covariance",
-    "cam_to_base",
-    "base_to_cam",
-    "position_heading_std",
-    "map_from_odom",
-    "is_planar",
-    "complete_planar_pose",
     "ROLES",
     "DEFAULT_TRACKING_PRESET",
     "TRACKING_BEAMS_PRESET",
@@ -90,6 +82,7 @@ DEFAULT_TRACKING_PRESET = "align"   # the tracking role's preset (TrackerConf, t
 TRACKING_BEAMS_PRESET = "tracking"  # the tracking_beams role's preset
 
 _NS = 1_000_000_000
+_up = unit_up  # the name Tracker._yaw_sweep uses
 
 
 class TrackerState(str, enum.Enum):
@@ -232,32 +225,6 @@ def frame_seed(base_seed: int, stamp_ns: int) -> int:
     return int(ss.generate_state(1)[0])
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
-    """Spherical interpolation of unit quaternions (x, y, z, w), shortest path, a in [0, 1]."""
-    q0, q1 = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
-    d = float(np.dot(q0, q1))
-    if d < 0.0:
-        q1, d = -q1, -d
-    if d > 0.9995:
-        q = q0 + a * (q1 - q0)
-        return q / np.linalg.norm(q)
-    th = math.acos(min(1.0, d))
-    return (math.sin((1 - a) * th) * q0 + math.sin(a * th) * q1) / math.sin(th)
-
-
-def interpolate_pose(T0: np.ndarray, T1: np.ndarray, a: float) -> np.ndarray:
-    """(4, 4) poses -> pose at fraction ``a``: linear position, slerp rotation."""
-    q = slerp(matrix_to_quat(T0[:3, :3]), matrix_to_quat(T1[:3, :3]), a)
-    return make_pose(quat_to_matrix(q), (1 - a) * T0[:3, 3] + a * T1[:3, 3])
-
-
-def camera_motion(odom_from_base_0: np.ndarray, odom_from_base_1: np.ndarray, base_from_cam: np.ndarray) -> np.ndarray:
-    """cam0_from_cam1 = (odom_from_base_0 base_from_cam)^-1 odom_from_base_1 base_from_cam."""
-    c0 = odom_from_base_0 @ base_from_cam
-    c1 = odom_from_base_1 @ base_from_cam
-    return invert_pose(c0) @ c1
-
-
 def validate_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
     """:func:`mcloc_ros.geometry.validate_pose` raising InputError."""
     return geometry.validate_pose(T, what, error=InputError)
@@ -266,137 +233,6 @@ def validate_pose(T: np.ndarray, what: str = "pose") -> np.ndarray:
 def validate_covariance(cov: np.ndarray, what: str = "covariance") -> np.ndarray:
     """:func:`mcloc_ros.geometry.validate_covariance` raising InputError."""
     return geometry.validate_covariance(cov, what, error=InputError)
-
-
-def floor_covariance(cov: np.ndarray, trans_std_m: float, rot_std_rad: float) -> np.ndarray:
-    """Symmetrise a (6, 6) covariance and raise it so that cov >= diag(floor^2) (Loewner order)."""
-    cov = np.asarray(cov, dtype=float)
-    cov = 0.5 * (cov + cov.T)
-    f = np.array([trans_std_m] * 3 + [rot_std_rad] * 3, dtype=float)
-    if np.any(f <= 0):
-        w, V = np.linalg.eigh(cov)
-        return (V * np.maximum(w, 1e-12)) @ V.T
-    S = cov / np.outer(f, f)
-    w, V = np.linalg.eigh(S)
-    S = (V * np.maximum(w, 1.0)) @ V.T
-    out = S * np.outer(f, f)
-    return 0.5 * (out + out.T)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _offset_jacobian(world_from_cam: np.ndarray, cam_from_x: np.ndarray) -> np.ndarray:
-    # world_from_x = world_from_cam cam_from_x. Under (dc, w) with R' = exp(w) R and c' = c + dc,
-    # the position of x moves by dc + w x (R t) = dc - [R t]x w; its rotation by the same w.
-    lever = world_from_cam[:3, :3] @ cam_from_x[:3, 3]
-    J = np.eye(6)
-    J[:3, 3:] = -_skew(lever)
-    return J
-
-
-def cam_to_base(world_from_cam: np.ndarray, cov: np.ndarray | None, base_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Camera pose and covariance -> world_from_base and its covariance (first order)."""
-    cam_from_base = invert_pose(base_from_cam)
-    T = world_from_cam @ cam_from_base
-    if cov is None:
-        return T, None
-    J = _offset_jacobian(world_from_cam, cam_from_base)
-    return T, J @ cov @ J.T
-
-
-def base_to_cam(world_from_base: np.ndarray, cov: np.ndarray | None, base_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """world_from_base and its covariance -> world_from_cam and its covariance (first order)."""
-    T = world_from_base @ base_from_cam
-    if cov is None:
-        return T, None
-    J = _offset_jacobian(world_from_base, base_from_cam)
-    return T, J @ cov @ J.T
-
-
-def position_heading_std(cov: np.ndarray, up: str = "z") -> tuple[float, float]:
-    """(6, 6) covariance -> (position std in m = sqrt(trace of the 3x3 block), heading std in
-    deg = std of the rotation about the up axis)."""
-    from .geometry import up_vector
-
-    cov = np.asarray(cov, dtype=float)
-    u = up_vector(up)
-    pos = math.sqrt(max(0.0, float(np.trace(cov[:3, :3]))))
-    head = math.sqrt(max(0.0, float(u @ cov[3:, 3:] @ u)))
-    return pos, math.degrees(head)
-
-
-def map_from_odom(world_from_base: np.ndarray, odom_from_base: np.ndarray) -> np.ndarray:
-    """AMCL's map->odom: world_from_odom = world_from_base(t) odom_from_base(t)^-1, both (4, 4) at
-    the same stamp t."""
-    return np.asarray(world_from_base, dtype=float) @ invert_pose(odom_from_base)
-
-
-def _up(up: str | np.ndarray) -> np.ndarray:
-    from .geometry import up_vector
-
-    u = up_vector(up) if isinstance(up, str) else np.asarray(up, dtype=float)
-    return u / np.linalg.norm(u)
-
-
-def rotation_about(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle_rad`` about the unit ``axis`` (right hand)."""
-    return geometry.rotvec_to_matrix(np.asarray(axis, dtype=float) * float(angle_rad))
-
-
-def is_planar(cov: np.ndarray | None, var_max: float, up: str | np.ndarray = "z") -> bool:
-    """True for a 2-D pose covariance (6, 6): the variance along ``up`` and the rotation
-    variances about the horizontal axes are all <= ``var_max`` (m^2, rad^2), as in rviz's
-    "2D Pose Estimate" (zero z, roll and pitch variance)."""
-    if cov is None:
-        return False
-    C = np.asarray(cov, dtype=float)
-    u = _up(up)
-    P = np.eye(3) - np.outer(u, u)
-    tilt = np.linalg.eigvalsh(P @ C[3:, 3:] @ P)[-1]  # largest rotation variance about a horizontal axis
-    return bool(u @ C[:3, :3] @ u <= var_max and tilt <= var_max)
-
-
-def _signed_angle(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> float:
-    """Angle (rad) about ``u`` from the horizontal part of ``a`` to that of ``b``."""
-    P = np.eye(3) - np.outer(u, u)
-    a, b = P @ a, P @ b
-    return math.atan2(float(u @ np.cross(a, b)), float(a @ b))
-
-
-def complete_planar_pose(world_from_base: np.ndarray, reference: np.ndarray | None,
-                         up: str | np.ndarray = "z") -> np.ndarray:
-    """A 2-D base pose (position and heading of its x axis; height, roll, pitch unknown) made
-    6-DoF: height along ``up`` and tilt from ``reference`` (e.g. the tracked base pose), or
-    a level base at the given height without one. (4, 4) in, (4, 4) out."""
-    T = np.asarray(world_from_base, dtype=float)
-    u = _up(up)
-    x = T[:3, 0] - (T[:3, 0] @ u) * u
-    if np.linalg.norm(x) < 1e-6:
-        raise InputError(f"2-D pose: its x axis {T[:3, 0].tolist()} is vertical, it has no heading")
-    if reference is None:
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(u, x), u], axis=1)
-        return make_pose(R, T[:3, 3])
-    ref = np.asarray(reference, dtype=float)
-    yaw = _signed_angle(ref[:3, 0], T[:3, 0], u)
-    R = rotation_about(u, yaw) @ ref[:3, :3]
-    p = T[:3, 3] + (float(ref[:3, 3] @ u) - float(T[:3, 3] @ u)) * u
-    return make_pose(R, p)
-
-
-def planar_covariance(cov: np.ndarray, yaw_var: float, up: str | np.ndarray = "z",
-                      height_std_m: float = 0.05, tilt_std_rad: float = math.radians(1.0)) -> np.ndarray:
-    """(6, 6) covariance of a completed 2-D pose: the horizontal position block of ``cov``,
-    ``yaw_var`` (rad^2) about ``up``, small height and tilt variances."""
-    C = np.asarray(cov, dtype=float)
-    u = _up(up)
-    P = np.eye(3) - np.outer(u, u)
-    out = np.zeros((6, 6))
-    out[:3, :3] = P @ C[:3, :3] @ P + height_std_m ** 2 * np.outer(u, u)
-    out[3:, 3:] = tilt_std_rad ** 2 * P + float(yaw_var) * np.outer(u, u)
-    return 0.5 * (out + out.T)
 
 
 def _as_conf(conf: Any) -> Any:
@@ -442,6 +278,23 @@ class _Request:
 
 
 @dataclass
+class _Plan:
+    """How one frame is refined, decided under the lock: the conf and extrinsic of that moment,
+    the requests it answers, its prior_pose, the start (world_from_cam, covariance) and role."""
+
+    conf: TrackerConf
+    base_from_cam: np.ndarray                       # (4, 4)
+    rids: tuple[int, ...]
+    prior: tuple[np.ndarray, np.ndarray | None] | None
+    init: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    preset: str | None = None                       # the role: "tracking" or "standalone"
+    source: str | None = None
+    sweep: tuple[np.ndarray, np.ndarray] | None = None   # a 2-D pose's (world_from_base, cov): yaw search first
+    beams_conf: Any = None  # a preset name or conf that replaces the role's conf for this frame
+
+
+@dataclass
 class TrackerStats:
     """Counters for diagnostics."""
 
@@ -467,10 +320,6 @@ class TrackerStats:
 
 def _reason_key(reason: str) -> str:
     return reason.split(":", 1)[0].strip()
-
-
-def _rotation_angle(R: np.ndarray) -> float:
-    return float(math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))))
 
 
 class Tracker:
@@ -758,7 +607,7 @@ class Tracker:
             d = self._last_good[1][:3, :3] @ motion[:3, 3]  # the move in the world frame
             P_up = np.outer(u, u)
             cov_t = ratio ** 2 * (float(d @ d) * (np.eye(3) - P_up) + float(d @ u) ** 2 * P_up)
-            s_r = ratio * _rotation_angle(motion[:3, :3])
+            s_r = ratio * rotation_angle(motion[:3, :3])
             cov[:3, :3] += cov_t
             cov[3:, 3:] += s_r ** 2 * np.eye(3)
         return 0.5 * (cov + cov.T)
@@ -786,7 +635,7 @@ class Tracker:
         if o0 is None or o1 is None:
             return None
         rel = invert_pose(o0) @ o1
-        return float(np.linalg.norm(rel[:3, 3])), _rotation_angle(rel[:3, :3])
+        return float(np.linalg.norm(rel[:3, 3])), rotation_angle(rel[:3, :3])
 
     def _prior_distance(self, prior: tuple[np.ndarray, np.ndarray | None], stamp_ns: int) -> float:
         """Squared Mahalanobis distance of the propagated track from a prior (its covariance
@@ -814,8 +663,8 @@ class Tracker:
         if req.planar:
             B = c.base_from_cam_matrix()
             ref = None if self._last_good is None else self._last_good[1] @ invert_pose(B)
-            T = complete_planar_pose(T, ref, c.up_axis)
-            u = _up(c.up_axis)
+            T = complete_planar_pose(T, ref, c.up_axis, error=InputError)
+            u = unit_up(c.up_axis)
             yaw_var = float(u @ cov[3:, 3:] @ u) if cov is not None else 0.0
             if yaw_var <= c.planar_var_max:
                 yaw_var = math.radians(c.planar_yaw_std_deg) ** 2
@@ -882,95 +731,125 @@ class Tracker:
         """Localize one (H, W, 3) uint8 RGB image taken at ``stamp_ns`` with ``camera``."""
         stamp_ns = int(stamp_ns)
         with self._lock:
-            self.stats.frames_in += 1
-            if self._disabled_reason:
-                return self._skip(stamp_ns, self._disabled_reason)
-            self._note_stamp("image", stamp_ns)
-            if self._last_stamp is not None and stamp_ns <= self._last_stamp:
-                return self._skip(stamp_ns, f"stamp went backwards: {stamp_ns} ns is not after the last frame "
-                                            f"{self._last_stamp} ns")
-            img = np.asarray(image)
-            if img.dtype != np.uint8 or img.shape != (camera.height, camera.width, 3):
-                return self._skip(stamp_ns, f"image size mismatch: image {img.shape} {img.dtype}, camera "
-                                            f"{camera.width}x{camera.height}")
-            self._last_stamp = stamp_ns
-            if self.localizer is None:
-                return self._skip(stamp_ns, "no localizer")
-            requests, self._requests = self._requests, []
-            rids = tuple(r.rid for r in requests)
-            c = self.conf
-            B = c.base_from_cam_matrix()
-            prior = self._nearest_prior(stamp_ns)
-            init = cov = None
-            preset = source = None
-            sweep: tuple[np.ndarray, np.ndarray] | None = None
-            beams_conf: Any = None  # a preset name or conf that replaces the role's conf for this frame
-            req = requests[-1] if requests else None
-            if req is not None and req.world_from_base is not None:
-                try:
-                    Tb, cov_b, note = self._request_pose(req, stamp_ns)
-                except InputError as err:
-                    self.stats.rejected_inputs[req.source] += 1
-                    return self._skip(stamp_ns, f"{req.source} rejected: {err}", rids)
-                preset, source = "standalone", req.source + (f" ({note})" if note else "")
-                if req.planar and c.yaw_search_step_deg > 0 and cov_b is not None:
-                    sweep = (Tb, cov_b)
-                init, cov = base_to_cam(Tb, cov_b, B)
-            elif prior is not None and (req is not None or self._state != TrackerState.TRACKING or c.tracking_uses_priors):
-                init, cov, preset, source = prior[0], prior[1], "standalone", "prior_pose"
-            elif prior is not None and (d2 := self._prior_distance(prior, stamp_ns)) > c.prior_gate_chi2:
-                self.stats.priors_disagreeing += 1
-                init, cov, preset, source = prior[0], prior[1], "standalone", f"prior_pose (disagrees: d2 {d2:.1f})"
-            else:
-                if prior is not None:
-                    self.stats.priors_agreeing += 1
-                prop = self._predicted(stamp_ns)
-                if prop is not None and req is not None:
-                    init, cov, preset, source = prop[0], None, "standalone", f"relocalize ({prop[1]})"
-                elif prop is not None and self._state == TrackerState.TRACKING:
-                    moved = self._motion_since_refinement(stamp_ns) if prop[1] == "odometry" else None
-                    if moved is not None and moved[0] <= c.update_min_d and moved[1] <= c.update_min_a \
-                            and (c.update_min_d > 0 or c.update_min_a > 0):
-                        self.stats.propagated += 1
-                        return FrameOutcome(stamp_ns, "propagated",
-                                            f"moved {moved[0]:.3f} m / {moved[1]:.3f} rad since the last refinement "
-                                            f"(update_min_d {c.update_min_d:g} m, update_min_a {c.update_min_a:g} rad)",
-                                            self.state, None, "odometry", None, prop[0], self._last_good[2].copy(),
-                                            0.0, rids)
-                    init, cov, preset, source = prop[0], self.tracking_start_cov(prop[2], prop[1]), "tracking", prop[1]
-                    if prop[1] != "odometry" and _as_conf(self._conf_for("tracking")).optimizer == "align":
-                        # Gauss-Newton's basin is an odometry start's: from a constant-velocity or
-                        # last-pose prediction (decimetres off) it settled in wrong minima flagged
-                        # converged on a real bag (docs/RESULTS.md). Such frames search with beams
-                        # (the tracking_beams role: the tracking preset and its tracking_beams.* keys).
-                        beams_conf = self._conf_for("tracking_beams")
-                        source = f"{prop[1]}; the tracking preset's beams (align needs odometry)"
-                elif prop is not None and self._state == TrackerState.LOST and c.auto_relocalize:
-                    init, cov, preset, source = prop[0], self._lost_cov(), "standalone", f"auto relocalize ({prop[1]})"
-            if init is None:
-                if self._state == TrackerState.LOST and not c.auto_relocalize:
-                    return self._skip(stamp_ns, "no prior: lost, waiting for prior_pose or initialpose", rids)
-                return self._skip(stamp_ns, "no prior", rids)
-            self._running = preset
+            img = self._admit(stamp_ns, image, camera)
+            if isinstance(img, FrameOutcome):
+                return img
+            plan = self._plan(stamp_ns)
+            if isinstance(plan, FrameOutcome):
+                return plan
+            self._running = plan.preset
+        return self._run(stamp_ns, img, camera, plan)
+
+    def _admit(self, stamp_ns: int, image: np.ndarray, camera: Camera) -> np.ndarray | FrameOutcome:
+        """Count a frame and check it (under the lock): its image as an array, or the skip."""
+        self.stats.frames_in += 1
+        if self._disabled_reason:
+            return self._skip(stamp_ns, self._disabled_reason)
+        self._note_stamp("image", stamp_ns)
+        if self._last_stamp is not None and stamp_ns <= self._last_stamp:
+            return self._skip(stamp_ns, f"stamp went backwards: {stamp_ns} ns is not after the last frame "
+                                        f"{self._last_stamp} ns")
+        img = np.asarray(image)
+        if img.dtype != np.uint8 or img.shape != (camera.height, camera.width, 3):
+            return self._skip(stamp_ns, f"image size mismatch: image {img.shape} {img.dtype}, camera "
+                                        f"{camera.width}x{camera.height}")
+        self._last_stamp = stamp_ns
+        if self.localizer is None:
+            return self._skip(stamp_ns, "no localizer")
+        return img
+
+    def _plan(self, stamp_ns: int) -> _Plan | FrameOutcome:
+        """Which prior the frame gets (under the lock; see the module docstring), or the skip
+        (or the propagated pose of the motion gate). Takes the pending requests."""
+        requests, self._requests = self._requests, []
+        c = self.conf
+        prior = self._nearest_prior(stamp_ns)
+        plan = _Plan(c, c.base_from_cam_matrix(), tuple(r.rid for r in requests), prior)
+        req = requests[-1] if requests else None
+        if req is not None and req.world_from_base is not None:
+            try:
+                Tb, cov_b, note = self._request_pose(req, stamp_ns)
+            except InputError as err:
+                self.stats.rejected_inputs[req.source] += 1
+                return self._skip(stamp_ns, f"{req.source} rejected: {err}", plan.rids)
+            plan.preset, plan.source = "standalone", req.source + (f" ({note})" if note else "")
+            if req.planar and c.yaw_search_step_deg > 0 and cov_b is not None:
+                plan.sweep = (Tb, cov_b)
+            plan.init, plan.cov = base_to_cam(Tb, cov_b, plan.base_from_cam)
+        elif prior is not None and (req is not None or self._state != TrackerState.TRACKING or c.tracking_uses_priors):
+            plan.init, plan.cov, plan.preset, plan.source = prior[0], prior[1], "standalone", "prior_pose"
+        elif prior is not None and (d2 := self._prior_distance(prior, stamp_ns)) > c.prior_gate_chi2:
+            self.stats.priors_disagreeing += 1
+            plan.init, plan.cov, plan.preset, plan.source = (prior[0], prior[1], "standalone",
+                                                             f"prior_pose (disagrees: d2 {d2:.1f})")
+        else:
+            if prior is not None:
+                self.stats.priors_agreeing += 1
+            propagated = self._plan_from_track(stamp_ns, req is not None, plan)
+            if propagated is not None:
+                return propagated
+        if plan.init is None:
+            if self._state == TrackerState.LOST and not c.auto_relocalize:
+                return self._skip(stamp_ns, "no prior: lost, waiting for prior_pose or initialpose", plan.rids)
+            return self._skip(stamp_ns, "no prior", plan.rids)
+        return plan
+
+    def _plan_from_track(self, stamp_ns: int, requested: bool, plan: _Plan) -> FrameOutcome | None:
+        """Fill ``plan`` from the last pose moved on to ``stamp_ns`` (a relocalization request
+        without a pose, tracking, or the auto relocalization when lost); the propagated outcome
+        where the motion gate holds the frame back, else None."""
+        c = plan.conf
+        prop = self._predicted(stamp_ns)
+        if prop is not None and requested:
+            plan.init, plan.cov, plan.preset, plan.source = prop[0], None, "standalone", f"relocalize ({prop[1]})"
+        elif prop is not None and self._state == TrackerState.TRACKING:
+            moved = self._motion_since_refinement(stamp_ns) if prop[1] == "odometry" else None
+            if moved is not None and moved[0] <= c.update_min_d and moved[1] <= c.update_min_a \
+                    and (c.update_min_d > 0 or c.update_min_a > 0):
+                self.stats.propagated += 1
+                return FrameOutcome(stamp_ns, "propagated",
+                                    f"moved {moved[0]:.3f} m / {moved[1]:.3f} rad since the last refinement "
+                                    f"(update_min_d {c.update_min_d:g} m, update_min_a {c.update_min_a:g} rad)",
+                                    self.state, None, "odometry", None, prop[0], self._last_good[2].copy(),
+                                    0.0, plan.rids)
+            plan.init, plan.cov, plan.preset, plan.source = (prop[0], self.tracking_start_cov(prop[2], prop[1]),
+                                                             "tracking", prop[1])
+            if prop[1] != "odometry" and _as_conf(self._conf_for("tracking")).optimizer == "align":
+                # Gauss-Newton's basin is an odometry start's: from a constant-velocity or
+                # last-pose prediction (decimetres off) it settled in wrong minima flagged
+                # converged on a real bag (docs/RESULTS.md). Such frames search with beams
+                # (the tracking_beams role: the tracking preset and its tracking_beams.* keys).
+                plan.beams_conf = self._conf_for("tracking_beams")
+                plan.source = f"{prop[1]}; the tracking preset's beams (align needs odometry)"
+        elif prop is not None and self._state == TrackerState.LOST and c.auto_relocalize:
+            plan.init, plan.cov, plan.preset, plan.source = (prop[0], self._lost_cov(), "standalone",
+                                                             f"auto relocalize ({prop[1]})")
+        return None
+
+    def _run(self, stamp_ns: int, img: np.ndarray, camera: Camera, plan: _Plan) -> FrameOutcome:
+        """Refine a planned frame outside the lock: the yaw search of a 2-D pose first; a
+        tracking refinement that fails on a frame with a prior_pose is retried around it."""
+        c, prior = plan.conf, plan.prior
+        init, cov, preset, source = plan.init, plan.cov, plan.preset, plan.source
         seed = frame_seed(c.seed, stamp_ns)
         t0 = self._clock()
         res, err = None, None
-        if sweep is not None:
+        if plan.sweep is not None:
             try:
-                Tb, cov_b, note = self._yaw_sweep(img, camera, sweep[0], sweep[1], self._conf_for("standalone"))
-                init, cov = base_to_cam(Tb, cov_b, B)
+                Tb, cov_b, note = self._yaw_sweep(img, camera, plan.sweep[0], plan.sweep[1], self._conf_for("standalone"))
+                init, cov = base_to_cam(Tb, cov_b, plan.base_from_cam)
                 source = f"{source}; {note}"
             except Exception as e:  # noqa: BLE001 - reported, the caller keeps running
                 err = e
         if err is None:
-            res, err = self._refine(img, camera, init, preset, seed, cov, beams_conf)
+            res, err = self._refine(img, camera, init, preset, seed, cov, plan.beams_conf)
         secs = self._clock() - t0
         # A tracking refinement that fails (not an error) on a frame that has its own prior_pose:
         # the frame is not given up, the standalone preset runs around that prior at once.
         retry = preset == "tracking" and prior is not None and c.retry_with_prior and err is None
         with self._lock:
             self._running = None
-            out = self._judge(stamp_ns, res, err, preset, source, secs, rids, count_failure=not retry)
+            out = self._judge(stamp_ns, res, err, preset, source, secs, plan.rids, count_failure=not retry)
             if out.status != "failed" or not retry:
                 return out
             self.stats.tracking_retries += 1
@@ -980,7 +859,7 @@ class Tracker:
         secs = self._clock() - t0
         with self._lock:
             self._running = None
-            return self._judge(stamp_ns, res, err, "standalone", f"prior_pose (tracking failed: {why})", secs, rids)
+            return self._judge(stamp_ns, res, err, "standalone", f"prior_pose (tracking failed: {why})", secs, plan.rids)
 
     def _refine(self, img: np.ndarray, camera: Camera, init: np.ndarray, role: str, seed: int,
                 cov: np.ndarray | None, conf: Any = None) -> tuple[Any, Exception | None]:

@@ -13,9 +13,15 @@ scenes (RESULTS.md); a floor for the map's own accuracy is added by the refiner.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["image_motion_information", "image_noise_covariance", "pixel_jacobians"]
+from .geometry import invert_pose, skew, unit_up, up_vector
+
+__all__ = ["image_motion_information", "image_noise_covariance", "pixel_jacobians", "floor_covariance",
+           "offset_jacobian", "cam_to_base", "base_to_cam", "position_heading_std", "is_planar",
+           "planar_covariance"]
 
 
 def pixel_jacobians(world_from_cam: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray,
@@ -71,3 +77,86 @@ def image_noise_covariance(M: np.ndarray, sigma_px: float, max_cov: np.ndarray) 
     var = np.minimum(var, cap)
     cov = (V * var) @ V.T
     return 0.5 * (cov + cov.T)
+
+
+# --------------------------------------------------------------------------- pose covariances
+# (6, 6) covariances over (x, y, z, rot_x, rot_y, rot_z), m^2 / rad^2, rotations about the fixed
+# world axes (the ROS convention, see :func:`mcloc_ros.geometry.pose_residuals`).
+def floor_covariance(cov: np.ndarray, trans_std_m: float, rot_std_rad: float) -> np.ndarray:
+    """Symmetrise a (6, 6) covariance and raise it so that cov >= diag(floor^2) (Loewner order)."""
+    cov = np.asarray(cov, dtype=float)
+    cov = 0.5 * (cov + cov.T)
+    f = np.array([trans_std_m] * 3 + [rot_std_rad] * 3, dtype=float)
+    if np.any(f <= 0):
+        w, V = np.linalg.eigh(cov)
+        return (V * np.maximum(w, 1e-12)) @ V.T
+    S = cov / np.outer(f, f)
+    w, V = np.linalg.eigh(S)
+    S = (V * np.maximum(w, 1.0)) @ V.T
+    out = S * np.outer(f, f)
+    return 0.5 * (out + out.T)
+
+
+def offset_jacobian(world_from_cam: np.ndarray, cam_from_x: np.ndarray) -> np.ndarray:
+    """(6, 6) Jacobian of world_from_x = world_from_cam cam_from_x's residual by world_from_cam's."""
+    # world_from_x = world_from_cam cam_from_x. Under (dc, w) with R' = exp(w) R and c' = c + dc,
+    # the position of x moves by dc + w x (R t) = dc - [R t]x w; its rotation by the same w.
+    lever = world_from_cam[:3, :3] @ cam_from_x[:3, 3]
+    J = np.eye(6)
+    J[:3, 3:] = -skew(lever)
+    return J
+
+
+def cam_to_base(world_from_cam: np.ndarray, cov: np.ndarray | None, base_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Camera pose and covariance -> world_from_base and its covariance (first order)."""
+    cam_from_base = invert_pose(base_from_cam)
+    T = world_from_cam @ cam_from_base
+    if cov is None:
+        return T, None
+    J = offset_jacobian(world_from_cam, cam_from_base)
+    return T, J @ cov @ J.T
+
+
+def base_to_cam(world_from_base: np.ndarray, cov: np.ndarray | None, base_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """world_from_base and its covariance -> world_from_cam and its covariance (first order)."""
+    T = world_from_base @ base_from_cam
+    if cov is None:
+        return T, None
+    J = offset_jacobian(world_from_base, base_from_cam)
+    return T, J @ cov @ J.T
+
+
+def position_heading_std(cov: np.ndarray, up: str = "z") -> tuple[float, float]:
+    """(6, 6) covariance -> (position std in m = sqrt(trace of the 3x3 block), heading std in
+    deg = std of the rotation about the up axis)."""
+    cov = np.asarray(cov, dtype=float)
+    u = up_vector(up)
+    pos = math.sqrt(max(0.0, float(np.trace(cov[:3, :3]))))
+    head = math.sqrt(max(0.0, float(u @ cov[3:, 3:] @ u)))
+    return pos, math.degrees(head)
+
+
+def is_planar(cov: np.ndarray | None, var_max: float, up: str | np.ndarray = "z") -> bool:
+    """True for a 2-D pose covariance (6, 6): the variance along ``up`` and the rotation
+    variances about the horizontal axes are all <= ``var_max`` (m^2, rad^2), as in rviz's
+    "2D Pose Estimate" (zero z, roll and pitch variance)."""
+    if cov is None:
+        return False
+    C = np.asarray(cov, dtype=float)
+    u = unit_up(up)
+    P = np.eye(3) - np.outer(u, u)
+    tilt = np.linalg.eigvalsh(P @ C[3:, 3:] @ P)[-1]  # largest rotation variance about a horizontal axis
+    return bool(u @ C[:3, :3] @ u <= var_max and tilt <= var_max)
+
+
+def planar_covariance(cov: np.ndarray, yaw_var: float, up: str | np.ndarray = "z",
+                      height_std_m: float = 0.05, tilt_std_rad: float = math.radians(1.0)) -> np.ndarray:
+    """(6, 6) covariance of a completed 2-D pose: the horizontal position block of ``cov``,
+    ``yaw_var`` (rad^2) about ``up``, small height and tilt variances."""
+    C = np.asarray(cov, dtype=float)
+    u = unit_up(up)
+    P = np.eye(3) - np.outer(u, u)
+    out = np.zeros((6, 6))
+    out[:3, :3] = P @ C[:3, :3] @ P + height_std_m ** 2 * np.outer(u, u)
+    out[3:, 3:] = tilt_std_rad ** 2 * P + float(yaw_var) * np.outer(u, u)
+    return 0.5 * (out + out.T)

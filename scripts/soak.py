@@ -110,7 +110,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
 
     def base_at(t_s: float) -> np.ndarray:
         """Base pose at time t (s since start): interpolated along the looping path."""
-        from mcloc_ros.tracker import interpolate_pose
+        from mcloc_ros.geometry import interpolate_pose
 
         x = t_s * image_hz
         i = int(math.floor(x))

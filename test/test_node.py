@@ -90,7 +90,7 @@ def world(tmp_path_factory):
     from mcloc_ros.bagio import BagFrame, PoseStamp, Sequence, write_sequence
     from mcloc_ros.geometry import Camera, invert_pose, make_pose, pose_errors, rotvec_to_matrix
     from mcloc_ros.render import Renderer
-    from mcloc_ros.tracker import cam_to_base
+    from mcloc_ros.uncertainty import cam_to_base
 
     d = tmp_path_factory.mktemp("node")
     scene = scenes.build_scene("street", seed=0)
@@ -618,7 +618,7 @@ def test_relocalize_answers_at_once(world, running):
     from std_srvs.srv import Trigger
 
     from mcloc_ros.geometry import invert_pose, make_pose, pose_errors
-    from mcloc_ros.tracker import cam_to_base
+    from mcloc_ros.uncertainty import cam_to_base
 
     node, probe = running
     cam, jump, rgb = world["cam"], world["jump"], world["rgb_jump"]

@@ -6,10 +6,11 @@ import threading
 import numpy as np
 import pytest
 
-from mcloc_ros.geometry import (invert_pose, make_pose, pose_errors, pose_residuals, rotvec_to_matrix)
-from mcloc_ros.tracker import (InputError, Tracker, TrackerConf, TrackerState, base_to_cam, build_refiner_confs,
-                               cam_to_base, camera_motion, floor_covariance, frame_seed, interpolate_pose,
-                               position_heading_std, slerp, validate_covariance, validate_pose)
+from mcloc_ros.geometry import (camera_motion, interpolate_pose, invert_pose, make_pose, pose_errors, pose_residuals,
+                                rotvec_to_matrix, slerp)
+from mcloc_ros.tracker import (InputError, Tracker, TrackerConf, TrackerState, build_refiner_confs, frame_seed,
+                               validate_covariance, validate_pose)
+from mcloc_ros.uncertainty import base_to_cam, cam_to_base, floor_covariance, position_heading_std
 
 # Camera mounted on a robot base (x forward, y left, z up), looking forward: optical z = base x,
 # optical x = -base y, optical y = -base z.
@@ -386,7 +387,7 @@ def test_map_from_odom_is_amcls():
     # The robot is at (2, 1) heading 90 deg in map; odometry believes it is at (1, 0) heading 0.
     map_from_base = make_pose(_rz(90), [2.0, 1.0, 0.0])
     odom_from_base = make_pose(np.eye(3), [1.0, 0.0, 0.0])
-    from mcloc_ros.tracker import map_from_odom
+    from mcloc_ros.geometry import map_from_odom
 
     M = map_from_odom(map_from_base, odom_from_base)
     # odom's origin lies 1 m behind the robot along its heading: at (2, 0) in map, rotated 90 deg.
@@ -395,7 +396,8 @@ def test_map_from_odom_is_amcls():
 
 
 def test_planar_detection_and_completion():
-    from mcloc_ros.tracker import complete_planar_pose, is_planar, planar_covariance
+    from mcloc_ros.geometry import complete_planar_pose
+    from mcloc_ros.uncertainty import is_planar, planar_covariance
 
     rviz = np.zeros((6, 6))
     rviz[0, 0] = rviz[1, 1] = 0.25

@@ -60,13 +60,13 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_srvs.srv import Trigger
 
 from ..features import FeatureError
-from ..geometry import invert_pose, make_pose, pose_from_pq, pose_to_pq
+from ..geometry import invert_pose, make_pose, map_from_odom, pose_from_pq, pose_to_pq, rotation_about, unit_up
 from ..presets import ConfError
 from ..refiner import Localizer
 from ..render import MeshLoadError, RendererError, load_mesh
-from ..tracker import (DEFAULT_TRACKING_PRESET, FrameOutcome, InputError, Tracker, TrackerState, base_to_cam,
-                       build_refiner_confs, cam_to_base, floor_covariance, is_planar, map_from_odom, rotation_about,
+from ..tracker import (DEFAULT_TRACKING_PRESET, FrameOutcome, InputError, Tracker, TrackerState, build_refiner_confs,
                        validate_covariance, validate_pose)
+from ..uncertainty import base_to_cam, cam_to_base, floor_covariance, is_planar
 from . import conversions as cv
 from . import parameters as prm
 from .frames import Tf
@@ -578,9 +578,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._start_pose_applied = True
         p = self._p
         if p["set_initial_pose"]:
-            from ..tracker import _up
-
-            u = _up(p["up_axis"])
+            u = unit_up(p["up_axis"])
             T = make_pose(rotation_about(u, p["initial_pose.yaw"]),
                           [p["initial_pose.x"], p["initial_pose.y"], p["initial_pose.z"]])
             cov = np.zeros((6, 6))
