@@ -20,18 +20,9 @@ N = 8
 
 
 @pytest.fixture(scope="module")
-def street(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from mcloc_ros.scenes import make_scene
-
-    d = tmp_path_factory.mktemp("street")
-    make_scene("street", d, n_queries=8, width=160, height=120)
-    return d
-
-
-@pytest.fixture(scope="module")
-def street_bag(street: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, make_bag.MakeBagReport]:
+def street_bag(street_scene: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, make_bag.MakeBagReport]:
     out = tmp_path_factory.mktemp("bags") / "street"
-    rep = make_bag.main(street, out, frames=N, rate_hz=RATE, speed_mps=SPEED, prior_period_s=0.6,
+    rep = make_bag.main(street_scene, out, frames=N, rate_hz=RATE, speed_mps=SPEED, prior_period_s=0.6,
                         domain_shift=0.0, progress=False)
     return out, rep
 
@@ -77,23 +68,23 @@ def test_ground_truth_speed_and_height(street_bag: tuple[Path, make_bag.MakeBagR
     assert np.abs(T[:, 2, 0]).max() < 1e-9
 
 
-def test_images_are_renders_at_ground_truth(street: Path, street_bag: tuple[Path, make_bag.MakeBagReport],
+def test_images_are_renders_at_ground_truth(street_scene: Path, street_bag: tuple[Path, make_bag.MakeBagReport],
                                             tmp_path: Path) -> None:
     from mcloc_ros.render import Renderer
 
     seq = bagio.read_sequence(street_bag[0])
     _, T = seq.gt_arrays()
-    with Renderer(street / "mesh.glb") as r:
+    with Renderer(street_scene / "mesh.glb") as r:
         ref = r.render(invert_pose(T), seq.frames[0].camera).rgb
         off = r.render(invert_pose(T @ _shift_x(0.5)), seq.frames[0].camera).rgb
     got = np.stack([f.rgb for f in seq.frames])
     np.testing.assert_array_equal(got, ref)  # domain shift off: exactly the render at the truth
     assert np.abs(got.astype(int) - off).mean() > 5  # and not a render elsewhere
     # With the default domain shift the images differ from the renders but stay close to them.
-    rep = make_bag.main(street, tmp_path / "shifted", frames=3, rate_hz=RATE, speed_mps=SPEED, progress=False,
+    rep = make_bag.main(street_scene, tmp_path / "shifted", frames=3, rate_hz=RATE, speed_mps=SPEED, progress=False,
                         image_format="png", storage="sqlite3")
     sh = bagio.read_sequence(rep.path)
-    with Renderer(street / "mesh.glb") as r:
+    with Renderer(street_scene / "mesh.glb") as r:
         ref = r.render(invert_pose(sh.gt_arrays()[1]), sh.frames[0].camera).rgb
     for f, rr in zip(sh.frames, ref):
         a, b = f.rgb.astype(float).ravel(), rr.astype(float).ravel()
@@ -157,11 +148,11 @@ def test_room_loop_stays_inside_the_query_region(tmp_path: Path) -> None:
     assert abs(yaw[-1] - yaw[0]) > 2 * np.pi
 
 
-def test_cli_and_errors(street: Path, tmp_path: Path) -> None:
+def test_cli_and_errors(street_scene: Path, tmp_path: Path) -> None:
     from mcloc_ros.cli import main as cli
 
     out = tmp_path / "cli_bag"
-    args = ["make-bag", "--scene", str(street), "--out", str(out), "--frames", "3", "--width", "80",
+    args = ["make-bag", "--scene", str(street_scene), "--out", str(out), "--frames", "3", "--width", "80",
             "--storage", "sqlite3", "--image-format", "jpeg", "--odom-drift", "0"]
     assert cli(args) == 0
     seq = bagio.read_sequence(out)
@@ -176,6 +167,6 @@ def test_cli_and_errors(street: Path, tmp_path: Path) -> None:
     with pytest.raises(make_bag.MakeBagError, match="mesh.glb"):
         make_bag.main(tmp_path, tmp_path / "x", progress=False)
     with pytest.raises(make_bag.MakeBagError, match="rate_hz"):
-        make_bag.main(street, tmp_path / "x", rate_hz=0.0, progress=False)
+        make_bag.main(street_scene, tmp_path / "x", rate_hz=0.0, progress=False)
     with pytest.raises(bagio.BagError, match="exists"):
-        make_bag.main(street, out, frames=2, progress=False)
+        make_bag.main(street_scene, out, frames=2, progress=False)

@@ -22,26 +22,15 @@ TINY = [
 
 
 @pytest.fixture(scope="module")
-def bag(tmp_path_factory):
-    """Street mesh and a 4-frame bag (160x120, 5 Hz): exact odometry of the camera, one prior
-    0.3 m / 3 deg off on the first frame, ground truth."""
-    from mcloc_ros import scenes
+def bag(tmp_path_factory, street_walk):
+    """Street mesh and a 4-frame bag (160x120, 5 Hz) of the street walk from seed 1: exact
+    odometry of the camera, one prior 0.3 m / 3 deg off on the first frame, ground truth."""
     from mcloc_ros.bagio import BagFrame, PoseStamp, Sequence, write_sequence
-    from mcloc_ros.geometry import Camera, invert_pose, make_pose, rotvec_to_matrix
-    from mcloc_ros.render import Renderer
+    from mcloc_ros.geometry import make_pose, rotvec_to_matrix
 
     d = tmp_path_factory.mktemp("refine_bag")
-    scene = scenes.build_scene("street", seed=0)
-    mesh = d / "street.glb"
-    scene.export(mesh)
-    start = scenes.sample_camera_poses("street", 1, np.random.default_rng(1))[0]
-    fwd = start[:3, 2].copy()
-    fwd[2] = 0.0
-    fwd /= np.linalg.norm(fwd)
-    poses = np.stack([make_pose(start[:3, :3], start[:3, 3] + 0.2 * i * fwd) for i in range(N)])
-    cam = Camera(100.0, 100.0, 79.5, 59.5, 160, 120)
-    with Renderer(scene) as r:
-        rgb = r.render(invert_pose(poses), cam).rgb
+    walk = street_walk(1, N)
+    mesh, poses, rgb, cam = walk.mesh, walk.poses, walk.rgb, walk.camera
     stamps = [5_000_000_000 + 200_000_000 * i for i in range(N)]
     prior = make_pose(rotvec_to_matrix(np.array([0.0, 0.0, math.radians(3.0)])) @ poses[0][:3, :3],
                       poses[0][:3, 3] + [0.2, -0.22, 0.0])
