@@ -36,7 +36,8 @@ from mcloc_ros.geometry import invert_pose, pose_errors
 from mcloc_ros.metrics import recall
 from mcloc_ros.presets import get_preset
 from mcloc_ros.queries import load_image, load_queries
-from mcloc_ros.refiner import Localizer, resize_image
+from mcloc_ros.features import resize_image
+from mcloc_ros.refiner import Localizer
 
 
 def _solved(conf, si: int) -> bool:

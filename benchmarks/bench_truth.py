@@ -81,17 +81,10 @@ def result_row(name: str, start: np.ndarray, gt: np.ndarray, res, secs: float) -
 
 def diagnose(loc: Localizer, image, camera, found, gt, conf) -> dict:
     """Score of the true and the found pose at each stage's level and resolution."""
-    from mcloc_ros.geometry import invert_pose
-    from mcloc_ros.refiner import feature_distance, resize_image
-
-    ref = loc.refiner
     out = {}
     for st in conf.stages:
         cam = camera.with_short_side(st.short_side_px)
-        q = ref.extractor.extract(resize_image(image, cam.width, cam.height)[None], st.level)[0]
-        ren = ref.renderer.render(invert_pose(np.stack([gt, found])), cam)
-        f = ref.extractor.extract(ren.rgb, st.level)
-        s = feature_distance(q, f).cpu().numpy()
+        s = loc.scorer.score_level(image, cam, st.level, np.stack([gt, found]))
         out[f"{st.level}@{st.short_side_px}"] = {"gt": float(s[0]), "found": float(s[1])}
     return out
 

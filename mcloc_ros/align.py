@@ -26,13 +26,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .geometry import Camera, apply_residuals, invert_pose, pose_residuals
-from .refiner import RefineError, feature_distance
+from .geometry import Camera, apply_residuals, pose_residuals
+from .results import RefineError
 from .uncertainty import pixel_jacobians
 
 if TYPE_CHECKING:
     from .presets import RefinerConf
-    from .refiner import Refiner
+    from .scorer import Scorer
 
 __all__ = ["align", "starts_about"]
 
@@ -120,7 +120,7 @@ def _view(scores: np.ndarray, feats: dict, out: Any, j: int, pose: np.ndarray) -
             "depth": out.depth[j], "mask": out.mask[j]}
 
 
-def starts_about(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, spread_px: float, cam: Camera,
+def starts_about(scorer: "Scorer", T0: np.ndarray, start_cov: np.ndarray, n: int, spread_px: float, cam: Camera,
                  rng: np.random.Generator) -> list[np.ndarray]:
     """``T0`` and ``n - 1`` starts about it: directions drawn from the start uncertainty, each
     scaled to move the image by ``spread_px`` (rms, at ``cam``; 0: left at one standard deviation)."""
@@ -128,7 +128,7 @@ def starts_about(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, 
     if n <= 1:
         return starts
     L = np.linalg.cholesky(0.5 * (start_cov + start_cov.T))
-    M = ref._image_info(T0[None], cam)[0][0] if spread_px > 0 else None
+    M = scorer.image_info(T0[None], cam)[0][0] if spread_px > 0 else None
     for _ in range(n - 1):
         r = L @ rng.standard_normal(6)
         if M is not None:
@@ -139,8 +139,8 @@ def starts_about(ref: "Refiner", T0: np.ndarray, start_cov: np.ndarray, n: int, 
     return starts
 
 
-def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, conf: "RefinerConf",
-          start_cov: np.ndarray, cache: dict, rng: np.random.Generator, starts: list[np.ndarray] | None = None,
+def align(scorer: "Scorer", camera: Camera, T0: np.ndarray, conf: "RefinerConf",
+          start_cov: np.ndarray, rng: np.random.Generator, starts: list[np.ndarray] | None = None,
           stages: tuple | None = None, score_prior: bool = True) -> dict[str, Any]:
     """Align ``T0`` (4, 4) to ``image`` over ``conf.stages`` from ``conf.total_beams`` starts (``T0``
     and starts that move the first stage's image by its ``start_spread_px``), rendered together
@@ -156,10 +156,10 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
     T0 = np.asarray(T0, dtype=float)
     prior_info = np.linalg.inv(0.5 * (start_cov + start_cov.T))
     stages_in = tuple(conf.stages if stages is None else stages)
-    strides = {lv: ref.extractor.stride(lv) for st in stages_in for lv in st.levels}
+    strides = {lv: scorer.extractor.stride(lv) for st in stages_in for lv in st.levels}
     st0 = stages_in[0]
     if starts is None:
-        poses = starts_about(ref, T0, start_cov, conf.total_beams, float(st0.start_spread_px),
+        poses = starts_about(scorer, T0, start_cov, conf.total_beams, float(st0.start_spread_px),
                              camera.with_short_side(st0.short_side_px), rng)
     else:
         poses = [np.asarray(p, dtype=float) for p in starts]
@@ -173,10 +173,10 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
     lefts: list[float] = []
     initial = float("nan")  # T0's score at the last stage
     for si, st in enumerate(stages_in):
-        ref._check_cancel()
+        scorer.check_cancel()
         t_stage = time.perf_counter()
         cam = camera.with_short_side(st.short_side_px)
-        query = ref._query_features(image, cam, st.levels, cache)
+        query = scorer.query(cam, st.levels)
         query_np = {lv: f.float().cpu().numpy() for lv, f in query.items()}
         lam = [1e-3] * B
         bests = [{} for _ in range(B)]
@@ -187,23 +187,14 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
         last = si == len(stages_in) - 1
         while active and steps < st.steps:
             if steps:
-                ref._check_cancel()
+                scorer.check_cancel()
             # The last stage's first render also scores the prior T0 (after the first stage, which
             # starts there): the initial score of the result, and start 0 resumes from T0 where it
             # scores better than the pose handed over (the deeper levels can pull a start off a
             # pose that the last level prefers, e.g. one that already was right).
             with_T0 = last and (si > 0 or handed) and score_prior and steps == 0
             batch = [pending[k] for k in active] + ([T0] if with_T0 else [])
-            t0 = time.perf_counter()
-            out = ref.renderer.render(invert_pose(np.stack(batch)), cam, depth=True,
-                                      max_triangles_per_px=st.map_triangles_per_px or None)
-            t1 = time.perf_counter()
-            feats = ref.extractor.extract_levels(out.rgb, tuple(query))
-            t2 = time.perf_counter()
-            ref._t["render"] += t1 - t0
-            ref._t["features"] += t2 - t1
-            ref._n += len(batch)
-            scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
+            scores, feats, out = scorer.render_scored(np.stack(batch), cam, query, st.map_triangles_per_px)
             if last and steps == 0 and (with_T0 or not handed):
                 initial = float(scores[-1] if with_T0 else scores[0])  # stage 0 renders T0 first (starts_about)
             steps += 1
@@ -224,9 +215,8 @@ def align(ref: "Refiner", image: np.ndarray, camera: Camera, T0: np.ndarray, con
                     lam[k] *= 10.0  # the step raised the score: take it back, damp more
                 if lam[k] > 1e3:
                     continue
-                t3 = time.perf_counter()
-                step = _step(b, query_np, cam, strides, T0, prior_info, lam[k])
-                ref._t["score"] += time.perf_counter() - t3
+                with scorer.timed("score"):
+                    step = _step(b, query_np, cam, strides, T0, prior_info, lam[k])
                 if step is None or (step[1] < st.stop_spread_px and steps >= st.min_steps):
                     continue  # settled: its next step would move the image less than stop_spread_px
                 pending[k] = apply_residuals(b["pose"], step[0])

@@ -46,6 +46,8 @@ __all__ = [
     "load_checkpoint",
     "load_state_dict_strict",
     "efficientnet_lite0_checkpoint_path",
+    "feature_distance",
+    "resize_image",
 ]
 
 LEVELS = ("coarse", "mid", "fine")
@@ -614,3 +616,21 @@ class FeatureExtractor:
                     norm = torch.linalg.vector_norm(f, dim=1, keepdim=True, dtype=torch.float32)
                     torch.div(f, norm.clamp_min_(1e-12), out=out[level][start:start + f.shape[0]])
         return out
+
+
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) uint8 -> (height, width, 3) uint8, area interpolation when shrinking."""
+    if image.shape[1] == width and image.shape[0] == height:
+        return image
+    import cv2
+
+    interp = cv2.INTER_AREA if width < image.shape[1] else cv2.INTER_LINEAR
+    return cv2.resize(image, (width, height), interpolation=interp)
+
+
+def feature_distance(query: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
+    """Paper eq. 2: query (C, h, w) and candidates (N, C, h, w), both L2-normalised along C
+    -> (N,) mean over pixels of the squared descriptor distance (||a - b||^2 = 2 - 2 a.b)."""
+    hw = query.shape[-1] * query.shape[-2]
+    dots = torch.einsum("nchw,chw->n", candidates.float(), query.float())
+    return 2.0 - 2.0 * dots / hw

@@ -13,99 +13,25 @@ preset) the beams are replaced by Gauss-Newton from a few starts (``align.py``),
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .geometry import (Camera, apply_residuals, invert_pose, pose_errors, pose_residuals, up_vector,
+from .geometry import (Camera, apply_residuals, pose_errors, pose_residuals, up_vector,
                        validate_covariance, validate_pose)
 from .presets import RefinerConf, StageConf, get_preset
+from .results import RefineCancelled, RefineError, RefineResult
+from .scorer import Scorer
 from .search import ESBeam
 from .uncertainty import image_motion_information, image_noise_covariance
 
-__all__ = ["RefineError", "RefineResult", "Refiner", "Localizer", "JudgeInputs", "judge", "feature_distance",
-           "resize_image", "result_covariance", "score_tolerance", "search_space"]
+__all__ = ["RefineError", "RefineCancelled", "RefineResult", "Refiner", "Localizer", "JudgeInputs", "judge",
+           "result_covariance", "score_tolerance", "search_space"]
 
-TIMING_KEYS = ("render", "features", "score", "other", "total")
 # 99 % quantile of the chi-square distribution with 6 degrees of freedom.
 _CHI2_6DOF_99 = 16.811893829770927
-
-
-class RefineError(ValueError):
-    """Bad input to a refinement (image, intrinsics, initial pose or prior covariance)."""
-
-
-class RefineCancelled(RuntimeError):
-    """The refinement was stopped through ``Refiner.cancel`` (its owner is stopping): no result."""
-
-
-@dataclass
-class RefineResult:
-    """Outcome of one refinement. Poses are world_from_cam (4, 4), OpenCV axes, metres.
-
-    covariance: (6, 6) row-major over (x, y, z, rot_x, rot_y, rot_z) about the world axes,
-    m^2 and rad^2, symmetric positive definite. score: eq. 2 at the last stage's level
-    (lower is better); initial_score: the initial pose's score at that same level.
-    converged: the search settled, the landscape around the winner curves up in every
-    direction, and no other beam found a comparable minimum elsewhere; ``reason`` says which
-    test failed. quality: in [0, 1], the share of beams whose result agrees with the winner's.
-    steps: steps run (early stops included). timings: seconds per part of the pipeline.
-    diagnostics: per-stage steps and spreads, the landscape fit, the beams' results.
-    """
-
-    world_from_cam: np.ndarray
-    covariance: np.ndarray
-    score: float
-    initial_score: float
-    converged: bool
-    steps: int
-    n_candidates: int
-    timings: dict[str, float]
-    particles: np.ndarray
-    reason: str = ""
-    history: list[float] = field(default_factory=list)
-    quality: float = 0.0
-    diagnostics: dict[str, Any] = field(default_factory=dict)
-
-    def to_json(self) -> dict[str, Any]:
-        from .queries import pose_to_json
-
-        return {
-            "refined": pose_to_json(self.world_from_cam),
-            "covariance": [float(v) for v in self.covariance.reshape(-1)],
-            "score": float(self.score),
-            "initial_score": float(self.initial_score),
-            "converged": bool(self.converged),
-            "reason": self.reason,
-            "quality": float(self.quality),
-            "steps": int(self.steps),
-            "candidates": int(self.n_candidates),
-            "seconds": float(self.timings["total"]),
-            "timings": {k: float(v) for k, v in self.timings.items()},
-            "diagnostics": self.diagnostics,
-        }
-
-
-def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H, W, 3) uint8 -> (height, width, 3) uint8, area interpolation when shrinking."""
-    if image.shape[1] == width and image.shape[0] == height:
-        return image
-    import cv2
-
-    interp = cv2.INTER_AREA if width < image.shape[1] else cv2.INTER_LINEAR
-    return cv2.resize(image, (width, height), interpolation=interp)
-
-
-def feature_distance(query, candidates):
-    """Paper eq. 2: query (C, h, w) and candidates (N, C, h, w), both L2-normalised along C
-    -> (N,) mean over pixels of the squared descriptor distance (||a - b||^2 = 2 - 2 a.b)."""
-    import torch
-
-    hw = query.shape[-1] * query.shape[-2]
-    dots = torch.einsum("nchw,chw->n", candidates.float(), query.float())
-    return 2.0 - 2.0 * dots / hw
 
 
 def search_space(conf: RefinerConf, prior_cov: np.ndarray | None, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,66 +68,27 @@ class Refiner:
     """
 
     def __init__(self, renderer, extractor) -> None:
-        self.renderer = renderer
-        self.extractor = extractor
-        self._t = dict.fromkeys(TIMING_KEYS, 0.0)
-        self._n = 0
+        self.scorer = Scorer(renderer, extractor)
         self.last_trace: dict[str, Any] = {}  # the last refinement's final-stage samples and path, for analysis
-        # An event (anything with ``is_set()``): once set, a running refinement raises
-        # RefineCancelled before its next step, so that its owner can stop within one step (a
-        # node's shutdown or cleanup) instead of waiting out a relocalization of a minute.
-        self.cancel: Any = None
 
-    def _check_cancel(self) -> None:
-        if self.cancel is not None and self.cancel.is_set():
-            raise RefineCancelled("refinement cancelled")
+    @property
+    def renderer(self):
+        return self.scorer.renderer
 
-    # -- scoring ------------------------------------------------------------------------
-    def _query_features(self, image: np.ndarray, cam: Camera, levels: tuple[str, ...], cache: dict) -> dict:
-        """The query's features at ``levels`` and the camera's resolution (cached per query)."""
-        key = (levels, cam.width, cam.height)
-        if key not in cache:
-            t0 = time.perf_counter()
-            small = resize_image(image, cam.width, cam.height)
-            cache[key] = {lv: f[0] for lv, f in self.extractor.extract_levels(small[None], levels).items()}
-            self._t["features"] += time.perf_counter() - t0
-        return cache[key]
+    @property
+    def extractor(self):
+        return self.scorer.extractor
 
-    def _score(self, world_from_cam: np.ndarray, cam: Camera, query: dict, detail: float = 0.0) -> np.ndarray:
-        """(N, 4, 4) poses -> (N,) score: eq. 2 summed over the levels of ``query``; ``detail``:
-        the renders' budget in triangles per pixel (0: the renderer's own rule)."""
-        t0 = time.perf_counter()
-        out = self.renderer.render(invert_pose(world_from_cam), cam, max_triangles_per_px=detail or None)
-        t1 = time.perf_counter()
-        feats = self.extractor.extract_levels(out.rgb, tuple(query))
-        t2 = time.perf_counter()
-        scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
-        t3 = time.perf_counter()
-        self._t["render"] += t1 - t0
-        self._t["features"] += t2 - t1
-        self._t["score"] += t3 - t2
-        self._n += len(world_from_cam)
-        return scores
+    @property
+    def cancel(self) -> Any:
+        """An event (anything with ``is_set()``): once set, a running refinement raises
+        RefineCancelled before its next step, so that its owner can stop within one step (a
+        node's shutdown or cleanup) instead of waiting out a relocalization of a minute."""
+        return self.scorer.cancel
 
-    def _scene_depth(self, world_from_cam: np.ndarray, cam: Camera) -> float:
-        """Median depth (m) of the mesh seen from ``world_from_cam``: turns pose noise into
-        pixels for the stop rule. Half the mesh's extent where nothing is seen."""
-        t0 = time.perf_counter()
-        out = self.renderer.render(invert_pose(world_from_cam[None]), cam, depth=True)
-        self._t["render"] += time.perf_counter() - t0
-        hit = out.depth[0][out.mask[0]]
-        if hit.size:
-            return float(np.median(hit))
-        bounds = np.asarray(getattr(self.renderer, "bounds", [[-1.0] * 3, [1.0] * 3]), dtype=float)
-        return max(0.5 * float(np.linalg.norm(bounds[1] - bounds[0])), 0.1)
-
-    def _image_info(self, world_from_cam: np.ndarray, cam: Camera) -> list[tuple[np.ndarray, float]]:
-        """(N, 4, 4) poses -> N (image-motion information (6, 6), coverage) of the mesh's render
-        at each pose at ``cam`` (uncertainty.image_motion_information)."""
-        t0 = time.perf_counter()
-        out = self.renderer.render(invert_pose(world_from_cam), cam, depth=True)
-        self._t["render"] += time.perf_counter() - t0
-        return [image_motion_information(T, out.depth[k], out.mask[k], cam.K) for k, T in enumerate(world_from_cam)]
+    @cancel.setter
+    def cancel(self, event: Any) -> None:
+        self.scorer.cancel = event
 
     def _minimum_rise(self, conf: RefinerConf, inputs: "JudgeInputs", cam: Camera, query: dict,
                       detail: float) -> float | None:
@@ -232,7 +119,7 @@ class Refiner:
         without probes, where ``best`` has no finite score, or where no probe shows the map."""
         if not probes:
             return None
-        s = self._score(np.stack([best] + list(probes)), cam, query, detail)
+        s = self.scorer.score(np.stack([best] + list(probes)), cam, query, detail)
         finite = s[1:][np.isfinite(s[1:])]  # a probe that shows no map has no score to compare
         return float(np.min(finite) - s[0]) if np.isfinite(s[0]) and len(finite) else None
 
@@ -275,7 +162,7 @@ class Refiner:
         ts = np.arange(1, n + 1) / (n + 1)
         probes = np.concatenate([apply_residuals(win, ts[:, None] * pose_residuals(poses[i], win)[None])
                                  for i in near])
-        s = self._score(probes, cam, query, detail).reshape(len(near), n)
+        s = self.scorer.score(probes, cam, query, detail).reshape(len(near), n)
         for k, i in enumerate(near):
             out[i] = float(s[k].max() - max(win_score, float(scores[i])))
         return out
@@ -303,15 +190,13 @@ class Refiner:
         scale, corr = search_space(conf, prior_cov, up_v)
         gate_inv = np.linalg.inv(corr * np.outer(scale, scale))
         rng = np.random.default_rng(seed)
-        self._t = dict.fromkeys(TIMING_KEYS, 0.0)
-        self._n = 0
+        self.scorer.start(image)
         t_start = time.perf_counter()
-        cache: dict = {}
         if conf.optimizer == "align":
             return self._refine_align(image, camera, T0, conf, scale, corr * np.outer(scale, scale), gate_inv,
-                                      t_start, cache, rng)
+                                      t_start, rng)
         st0 = conf.stages[0]
-        depth_m = self._scene_depth(T0, camera.with_short_side(st0.short_side_px))
+        depth_m = self.scorer.scene_depth(T0, camera.with_short_side(st0.short_side_px))
         caps = conf.start_caps()
         beams = [ESBeam(T0, scale, corr, 1.0, st0.candidates_per_beam, np.random.default_rng(rng.integers(2 ** 63)),
                         conf.sigma_max, conf.step_damping, depth_m if conf.pivot_search else None)
@@ -338,10 +223,10 @@ class Refiner:
         gated = 0  # candidates outside the prior gate (not rendered)
 
         for si, st in enumerate(conf.stages):
-            self._check_cancel()
+            self.scorer.check_cancel()
             if si == conf.searched_stages:
                 return self._align_stages(image, camera, T0, conf, si, beams, scale, corr * np.outer(scale, scale),
-                                          gate_inv, t_start, cache, rng,
+                                          gate_inv, t_start, rng,
                                           {"stages": stages, "history": history, "steps": steps_run,
                                            "gated": gated, "depth_m": depth_m, "window": window, "path": path})
             t_stage = time.perf_counter()
@@ -363,13 +248,13 @@ class Refiner:
                 if len(keep) < len(beams):
                     merged = {"beams_kept": keep, "of": len(beams)}
                     beams = [beams[i] for i in keep]
-            query = self._query_features(image, cam, st.levels, cache)
+            query = self.scorer.query(cam, st.levels)
             # Re-score every beam's best pose at this level and resolution (and the initial pose
             # in the last stage, so that the final and initial scores compare).
             poses = [T0] if si == 0 else [b.best_pose for b in beams]
             if si == last and si > 0:
                 poses.append(T0)
-            s = self._score(np.stack(poses), cam, query, st.map_triangles_per_px)
+            s = self.scorer.score(np.stack(poses), cam, query, st.map_triangles_per_px)
             if si == last:
                 initial_score = float(s[-1])
             # The last ``image_shaped_beams`` beams of each group take the image's shape: a portfolio,
@@ -377,7 +262,7 @@ class Refiner:
             group = conf.beams if len(beams) > conf.beams else len(beams)
             n_shaped = st.image_shaped_beams if merged is None else min(st.image_shaped_beams, group - 1)
             shaped = [i for i in range(len(beams)) if i % group >= group - n_shaped]  # (merged: one keeps its shape)
-            infos = {i: m for i, (m, _) in zip(shaped, self._image_info(
+            infos = {i: m for i, (m, _) in zip(shaped, self.scorer.image_info(
                 np.stack([beams[i].best_pose for i in shaped]), cam))} if shaped else {}
             for i, b in enumerate(beams):
                 b.move_to(b.best_pose if si else T0, float(s[i] if si else s[0]))
@@ -396,7 +281,7 @@ class Refiner:
             start_spreads = [b.spread_px(cam.fx, depth_m) for b in beams]
             pruned = None
             for step in range(st.steps):
-                self._check_cancel()
+                self.scorer.check_cancel()
                 if 0 < st.prune_at_step == step and st.prune_to_beams < len(beams):
                     # Successive halving: the beams that have found the least so far stop here,
                     # and the stage's remaining steps go to the others.
@@ -413,7 +298,7 @@ class Refiner:
                 cs = np.full(len(flat), np.inf)
                 gated += int(len(flat) - inside.sum())
                 if inside.any():
-                    cs[inside] = self._score(flat[inside], cam, query, st.map_triangles_per_px)
+                    cs[inside] = self.scorer.score(flat[inside], cam, query, st.map_triangles_per_px)
                 cs = cs.reshape(len(beams), -1)
                 for b, c, sc in zip(beams, cands, cs):
                     b.tell(c, sc)
@@ -444,7 +329,7 @@ class Refiner:
         self.last_trace = {"window": window, "path": path, "scale": scale, "best": [b.best_pose for b in beams],
                            "best_scores": [b.best_score for b in beams], "depth_m": depth_m, "focal_px": cam.fx}
         w = int(np.argmin([b.best_score for b in beams]))
-        info, coverage = self._image_info(beams[w].best_pose[None], cam)[0]
+        info, coverage = self.scorer.image_info(beams[w].best_pose[None], cam)[0]
         finite = cs[w][np.isfinite(cs[w])]
         last_median = float(np.median(finite)) if len(finite) else float("nan")
         ridges = self._ridges(conf, np.stack([b.best_pose for b in beams]), np.array([b.best_score for b in beams]),
@@ -465,28 +350,27 @@ class Refiner:
         """Judge ``inputs`` and wrap the verdict, the timings and ``diagnostics`` into the result."""
         judged = judge(conf, inputs)
         judged["diagnostics"]["judge_inputs"] = inputs.to_json()
-        self._t["total"] = time.perf_counter() - t_start
-        self._t["other"] = self._t["total"] - self._t["render"] - self._t["features"] - self._t["score"]
+        timings = self.scorer.finish(t_start)
         judged["diagnostics"].update(diagnostics)
         return RefineResult(
             world_from_cam=judged["pose"], covariance=judged["cov"], score=judged["score"],
-            initial_score=initial_score, converged=judged["converged"], steps=steps, n_candidates=self._n,
-            timings=dict(self._t), particles=np.array(inputs.poses), reason=judged["reason"],
+            initial_score=initial_score, converged=judged["converged"], steps=steps, n_candidates=self.scorer.n_scored,
+            timings=timings, particles=np.array(inputs.poses), reason=judged["reason"],
             history=history, quality=judged["quality"], diagnostics=judged["diagnostics"],
         )
 
     def _refine_align(self, image: np.ndarray, camera: Camera, T0: np.ndarray, conf: RefinerConf,
                       scale: np.ndarray, start_cov: np.ndarray, gate_inv: np.ndarray, t_start: float,
-                      cache: dict, rng: np.random.Generator) -> RefineResult:
+                      rng: np.random.Generator) -> RefineResult:
         """``optimizer: align``: Gauss-Newton on the features from several starts (align.py),
         judged like the beams; a start's "spread" is the step still left at its result."""
         from .align import align
 
-        out = align(self, image, camera, T0, conf, start_cov, cache, rng)
+        out = align(self.scorer, camera, T0, conf, start_cov, rng)
         st = conf.stages[-1]
         cam = camera.with_short_side(st.short_side_px)
         inputs = self._align_inputs(out, cam, T0, scale, gate_inv)
-        query = self._query_features(image, cam, st.levels, cache)
+        query = self.scorer.query(cam, st.levels)
         inputs.minimum_rise = self._minimum_rise(conf, inputs, cam, query, st.map_triangles_per_px)
         inputs.cov_probe_rise = self._cov_probe_rise(conf, inputs, cam, query, st.map_triangles_per_px)
         return self._result(conf, inputs, t_start, out["initial_score"], out["steps"], out["history"],
@@ -495,7 +379,7 @@ class Refiner:
 
     def _align_stages(self, image: np.ndarray, camera: Camera, T0: np.ndarray, conf: RefinerConf, first: int,
                       beams: list[ESBeam], scale: np.ndarray, start_cov: np.ndarray, gate_inv: np.ndarray,
-                      t_start: float, cache: dict, rng: np.random.Generator, done: dict[str, Any]) -> RefineResult:
+                      t_start: float, rng: np.random.Generator, done: dict[str, Any]) -> RefineResult:
         """``align_stages``: stages ``first`` to the last solve for the pose by Gauss-Newton
         (align.py, one stage at a time) from each beam's best pose instead of searching on (the
         beams the last search stage kept: ``RefinerConf.stage_beams``). Judged like the beams, a
@@ -512,7 +396,7 @@ class Refiner:
         stages, history, steps = list(done["stages"]), list(done["history"]), int(done["steps"])
         out: dict[str, Any] = {}
         for si in range(first, last + 1):
-            self._check_cancel()
+            self.scorer.check_cancel()
             st = conf.stages[si]
             restart = None
             if st.restart_starts:
@@ -525,12 +409,12 @@ class Refiner:
                 grown: list[np.ndarray] = []
                 grown_owner: list[int] = []
                 for b, p in zip(owner, poses):
-                    more = starts_about(self, p, start_cov, st.restart_starts + 1, float(st.start_spread_px), cam, rng)
+                    more = starts_about(self.scorer, p, start_cov, st.restart_starts + 1, float(st.start_spread_px), cam, rng)
                     grown += more
                     grown_owner += [b] * len(more)
                 poses, owner = grown, grown_owner
                 restart = {"starts": len(poses), "of_beams": len(set(owner))}
-            out = align(self, image, camera, T0, conf, start_cov, cache, rng, starts=poses, stages=(st,),
+            out = align(self.scorer, camera, T0, conf, start_cov, rng, starts=poses, stages=(st,),
                         score_prior=si == last)
             owner = [owner[k] for k in out["kept"]]
             poses = list(out["poses"])
@@ -545,7 +429,7 @@ class Refiner:
         inputs = self._align_inputs(out, cam, T0, scale, gate_inv)
         self.last_trace.update(window=done["window"], path=done["path"])  # the beams' search before
         w = int(np.argmin(inputs.scores))
-        query = self._query_features(image, cam, st.levels, cache)
+        query = self.scorer.query(cam, st.levels)
         inputs.ridges = self._ridges(conf, inputs.poses, inputs.scores, w, cam, query, st.map_triangles_per_px,
                                      score_tolerance(conf, float(inputs.scores[w]), float("nan")), inputs.info,
                                      scale, inputs.depth_m)
@@ -895,6 +779,11 @@ class Localizer:
             extractor = FeatureExtractor(self.backbone, device=self.device, checkpoint=self.checkpoint)
             self._refiner = Refiner(renderer, extractor)
         return self._refiner
+
+    @property
+    def scorer(self) -> Scorer:
+        """The refiner's :class:`~mcloc_ros.scorer.Scorer` (renderer and features; built on first use)."""
+        return self.refiner.scorer
 
     def refine(self, image: np.ndarray, camera: Camera, world_from_cam_init: np.ndarray,
                conf: RefinerConf | str = "standalone", seed: int = 0, prior_cov: np.ndarray | None = None,

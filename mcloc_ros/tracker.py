@@ -99,7 +99,9 @@ class InputError(ValueError):
 
 
 class LocalizerLike(Protocol):
-    """What the tracker needs from :class:`mcloc_ros.refiner.Localizer`."""
+    """What the tracker needs from :class:`mcloc_ros.refiner.Localizer`: ``refine``; and, for the
+    yaw search of 2-D poses only, a ``scorer`` attribute (:class:`mcloc_ros.scorer.Scorer`,
+    ``score_level``): a localizer without one gets no yaw search."""
 
     def refine(self, image: np.ndarray, camera: Camera, world_from_cam_init: np.ndarray, preset_or_conf: Any,
                seed: int = 0, prior_cov: np.ndarray | None = None, up: str = "z") -> Any: ...
@@ -681,13 +683,11 @@ class Tracker:
         """Score a fan of yaws about the up axis (through the base origin) at the level and
         resolution of the standalone conf's first stage, in one batch of renders, and return
         the best base pose, its covariance (yaw std one step) and a note. Needs a localizer
-        with a ``refiner`` (renderer, extractor); without one the pose is returned as it is."""
-        from .refiner import feature_distance, resize_image
-
+        with a ``scorer`` (LocalizerLike); without one the pose is returned as it is."""
         c = self.conf
         u = _up(c.up_axis)
-        ref = getattr(self.localizer, "refiner", None)
-        if ref is None or not hasattr(ref, "renderer") or not hasattr(ref, "extractor"):
+        scorer = getattr(self.localizer, "scorer", None)
+        if scorer is None or not hasattr(scorer, "score_level"):
             return world_from_base, cov, "no yaw search (the localizer has no renderer to score with)"
         st = _as_conf(conf).stages[0]
         step = math.radians(c.yaw_search_step_deg)
@@ -697,9 +697,7 @@ class Tracker:
         B = c.base_from_cam_matrix()
         bases = np.stack([make_pose(rotation_about(u, d) @ world_from_base[:3, :3], world_from_base[:3, 3]) for d in yaws])
         cam = camera.with_short_side(st.short_side_px)
-        query = ref.extractor.extract(resize_image(image, cam.width, cam.height)[None], st.level)[0]
-        renders = ref.renderer.render(invert_pose(bases @ B), cam)
-        scores = feature_distance(query, ref.extractor.extract(renders.rgb, st.level)).cpu().numpy()
+        scores = scorer.score_level(image, cam, st.level, bases @ B)
         if not np.any(np.isfinite(scores)):
             raise FloatingPointError(f"yaw search: no finite score over {len(yaws)} yaws")
         k = int(np.nanargmin(scores))

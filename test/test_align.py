@@ -84,7 +84,7 @@ def test_align_cancel_stops_within_a_step(street):
     try:
         with pytest.raises(RefineCancelled):
             localizer.refine(load_image(q.image, q.camera), q.camera, q.world_from_cam, "align")
-        assert refiner._n == 0
+        assert refiner.scorer.n_scored == 0
     finally:
         refiner.cancel = None
 
@@ -126,7 +126,7 @@ def _result_and_start(ref, results, st):
     inputs for that pose alone) for its align result and for its start."""
     for q, res in results:
         cam = q.camera.with_short_side(st.short_side_px)
-        query = ref._query_features(load_image(q.image, q.camera), cam, st.levels, {})
+        query = ref.scorer.features_of(load_image(q.image, q.camera), cam, st.levels)
         yield cam, query, [(name, T, _lone_pose_inputs(ref, T, cam))
                            for name, T in (("result", res.world_from_cam), ("start", q.world_from_cam))]
 
@@ -167,8 +167,8 @@ def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
     conf = get_preset("align").replace_flat({"cov_probe_sigma": 1.0, "minimum_probe_px": 0.0, "min_agree": 1})
     st = conf.stages[-1]
     scored = []
-    real_score = ref._score
-    ref._score = lambda poses, *a, **k: (scored.append(np.array(poses)), real_score(poses, *a, **k))[1]
+    real_score = ref.scorer.score
+    ref.scorer.score = lambda poses, *a, **k: (scored.append(np.array(poses)), real_score(poses, *a, **k))[1]
     try:
         for cam, query, cases in _result_and_start(ref, results, st):
             rise = {}
@@ -186,7 +186,7 @@ def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
             assert rise["result"] > 0 > rise["start"], rise
             assert "not the lowest pose of its covariance: a pose 1 std away" in verdict["reason"]
     finally:
-        ref._score = real_score
+        ref.scorer.score = real_score
     assert ref._cov_probe_rise(conf.replace_flat({"cov_probe_sigma": 0.0}), inp, cam, query, 0.0) is None
 
 

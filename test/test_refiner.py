@@ -5,7 +5,8 @@ import pytest
 from mcloc_ros.geometry import offset_poses, pose_errors
 from mcloc_ros.presets import ConfError, RefinerConf, StageConf, get_preset
 from mcloc_ros.queries import load_image, load_queries
-from mcloc_ros.refiner import Localizer, RefineCancelled, RefineError, feature_distance, search_space
+from mcloc_ros.features import feature_distance
+from mcloc_ros.refiner import Localizer, RefineCancelled, RefineError, search_space
 
 
 @pytest.fixture(scope="module")
@@ -212,25 +213,25 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     st = conf.stages[-1]
     cam = q.camera.with_short_side(st.short_side_px)
     ref = localizer.refiner
-    query = ref._query_features(image, cam, st.levels, {})
+    query = ref.scorer.features_of(image, cam, st.levels)
     ends = apply_residuals(gt, np.array([[0.3, 0, 0, 0, 0, 0], [-0.3, 0, 0, 0, 0, 0]], dtype=float))
-    s_ends = ref._score(ends, cam, query)
+    s_ends = ref.scorer.score(ends, cam, query)
     w = int(np.argmin(s_ends))
     near = apply_residuals(ends[w], np.array([0.001, 0, 0, 0, 0, 0], dtype=float))
-    poses, s_all = np.concatenate([ends, near[None]]), np.append(s_ends, ref._score(near[None], cam, query))
-    info = ref._image_info(ends[w][None], cam)[0][0]
+    poses, s_all = np.concatenate([ends, near[None]]), np.append(s_ends, ref.scorer.score(near[None], cam, query))
+    info = ref.scorer.image_info(ends[w][None], cam)[0][0]
     _, d2s = result_covariance(conf, info, inp.scale, cam.fx, inp.depth_m, ends[w], [ends[1 - w], near])
     assert d2s[0] > _CHI2_6DOF_99 >= d2s[1], d2s
-    n0 = ref._n
+    n0 = ref.scorer.n_scored
     out = ref._ridges(conf, poses, s_all, w, cam, query, 0.0, float(np.ptp(s_all)) + 1.0, info, inp.scale,
                       inp.depth_m)
-    assert ref._n - n0 == conf.ridge_probes  # the outside beam's probes only
+    assert ref.scorer.n_scored - n0 == conf.ridge_probes  # the outside beam's probes only
     assert np.isnan(out[w]) and out[1 - w] < 0.0 and np.isnan(out[2]), (out, s_all)
     # Outside but worse than the tolerance: not probed either.
-    n0 = ref._n
+    n0 = ref.scorer.n_scored
     tight = ref._ridges(conf, poses, s_all, w, cam, query, 0.0, 0.5 * abs(s_ends[1] - s_ends[0]), info,
                         inp.scale, inp.depth_m)
-    assert ref._n == n0 and np.isnan(tight).all()
+    assert ref.scorer.n_scored == n0 and np.isnan(tight).all()
     assert np.isnan(ref._ridges(conf.replace_flat({"ridge_probes": 0}), poses, s_all, w, cam, query, 0.0, 1.0,
                                 info, inp.scale, inp.depth_m)).all()
 
@@ -395,7 +396,7 @@ def test_cancel_stops_a_refinement_within_a_step(quick_result, localizer):
         with pytest.raises(RefineCancelled):
             localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
         assert refiner.cancel.checks == 4
-        assert refiner._n <= 1 + 2 * B * lam  # the initial pose and two steps were scored, no more
+        assert refiner.scorer.n_scored <= 1 + 2 * B * lam  # the initial pose and two steps were scored, no more
         refiner.cancel = _SetAfter(10 ** 6)
         b = localizer.refine(image, q.camera, q.world_from_cam, conf, seed=3)
     finally:

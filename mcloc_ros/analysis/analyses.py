@@ -12,7 +12,8 @@ from ..geometry import invert_pose, offset_poses, pose_errors, rotvec_to_matrix,
 from ..metrics import THRESHOLDS, summarize_errors, summarize_set
 from ..presets import RefinerConf, StageConf, get_preset
 from ..queries import load_image, prior_covariance
-from ..refiner import Refiner, feature_distance, resize_image
+from ..features import feature_distance, resize_image
+from ..refiner import Refiner
 from .scene import BenchScene
 
 __all__ = [
