@@ -9,17 +9,12 @@ import pytest
 import trimesh
 
 from mcloc_ros.render import Renderer
-from render_fixtures import agreement, edges, fuse_sun3d, make_street
+from render_fixtures import agreement, edges, make_street
 
 
 @pytest.fixture(scope="module")
 def street(tmp_path_factory):
     return make_street(tmp_path_factory.mktemp("street"))
-
-
-@pytest.fixture(scope="module")
-def sun3d(tmp_path_factory):
-    return fuse_sun3d(tmp_path_factory.mktemp("sun3d"))
 
 
 def _face_coloured(path) -> trimesh.Trimesh:

@@ -13,12 +13,7 @@ from mcloc_ros.render import Renderer
 from mcloc_ros.render.chunks import box_distances, boxes_in_frusta, frustum_planes, partition
 from mcloc_ros.render.lod import build_levels, content_key, decimate
 from mcloc_ros.render.meshdata import draw_groups
-from render_fixtures import agreement, edges, fuse_sun3d
-
-
-@pytest.fixture(scope="module")
-def sun3d(tmp_path_factory):
-    return fuse_sun3d(tmp_path_factory.mktemp("sun3d"))
+from render_fixtures import agreement, edges
 
 
 @pytest.fixture(scope="module")
