@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mcloc_ros.ros.node import rss_mb  # the node's own reader: one definition of RSS
+from mcloc_ros.ros.memory import rss_mb  # the node's own reader: one definition of RSS
 
 ROOT = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 71

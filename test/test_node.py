@@ -33,7 +33,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-DOMAIN_ID = 83
+DOMAIN_ID = int(os.environ.get("MCLOC_TEST_DOMAIN_ID", "83"))   # another id: test runs side by side do not meet
 NODE = "/mcloc_node"
 FPS = 5.0
 N_FRAMES = 10
@@ -180,7 +180,7 @@ class NodeProcess:
         return "\n".join(self.text().splitlines()[-n:])
 
     def rss_mb(self) -> float:
-        from mcloc_ros.ros.node import rss_mb  # the node's own reader: one definition of RSS
+        from mcloc_ros.ros.memory import rss_mb  # the node's own reader: one definition of RSS
 
         v = rss_mb(self.proc.pid)
         if not math.isfinite(v):

@@ -22,27 +22,28 @@ Topics (relative, so that namespaces and remaps apply):
 Threads: subscriptions, services, parameters and timers run on a multi-threaded executor;
 the renderer, the features and every refinement run in one worker thread that takes the
 newest frame from a one-slot buffer (frames replaced before being taken count as dropped).
+
+Parts (each a small class or module the node owns): :mod:`.worker` (the worker thread and its
+frame slot), :mod:`.pose_store` (the start pose and the saved pose), :mod:`.diagnostics`
+(/diagnostics), :mod:`.memory` (glibc heap), :mod:`.parameters`, :mod:`.conversions`,
+:mod:`.frames` (TF). The node keeps the lifecycle, the parameters, the subscriptions and
+services and what it publishes.
 """
 from __future__ import annotations
 
 import collections
-import ctypes
 import dataclasses
 import faulthandler
 import gc
-import math
 import os
 import signal
 import sys
-import tempfile
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import rclpy
-import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
@@ -59,91 +60,25 @@ from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_srvs.srv import Trigger
 
-from ..features import FeatureError
-from ..geometry import invert_pose, make_pose, map_from_odom, pose_from_pq, pose_to_pq, rotation_about, unit_up
+from ..geometry import invert_pose, map_from_odom, pose_to_pq
 from ..presets import ConfError
-from ..refiner import Localizer
-from ..render import MeshLoadError, RendererError, load_mesh
-from ..tracker import (DEFAULT_TRACKING_PRESET, FrameOutcome, InputError, Tracker, TrackerState, build_refiner_confs,
+from ..tracker import (DEFAULT_TRACKING_PRESET, FrameOutcome, InputError, Tracker, build_refiner_confs,
                        validate_covariance, validate_pose)
-from ..uncertainty import base_to_cam, cam_to_base, floor_covariance, is_planar
+from ..uncertainty import base_to_cam, cam_to_base, is_planar
 from . import conversions as cv
 from . import parameters as prm
+from .diagnostics import INPUTS, NodeView, Rate, diagnostics_status, publish_diagnostics
 from .frames import Tf
+from .memory import fix_mmap_threshold, malloc_trim
+from .pose_store import PoseStore
+from .worker import Worker
 
 __all__ = ["MclocNode", "main", "NODE_NAME"]
 
 NODE_NAME = prm.NODE_NAME
 TF_PERIOD_S = 0.1          # map->odom is re-sent at this period with the newest image stamp
-SAVED_POSE_MIN_STD = (0.2, 3.0)   # m, deg: floor on the saved pose's covariance when it is used at start
 SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                         durability=DurabilityPolicy.VOLATILE)
-
-
-class _Rate:
-    """Message rate over a sliding window of wall-clock arrival times."""
-
-    def __init__(self, window_s: float = 5.0) -> None:
-        self.window_s = window_s
-        self._t: collections.deque = collections.deque(maxlen=1000)
-        self.count = 0
-
-    def tick(self) -> None:
-        self._t.append(time.monotonic())
-        self.count += 1
-
-    def hz(self) -> float:
-        now = time.monotonic()
-        while self._t and now - self._t[0] > self.window_s:
-            self._t.popleft()
-        if len(self._t) < 2:
-            return 0.0
-        return (len(self._t) - 1) / max(1e-9, self._t[-1] - self._t[0])
-
-
-def rss_mb(pid: int | str = "self") -> float:
-    """A process's resident set size (VmRSS from /proc, KiB / 1024, as every RSS figure of the
-    project); NaN where there is none."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
-    return math.nan
-
-
-def _malloc_trim() -> None:
-    """Give freed heap memory back to the OS (glibc): after cleanup and after each refinement."""
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-
-
-# glibc's mmap threshold is dynamic: it rises to the size of the largest mmapped block freed
-# (up to 32 MiB), and from then on the per-step buffers (render atlases, feature maps: 0.1 to
-# tens of MiB) come from the heap arenas, which fragment and do not shrink. Measured on the
-# street node (six configure / frame / cleanup cycles, issue 9): RSS after cleanup wandered
-# 439-516 MB with the dynamic threshold and stayed at 438-443 MB with 16 MiB fixed; after a frame
-# 623-716 MB against 551-595 MB; a standalone refinement took about 5 % longer (median of six
-# runs, 21.4 s against 20.4 s). 1 MiB fixed held memory flatter still but cost 28 %.
-MMAP_THRESHOLD_BYTES = 16 * 1024 * 1024
-
-
-def _fix_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES) -> bool:
-    """Fix glibc's mmap threshold at ``nbytes`` (blocks at least that large are mmapped and go
-    back to the OS when freed), unless the user set MALLOC_MMAP_THRESHOLD_; True if set."""
-    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
-        return False
-    try:
-        return bool(ctypes.CDLL("libc.so.6").mallopt(-3, int(nbytes)))  # -3: M_MMAP_THRESHOLD
-    except (OSError, AttributeError):
-        return False
-
-
-def _ros_home() -> Path:
-    return Path(os.environ.get("ROS_HOME") or Path.home() / ".ros")
 
 
 class MclocNode(LifecycleNodeMixin, Node):
@@ -155,21 +90,13 @@ class MclocNode(LifecycleNodeMixin, Node):
         # (loading the network) never blocks parameters, get_state or the other callbacks.
         LifecycleNodeMixin.__init__(self, callback_group=ReentrantCallbackGroup())
         self._lock = threading.RLock()
-        self._cond = threading.Condition()
-        self._slot: tuple[Any, float] | None = None
-        self._slot_seen: float | None = None
-        self._reload: str | None = None
-        self._stop = threading.Event()
-        self._worker: threading.Thread | None = None
-        self._loaded = threading.Event()
-        self._load_error = ""
+        self.worker = Worker(self)              # the worker thread, its frame slot and counters
+        self.pose_store = PoseStore(self.get_fully_qualified_name, self.get_logger())
         self.finalized = threading.Event()
         self.tracker: Tracker | None = None
         self._active = False
         self._configured = False
         self._config_errors: list[str] = []
-        self._map_path = ""
-        self._map_error = ""
         self._camera: cv.CameraModel | None = None
         self._camera_error = ""
         self._base_from_cam = np.eye(4)
@@ -177,25 +104,14 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._tf: Tf | None = None
         self._entities: list[Any] = []          # subscriptions, publishers, timers of the configured state
         self._pubs: dict[str, Any] = {}
-        self._rates = {k: _Rate() for k in ("image", "camera_info", "prior_pose", "odom")}
-        self._dropped = 0
+        self._rates = {k: Rate() for k in INPUTS}
         self._ignored_inactive = 0
         self._settled_ns: int | None = None     # newest image stamp that will give no new estimate
         self._map_to_odom: tuple[np.ndarray, int] | None = None   # (world_from_odom, stamp it is for)
         self._tf_sent: collections.deque = collections.deque(maxlen=256)   # stamps sent (no repeats)
         self._tf_resent_ns: int | None = None
-        self._last_latency_s = math.nan
-        self._rss_after_refinement_mb = math.nan
-        self._worker_errors = 0
-        self._last_error = ""
-        self._last_outcome: FrameOutcome | None = None
-        self._renderer_rebuilds = 0
-        self._last_pose: tuple[int, np.ndarray, np.ndarray] | None = None   # stamp, world_from_base, cov
-        self._last_save = -math.inf
-        self._saved_pose_note = ""
         self._relocalize: dict[int, str] = {}   # request id -> last status ("queued", "published", ...)
         self._warned: set[str] = set()
-        self._start_pose_applied = False
 
         self._specs: dict[str, prm.ParamSpec] = {}
         self._p: dict[str, Any] = {}
@@ -221,6 +137,16 @@ class MclocNode(LifecycleNodeMixin, Node):
             JumpThreshold(min_forward=None, min_backward=Duration(seconds=-1.0), on_clock_change=False),
             post_callback=self._on_clock_jump)
         self.autostart = bool(self._p.get("autostart", False))
+
+    @property
+    def params(self) -> dict[str, Any]:
+        """The effective parameter values (validated at configure, run-time ones as set)."""
+        return self._p
+
+    @property
+    def active(self) -> bool:
+        """In the active lifecycle state: frames are processed."""
+        return self._active
 
     # ================================================================== parameters
     def _declare_all(self) -> None:
@@ -336,9 +262,7 @@ class MclocNode(LifecycleNodeMixin, Node):
                 tr.refiner_confs = build_refiner_confs(*self._role_presets, values)
             tr.set_conf(prm.tracker_conf(self._p, self._base_from_cam))
         if "mesh_path" in changed and self._configured:
-            with self._cond:
-                self._reload = str(self._p["mesh_path"])
-                self._cond.notify_all()
+            self.worker.request_reload(str(self._p["mesh_path"]))
 
     @staticmethod
     def _mesh_problem(path: str) -> str:
@@ -382,27 +306,19 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._camera, self._camera_error = None, ""
         self._map_to_odom = self._tf_resent_ns = self._settled_ns = None
         self._tf_sent.clear()
-        self._last_pose = self._last_outcome = None
-        self._start_pose_applied = False
+        self.pose_store.forget()
+        self.worker.last_outcome = None
         self._warn_extrinsic()
         self._make_entities()
         # Mesh, renderer and network are made in the worker thread (EGL contexts are bound to
         # the thread that made them); configure waits for them.
-        # A stop event of its own per worker: a worker that outlived its teardown's join (a
-        # refinement past join_timeout_s) still sees its stop set, never cleared by the next
-        # configure.
-        self._stop = threading.Event()
-        self._loaded.clear()
-        self._load_error = ""
-        self._worker = threading.Thread(target=self._work, args=(self._stop,), name="mcloc-worker", daemon=True)
-        self._worker.start()
-        self._loaded.wait()
-        if self._load_error:
+        load_error = self.worker.start()
+        if load_error:
             self._teardown()
-            self._fail_configure([self._load_error])
+            self._fail_configure([load_error])
             return TransitionCallbackReturn.FAILURE
         self._configured = True
-        self.get_logger().info(f"configured: mesh '{self._map_path}', {p['backbone']} on {p['device']}, "
+        self.get_logger().info(f"configured: mesh '{self.worker.map_path}', {p['backbone']} on {p['device']}, "
                                f"pose of '{p['base_frame_id']}' in '{p['global_frame_id']}'")
         return TransitionCallbackReturn.SUCCESS
 
@@ -463,9 +379,7 @@ class MclocNode(LifecycleNodeMixin, Node):
     def cancel_work(self) -> None:
         """Ask the worker to stop, at once: a refinement in progress is cancelled at its next
         step (through the refiner's cancel event). Returns without waiting."""
-        self._stop.set()
-        with self._cond:
-            self._cond.notify_all()
+        self.worker.cancel()
 
     def _teardown(self, join_timeout_s: float = 300.0) -> None:
         """Stop the worker (a refinement in progress is cancelled at its next step, through the
@@ -473,16 +387,12 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._active = False
         self._configured = False
         self.cancel_work()
-        w = self._worker
-        if w is not None and w.is_alive() and w is not threading.current_thread():
-            w.join(timeout=join_timeout_s)
-            if w.is_alive():
-                msg = f"the worker is still in a refinement after {join_timeout_s:g} s; not waiting"
-                if self.context.ok():
-                    self.get_logger().warning(msg)
-                else:  # after Ctrl-C the log's rosout publisher is gone
-                    print(f"[mcloc_node] {msg}", file=sys.stderr)
-        self._worker = None
+        if self.worker.join(join_timeout_s):
+            msg = f"the worker is still in a refinement after {join_timeout_s:g} s; not waiting"
+            if self.context.ok():
+                self.get_logger().warning(msg)
+            else:  # after Ctrl-C the log's rosout publisher is gone
+                print(f"[mcloc_node] {msg}", file=sys.stderr)
         for e in self._entities:
             try:
                 if hasattr(e, "cancel"):
@@ -502,23 +412,21 @@ class MclocNode(LifecycleNodeMixin, Node):
         if self._tf is not None:
             self._tf.close()
             self._tf = None
-        with self._cond:
-            self._slot = None
+        self.worker.clear_slot()
         self.tracker = None
         self._camera = None
-        self._last_outcome = None  # holds the last result (particles) and exception
+        self.worker.last_outcome = None  # holds the last result (particles) and exception
         gc.collect()
-        _malloc_trim()
+        malloc_trim()
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            self._apply_start_pose()
+            self.pose_store.apply_start_pose(self.tracker, self._p, self.report_request)
         except Exception as err:  # noqa: BLE001
             self.get_logger().error(f"initial pose not applied: {type(err).__name__}: {err}")
         ret = super().on_activate(state)  # enables the lifecycle publishers
         self._active = True
-        with self._cond:
-            self._cond.notify_all()
+        self.worker.wake()
         self.get_logger().info("active: processing frames")
         return ret
 
@@ -562,92 +470,9 @@ class MclocNode(LifecycleNodeMixin, Node):
             print(f"mcloc_node: while stopping: {type(err).__name__}: {err}", file=sys.stderr)
         super().destroy_node()
 
-    # ================================================================== initial / saved pose
-    def saved_pose_path(self) -> Path:
-        path = self._p.get("saved_pose_path") or ""
-        if path:
-            return Path(path).expanduser()
-        name = self.get_fully_qualified_name().strip("/").replace("/", "_")
-        return _ros_home() / "mcloc_ros" / f"{name}_pose.yaml"
-
-    def _apply_start_pose(self) -> None:
-        """At the first activation after configure: set_initial_pose, else the saved pose."""
-        tr = self.tracker
-        if tr is None or self._start_pose_applied:
-            return
-        self._start_pose_applied = True
-        p = self._p
-        if p["set_initial_pose"]:
-            u = unit_up(p["up_axis"])
-            T = make_pose(rotation_about(u, p["initial_pose.yaw"]),
-                          [p["initial_pose.x"], p["initial_pose.y"], p["initial_pose.z"]])
-            cov = np.zeros((6, 6))
-            cov[0, 0] = cov[1, 1] = 0.5 ** 2      # nav2_amcl's initial covariance
-            cov[5, 5] = (math.pi / 12) ** 2
-            tr.initial_pose_on_reset = (T, cov, True)
-            rid = tr.set_initial_pose(0, T, cov, "initial_pose parameters", planar=True)
-            self._status(rid, "queued", "initial_pose parameters")
-            self.get_logger().info(f"relocalizing around initial_pose ({p['initial_pose.x']:g}, {p['initial_pose.y']:g}, "
-                                   f"{p['initial_pose.z']:g}, yaw {p['initial_pose.yaw']:g}) on the next frame")
-        elif p["initialize_at_saved_pose"]:
-            path = self.saved_pose_path()
-            try:
-                T, cov = self._read_saved_pose(path)
-            except (OSError, ValueError, KeyError, TypeError, yaml.YAMLError) as err:
-                self._saved_pose_note = f"saved pose not used: {err}"
-                self.get_logger().warning(self._saved_pose_note)
-                return
-            # The robot may have been moved while the node was off: search at least 0.2 m / 3 deg.
-            cov = floor_covariance(cov, SAVED_POSE_MIN_STD[0], math.radians(SAVED_POSE_MIN_STD[1]))
-            rid = tr.set_initial_pose(0, T, cov, "saved pose", planar=False)
-            self._saved_pose_note = f"relocalizing around the saved pose of '{path}'"
-            self._status(rid, "queued", "saved pose")
-            self.get_logger().info(self._saved_pose_note + " on the next frame")
-
-    def _read_saved_pose(self, path: Path) -> tuple[np.ndarray, np.ndarray]:
-        doc = yaml.safe_load(path.read_text())
-        if not isinstance(doc, dict):
-            raise ValueError(f"'{path}' is not a saved pose (a YAML mapping)")
-        if doc.get("frame_id") != self._p["global_frame_id"]:
-            raise ValueError(f"'{path}' is in frame {doc.get('frame_id')!r}, not global_frame_id "
-                             f"{self._p['global_frame_id']!r}")
-        pos = np.asarray(doc["position"], dtype=float)
-        q = np.asarray(doc["orientation_xyzw"], dtype=float)
-        if pos.shape != (3,) or q.shape != (4,) or abs(np.linalg.norm(q) - 1) > 1e-3:
-            raise ValueError(f"'{path}': bad position {pos.tolist()} or quaternion {q.tolist()}")
-        cov = np.asarray(doc["covariance"], dtype=float).reshape(6, 6)
-        T = validate_pose(pose_from_pq(pos, q / np.linalg.norm(q)), f"saved pose '{path}'")
-        validate_covariance(cov, f"saved pose covariance '{path}'")
-        return T, cov
-
     def _save_pose(self, force: bool = False) -> None:
-        """Write the last good base pose (atomic: temp file + rename), at most save_pose_rate Hz."""
-        rate = float(self._p.get("save_pose_rate", 0.0))
-        last = self._last_pose
-        if last is None or rate <= 0.0:
-            return
-        now = time.monotonic()
-        if not force and now - self._last_save < 1.0 / rate:
-            return
-        self._last_save = now
-        stamp, T, cov = last
-        pos, q = pose_to_pq(T)
-        doc = {"frame_id": self._p["global_frame_id"], "child_frame_id": self._p["base_frame_id"],
-               "stamp_ns": int(stamp), "position": [float(v) for v in pos],
-               "orientation_xyzw": [float(v) for v in q], "covariance": [float(v) for v in cov.ravel()],
-               "mesh_path": self._map_path, "node": self.get_fully_qualified_name()}
-        path = self.saved_pose_path()
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-            with os.fdopen(fd, "w") as f:
-                f.write(f"# last pose of {self.get_fully_qualified_name()} (mcloc_ros), base frame in global frame\n")
-                yaml.safe_dump(doc, f, sort_keys=False)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except OSError as err:
-            self._warn_once("save", f"cannot save the pose to '{path}': {err}")
+        """The last good base pose to the saved pose's file (at most save_pose_rate Hz unless ``force``)."""
+        self.pose_store.save(self._p, self.worker.map_path, force)
 
     # ================================================================== inputs
     def _warn_once(self, key: str, text: str) -> None:
@@ -667,17 +492,9 @@ class MclocNode(LifecycleNodeMixin, Node):
         if not self._active:
             self._ignored_inactive += 1
             return
-        with self._cond:
-            now = time.monotonic()
-            if self._slot is not None:
-                self._dropped += 1
-                self._settle(self._slot[0])
-            else:
-                self._slot_seen = now
-            self._slot = (msg, now)
-            self._cond.notify_all()
+        self.worker.offer(msg)
 
-    def _settle(self, msg: Any) -> None:
+    def settle(self, msg: Any) -> None:
         """An image that will give no (new) estimate: map->odom may be re-sent for its stamp."""
         try:
             s = cv.stamp_to_ns(msg.header.stamp)
@@ -734,7 +551,7 @@ class MclocNode(LifecycleNodeMixin, Node):
             stamp, T, cov = self._pose_input(msg, "initialpose")
             planar = is_planar(cov, tr.conf.planar_var_max, tr.conf.up_axis)
             rid = tr.set_initial_pose(stamp, T, cov, "initialpose", planar=planar)
-            self._status(rid, "queued", "initialpose" + (" (2-D)" if planar else ""))
+            self.report_request(rid, "queued", "initialpose" + (" (2-D)" if planar else ""))
             self.get_logger().info(f"initialpose received ({'2-D' if planar else '6-DoF'}): relocalizing around it "
                                    f"on the next frame (request {rid})")
         except InputError as err:
@@ -783,7 +600,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         return odom_from_child
 
     # ================================================================== services
-    def _status(self, rid: int, status: str, text: str, o: FrameOutcome | None = None) -> None:
+    def report_request(self, rid: int, status: str, text: str, o: FrameOutcome | None = None) -> None:
         """Publish one request's state on ~/relocalize_status."""
         self._relocalize[rid] = status
         while len(self._relocalize) > 100:
@@ -814,7 +631,7 @@ class MclocNode(LifecycleNodeMixin, Node):
             response.message = f"not active (lifecycle state {state})" + (f": {why}" if why else "")
             return response
         rid = tr.request_relocalization(None, None, "relocalize")
-        self._status(rid, "queued", "the next frame runs the standalone preset")
+        self.report_request(rid, "queued", "the next frame runs the standalone preset")
         response.success = True
         response.message = (f"request {rid} queued: the next frame runs the standalone preset; its outcome goes to "
                             f"{self.get_fully_qualified_name()}/relocalize_status and /diagnostics")
@@ -826,98 +643,8 @@ class MclocNode(LifecycleNodeMixin, Node):
         if tr is not None and self._p.get("reset_on_time_jump", True) and jump.delta.nanoseconds < -tol * 1e9:
             tr.reset(f"ROS time jumped back by {-jump.delta.nanoseconds * 1e-9:.3f} s", time_jump=True)
 
-    # ================================================================== worker
-    def _work(self, stop: threading.Event) -> None:
-        """The worker: builds the localizer, then handles frames and map reloads until
-        ``stop`` (its own event, set by teardown) is set. It keeps to the tracker configure
-        made for it: a later configure makes a new one for the next worker."""
-        loc = None
-        tr = self.tracker
-        try:
-            loc = self._build_localizer(self._p["mesh_path"], stop)
-            if tr is not None:
-                tr.localizer = loc
-        except _LoadError as err:
-            self._load_error = str(err)
-        except Exception as err:  # noqa: BLE001 - configure must hear about anything
-            self._load_error = f"localizer unavailable: {type(err).__name__}: {err}"
-        finally:
-            self._loaded.set()
-        if loc is None:
-            return
-        try:
-            while not stop.is_set():
-                with self._cond:
-                    while not stop.is_set() and self._reload is None and not (self._slot and self._active):
-                        self._cond.wait(0.5)
-                    if stop.is_set():
-                        break
-                    reload, self._reload = self._reload, None
-                if reload is not None:
-                    loc = self._reload_map(loc, reload, stop)
-                    continue
-                self._take_and_handle(stop)
-                if tr is not None and tr.localizer is not None:
-                    loc = tr.localizer  # a renderer rebuilt after a failed render replaces the old one
-        finally:
-            cur = None
-            if tr is not None:
-                cur, tr.localizer = tr.localizer, None
-            if cur is not None and cur is not loc:
-                _close_quietly(cur, self.get_logger())
-            _close_quietly(loc, self.get_logger())
-
-    def _take_and_handle(self, stop: threading.Event) -> bool:
-        """Wait input_settle_s after the slot filled, then take the newest frame and handle it."""
-        settle = float(self._p.get("input_settle_s", 0.0))
-        with self._cond:
-            seen = self._slot_seen or time.monotonic()
-            while not stop.is_set() and time.monotonic() < seen + settle:
-                self._cond.wait(seen + settle - time.monotonic())
-            if stop.is_set() or self._slot is None or not self._active:
-                return False
-            msg, arrived = self._slot
-            self._slot = None
-            self._slot_seen = None
-        try:
-            self._handle(msg, arrived, stop)
-        except Exception as err:  # noqa: BLE001 - reported; the node keeps running
-            self._worker_errors += 1
-            self._last_error = f"{type(err).__name__}: {err}"
-            self.get_logger().error(f"frame failed: {self._last_error}")
-        finally:
-            self._settle(msg)
-        return True
-
-    def _build_localizer(self, mesh_path: str, stop: threading.Event):
-        p = self._p
-        try:
-            scene = load_mesh(Path(mesh_path).expanduser())
-            loc = Localizer(scene, backbone=p["backbone"], device=p["device"], checkpoint=p["checkpoint"] or None)
-            loc.refiner.cancel = stop  # renderer + extractor, made in this thread; stopping ends a refinement
-        except MeshLoadError as err:
-            raise _LoadError(f"mesh unreadable: {err}") from err
-        except (RendererError, FeatureError, ValueError, OSError, RuntimeError) as err:
-            raise _LoadError(f"localizer unavailable: {type(err).__name__}: {err}") from err
-        self._map_path, self._map_error = mesh_path, ""
-        self.get_logger().info(f"localizer ready: mesh '{mesh_path}', {p['backbone']} on {p['device']}")
-        return loc
-
-    def _reload_map(self, loc: Any, path: str, stop: threading.Event):
-        try:
-            new = self._build_localizer(path, stop)
-        except _LoadError as err:
-            self._map_error = f"mesh_path '{path}' not loaded ({err}); still using '{self._map_path}'"
-            self.get_logger().error(self._map_error)
-            return loc
-        _close_quietly(loc, self.get_logger())
-        tr = self.tracker
-        if tr is not None:
-            tr.localizer = new
-            tr.reset(f"new map '{path}'")
-        return new
-
-    def _extrinsic(self, image_frame: str) -> np.ndarray:
+    # ================================================================== frames (called by the worker)
+    def update_extrinsic(self, image_frame: str) -> np.ndarray:
         """base_from_cam from TF (base_frame_id -> the camera frame) when it has it, else the parameter."""
         if self._tf_ok() and self._extrinsic_source != "tf":
             frame = self._p.get("camera_frame_id") or image_frame
@@ -932,7 +659,9 @@ class MclocNode(LifecycleNodeMixin, Node):
                 self._warn_once("tf extrinsic", f"{why}; using the base_from_cam parameter until TF has it")
         return self._base_from_cam
 
-    def _frame_from_msg(self, msg: Any):
+    def frame_from_msg(self, msg: Any) -> tuple[int, np.ndarray, cv.CameraModel]:
+        """(stamp ns, undistorted (H, W, 3) uint8 RGB, camera model) of an Image or CompressedImage;
+        ValueError without camera_info or when the sizes differ."""
         rgb = cv.image_to_rgb(msg) if isinstance(msg, Image) else cv.compressed_to_rgb(msg)
         cam = self._camera
         if cam is None:
@@ -943,65 +672,8 @@ class MclocNode(LifecycleNodeMixin, Node):
                              f"{cam.camera.width}x{cam.camera.height}")
         return cv.stamp_to_ns(msg.header.stamp), cam.undistort(rgb), cam
 
-    def _handle(self, msg: Any, arrived: float, stop: threading.Event) -> None:
-        tr = self.tracker
-        if tr is None:
-            return
-        try:
-            stamp, rgb, cam = self._frame_from_msg(msg)
-        except ValueError as err:
-            reason = str(err)
-            if reason.startswith(("unsupported image encoding", "cv_bridge")):
-                reason = "image encoding: " + reason
-            tr.note_skipped(reason)
-            self.get_logger().warning(f"frame skipped: {reason}", throttle_duration_sec=2.0)
-            return
-        self._extrinsic(msg.header.frame_id)
-        o = tr.process_frame(stamp, rgb, cam.camera)
-        if o.preset is not None:
-            # A refinement frees tens of MB of per-step buffers into the heap arenas; give them
-            # back so that RSS between refinements is the node's live memory, not the high-water
-            # mark of its worst step (street, issue 9: 601-642 -> 529-545 MB, 5-10 ms a call).
-            # That RSS, on /diagnostics, is the figure a leak would raise whatever the workload.
-            _malloc_trim()
-            self._rss_after_refinement_mb = rss_mb()
-        if stop.is_set() or not self.context.ok():
-            return  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
-        self._last_outcome = o
-        if o.error is not None:
-            self._last_error = f"{type(o.error).__name__}: {o.error}"
-            self._maybe_rebuild(o.error, stop)
-        if o.has_pose:
-            if o.published:
-                self.get_logger().info(f"frame {stamp * 1e-9:.3f}: {o.preset} from {o.prior_source}, score "
-                                       f"{o.result.score:.4f}, {o.seconds:.2f} s")
-            self._publish(o, msg, rgb, cam)
-            self._last_latency_s = time.monotonic() - arrived
-        elif o.status == "failed":
-            self.get_logger().warning(f"frame {stamp * 1e-9:.3f} not published: {o.reason}")
-        else:
-            self.get_logger().info(f"frame {stamp * 1e-9:.3f} skipped: {o.reason}", throttle_duration_sec=2.0)
-        for rid in o.request_ids:
-            self._status(rid, o.status, o.reason or f"{o.preset} from {o.prior_source}", o)
-
-    def _maybe_rebuild(self, err: BaseException, stop: threading.Event) -> None:
-        """A render that failed leaves pyrender's context unusable: make a new renderer."""
-        tr = self.tracker
-        if not isinstance(err, RendererError) or tr is None or tr.localizer is None:
-            return
-        old = tr.localizer
-        try:
-            new = self._build_localizer(self._map_path, stop)
-        except _LoadError as e:
-            self._map_error = f"renderer rebuild failed: {e}"
-            self.get_logger().error(self._map_error)
-            return
-        tr.localizer = new
-        self._renderer_rebuilds += 1
-        _close_quietly(old, self.get_logger())
-        self.get_logger().warning(f"renderer rebuilt after: {type(err).__name__}: {err}")
-
-    def _publish(self, o: FrameOutcome, msg: Any, rgb: np.ndarray, cam: Any) -> None:
+    def publish_outcome(self, o: FrameOutcome, msg: Any, rgb: np.ndarray, cam: cv.CameraModel) -> None:
+        """Publish a frame's pose (base frame), map->odom, particles and debug image; save the pose."""
         B = self._base_from_cam
         wfb, cov = cam_to_base(o.world_from_cam, o.covariance, B)
         cov = 0.5 * (cov + cov.T)
@@ -1014,7 +686,7 @@ class MclocNode(LifecycleNodeMixin, Node):
             return
         gf = self._p["global_frame_id"]
         self._pubs["pose"].publish(cv.pose_with_cov_to_msg(wfb, cov, o.stamp_ns, gf))
-        self._last_pose = (o.stamp_ns, wfb, cov)
+        self.pose_store.last_pose = (o.stamp_ns, wfb, cov)
         odom = self.tracker.odom_at(o.stamp_ns) if self.tracker is not None else None
         if odom is not None:
             self._map_to_odom = (map_from_odom(wfb, odom), o.stamp_ns)
@@ -1056,97 +728,13 @@ class MclocNode(LifecycleNodeMixin, Node):
     # ================================================================== diagnostics
     def diagnostics_status(self) -> DiagnosticStatus:
         """The node's DiagnosticStatus now (also what /diagnostics carries)."""
-        tr = self.tracker
-        lc = self.lifecycle_state()
-        st = tr.stats if tr is not None else None
-        o = self._last_outcome
-        if self._config_errors:
-            level, message = DiagnosticStatus.ERROR, "; ".join(self._config_errors)
-        elif self._configured and self._worker is not None and not self._worker.is_alive() and not self._stop.is_set():
-            level, message = DiagnosticStatus.ERROR, f"worker stopped: {self._last_error}"
-        elif o is not None and (o.error is not None or o.status == "failed") and self._active:
-            level = DiagnosticStatus.ERROR if o.error is not None else DiagnosticStatus.WARN
-            message = f"{o.state.value}: {o.reason}"
-        elif self._map_error:
-            level, message = DiagnosticStatus.ERROR, self._map_error
-        elif not self._active:
-            level, message = DiagnosticStatus.OK, f"{lc}: not processing frames"
-        elif tr is not None and tr.state == TrackerState.LOST:
-            level, message = DiagnosticStatus.WARN, f"lost: {st.last_reason}"
-        elif self._camera_error:
-            level, message = DiagnosticStatus.WARN, f"camera_info rejected: {self._camera_error}"
-        else:
-            level, message = DiagnosticStatus.OK, tr.state.value if tr is not None else lc
-        p = self._p
-        values: list[tuple[str, Any]] = [
-            ("lifecycle state", lc),
-            ("state", tr.state.value if tr is not None else "unconfigured"),
-            ("localizer", "ready" if tr is not None and tr.localizer is not None else
-             (self._load_error or ("; ".join(self._config_errors)) or "not loaded")),
-            ("mesh_path", self._map_path or p.get("mesh_path", "")),
-            ("pose frame", f"{p.get('base_frame_id', '')} in {p.get('global_frame_id', '')}"),
-            ("camera extrinsic", self._extrinsic_source),
-            ("image rate (Hz)", self._rates["image"].hz()),
-            ("camera_info rate (Hz)", self._rates["camera_info"].hz()),
-            ("prior_pose rate (Hz)", self._rates["prior_pose"].hz()),
-            ("odom rate (Hz)", self._rates["odom"].hz()),
-            ("frames received", self._rates["image"].count),
-            ("frames ignored while inactive", self._ignored_inactive),
-            ("frames dropped", self._dropped),
-            ("latency (s)", self._last_latency_s),  # image arrival -> pose published, wall clock
-            ("RSS after the last refinement (MB)", self._rss_after_refinement_mb),  # heap trimmed: live memory
-            ("worker errors", self._worker_errors),
-            ("last error", self._last_error),
-            ("renderer rebuilds", self._renderer_rebuilds),
-            ("map_to_odom", "yes" if self._map_to_odom is not None else "no (no pose with odometry yet)"),
-            ("relocalize requests pending", len(tr.pending_requests) if tr is not None else 0),
-        ]
-        if self._saved_pose_note:
-            values.append(("saved pose", self._saved_pose_note))
-        if st is not None:
-            values += [
-                ("frames processed", st.processed),
-                ("frames published", st.published),
-                ("frames propagated", st.propagated),
-                ("frames failed", st.failed),
-                ("frames skipped", sum(st.skipped.values())),
-                ("time jumps", st.time_jumps),
-                ("resets", st.resets),
-                ("priors agreeing with the track", st.priors_agreeing),
-                ("priors disagreeing with the track", st.priors_disagreeing),
-                ("tracking failures retried around the prior", st.tracking_retries),
-                ("refinement time (s)", st.last_seconds),
-                ("last score", st.last_score),
-                ("position std (m)", st.position_std_m),
-                ("heading std (deg)", st.heading_std_deg),
-                ("last reason", st.last_reason),
-            ]
-            values += [(f"skipped: {k}", v) for k, v in sorted(st.skipped.items())]
-            values += [(f"failed: {k}", v) for k, v in sorted(st.failed_reasons.items())]
-            values += [(f"rejected: {k}", v) for k, v in sorted(st.rejected_inputs.items())]
-        return cv.diagnostic_status(f"{self.get_fully_qualified_name()}: localization", level, message,
-                                    hardware_id=self._map_path or str(p.get("mesh_path", "")), values=values)
+        view = NodeView(self.get_fully_qualified_name(), self.lifecycle_state(), tuple(self._config_errors),
+                        self._configured, self._active, self._camera_error, self._p, self._extrinsic_source,
+                        self._rates, self._ignored_inactive, self._map_to_odom is not None, self.pose_store.note)
+        return diagnostics_status(view, self.tracker, self.worker)
 
     def _publish_diagnostics(self) -> None:
-        try:
-            arr = DiagnosticArray()
-            arr.header.stamp = self.get_clock().now().to_msg()
-            arr.status.append(self.diagnostics_status())
-            self._diag_pub.publish(arr)
-        except Exception as err:  # noqa: BLE001 - diagnostics never take the node down
-            self.get_logger().error(f"diagnostics failed: {type(err).__name__}: {err}", throttle_duration_sec=10.0)
-
-
-def _close_quietly(loc: Any, logger: Any) -> None:
-    """Close a localizer whose GL context may be broken (a failed render): never raises."""
-    try:
-        loc.close()
-    except Exception as err:  # noqa: BLE001 - the old context is gone either way
-        logger.warning(f"closing the old renderer: {type(err).__name__}: {err}")
-
-
-class _LoadError(RuntimeError):
-    """Mesh, renderer or network could not be made (message for the log and diagnostics)."""
+        publish_diagnostics(self._diag_pub, self.get_clock(), self.diagnostics_status, self.get_logger())
 
 
 def main(args: list[str] | None = None) -> int:
@@ -1155,7 +743,7 @@ def main(args: list[str] | None = None) -> int:
     # A crash in native code (rcl, GL, torch) prints every thread's Python stack to stderr, so
     # that the log says where it happened.
     faulthandler.enable()
-    _fix_mmap_threshold()
+    fix_mmap_threshold()
     try:
         # SIGINT and SIGTERM are handled below, not by rclpy: its handler shuts the context down at
         # once, from a thread of its own, under a running refinement, the executor's threads and
@@ -1199,7 +787,7 @@ def main(args: list[str] | None = None) -> int:
             node.cancel_work()  # the refinement stops at its next step while the executor shuts down
         if executor is not None:
             executor.shutdown(timeout_sec=5.0)
-        worker = node._worker if node is not None else None
+        worker = node.worker.thread if node is not None else None
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
