@@ -190,17 +190,15 @@ def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
     assert ref._cov_probe_rise(conf.replace_flat({"cov_probe_sigma": 0.0}), inp, cam, query, 0.0) is None
 
 
-def test_align_on_real_photos_against_a_fused_mesh(tmp_path):
+def test_align_on_real_photos_against_a_fused_mesh(sun3d):
     """SUN3D: a TSDF mesh fused from 8 of the first 10 frames, the 2 held-out photos from
     exactly 5 cm / 1 deg off their ground truth: each ends nearer the truth in position and in
     rotation, converged, with the truth inside its 99 % ellipsoid."""
-    from render_fixtures import fuse_sun3d
-
     from mcloc_ros.metrics import mahalanobis_sq
     from mcloc_ros.rgbd import list_frames
 
-    fused = fuse_sun3d(tmp_path)
-    frames = {f.name: f for f in list_frames(tmp_path / "frames")}
+    fused = sun3d
+    frames = {f.name: f for f in list_frames(fused["frames"])}
     loc = Localizer(fused["ply_colour"])
     try:
         for i, name in enumerate(fused["info"]["held_out_frames"]):
