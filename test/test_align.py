@@ -8,6 +8,7 @@ import pytest
 from mcloc_ros.geometry import offset_poses, pose_errors
 from mcloc_ros.presets import ConfError, get_preset
 from mcloc_ros.queries import load_image, load_queries
+from mcloc_ros.probes import cov_probe_rise, minimum_rise
 from mcloc_ros.refiner import Localizer, RefineCancelled
 from mcloc_ros.uncertainty import image_motion_information, pixel_jacobians
 
@@ -144,13 +145,13 @@ def test_minimum_probes_tell_a_minimum_from_a_slope(results, street):
     for cam, query, cases in _result_and_start(ref, results, st):
         rise = {}
         for name, T, inp in cases:
-            rise[name] = ref._minimum_rise(conf, inp, cam, query, st.map_triangles_per_px)
+            rise[name] = minimum_rise(ref.scorer, conf, inp, cam, query, st.map_triangles_per_px)
             inp.minimum_rise = rise[name]
             verdict = judge(conf.replace_flat({"min_agree": 1}), inp)
             assert verdict["converged"] == (name == "result"), (name, verdict["reason"])
         assert rise["result"] > 0 > rise["start"], rise
         assert f"not a minimum: a pose {conf.minimum_probe_px:g} px of image motion away scores" in verdict["reason"]
-    assert ref._minimum_rise(conf.replace_flat({"minimum_probe_px": 0.0}), inp, cam, query, 0.0) is None
+    assert minimum_rise(ref.scorer, conf.replace_flat({"minimum_probe_px": 0.0}), inp, cam, query, 0.0) is None
 
 
 def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
@@ -174,7 +175,7 @@ def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
             rise = {}
             for name, T, inp in cases:
                 scored.clear()
-                rise[name] = ref._cov_probe_rise(conf, inp, cam, query, st.map_triangles_per_px)
+                rise[name] = cov_probe_rise(ref.scorer, conf, inp, cam, query, st.map_triangles_per_px)
                 cov = judge(conf, inp)["cov"]
                 (poses,) = scored
                 assert len(poses) == 13 and np.allclose(poses[0], T)
@@ -187,7 +188,7 @@ def test_covariance_probes_tell_a_minimum_from_a_slope(results, street):
             assert "not the lowest pose of its covariance: a pose 1 std away" in verdict["reason"]
     finally:
         ref.scorer.score = real_score
-    assert ref._cov_probe_rise(conf.replace_flat({"cov_probe_sigma": 0.0}), inp, cam, query, 0.0) is None
+    assert cov_probe_rise(ref.scorer, conf.replace_flat({"cov_probe_sigma": 0.0}), inp, cam, query, 0.0) is None
 
 
 def test_align_on_real_photos_against_a_fused_mesh(sun3d):
@@ -304,22 +305,23 @@ def test_align_stages_solve_the_last_stages_from_the_beams(street):
 
 def test_lowest_per_beam_keeps_each_beams_lowest():
     """The restart's reduction: each beam's lowest among its starts and its result before."""
-    from mcloc_ros.refiner import _lowest_per_beam
+    from mcloc_ros.align import AlignResult, StartResult, lowest_per_beam
 
     poses = np.stack([np.eye(4) * (k + 1) for k in range(5)])
-    out = {"poses": poses, "scores": np.array([0.5, 0.4, 0.9, 0.7, 0.8]), "left_px": np.arange(5.0),
-           "depth": [np.full((2, 2), k) for k in range(5)], "mask": [np.ones((2, 2), bool)] * 5, "steps": 3}
+    out = AlignResult(poses=poses, scores=np.array([0.5, 0.4, 0.9, 0.7, 0.8]), left_px=np.arange(5.0),
+                      depth=[np.full((2, 2), k) for k in range(5)], mask=[np.ones((2, 2), bool)] * 5,
+                      initial_score=float("nan"), stages=[], history=[], steps=3, kept=list(range(5)))
     owner = [0, 0, 1, 1, 2]  # beam 2's other starts were dropped (no finite score)
-    before = {1: {"poses": np.eye(4) * 10, "scores": 0.6, "left_px": 9.0, "depth": np.zeros((2, 2)),
-                  "mask": np.zeros((2, 2), bool)},
-              3: {"poses": np.eye(4) * 11, "scores": 0.2, "left_px": 8.0, "depth": np.zeros((2, 2)),
-                  "mask": np.zeros((2, 2), bool)}}  # beam 3: all its starts dropped
-    red, kept_before = _lowest_per_beam(out, owner, before)
-    np.testing.assert_allclose(red["scores"], [0.4, 0.6, 0.8, 0.2])
-    np.testing.assert_allclose(red["left_px"], [1.0, 9.0, 4.0, 8.0])
-    np.testing.assert_allclose(red["poses"][:, 0, 0], [2, 10, 5, 11])
-    assert [float(d[0, 0]) for d in red["depth"]] == [1.0, 0.0, 4.0, 0.0]
-    assert kept_before == [1, 3] and red["steps"] == 3
+    before = {1: StartResult(pose=np.eye(4) * 10, score=0.6, left_px=9.0, depth=np.zeros((2, 2)),
+                             mask=np.zeros((2, 2), bool)),
+              3: StartResult(pose=np.eye(4) * 11, score=0.2, left_px=8.0, depth=np.zeros((2, 2)),
+                             mask=np.zeros((2, 2), bool))}  # beam 3: all its starts dropped
+    red, kept_before = lowest_per_beam(out, owner, before)
+    np.testing.assert_allclose(red.scores, [0.4, 0.6, 0.8, 0.2])
+    np.testing.assert_allclose(red.left_px, [1.0, 9.0, 4.0, 8.0])
+    np.testing.assert_allclose(red.poses[:, 0, 0], [2, 10, 5, 11])
+    assert [float(d[0, 0]) for d in red.depth] == [1.0, 0.0, 4.0, 0.0]
+    assert kept_before == [1, 3] and red.steps == 3
 
 
 def test_align_stages_are_checked():

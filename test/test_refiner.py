@@ -96,9 +96,9 @@ def test_result_is_typed_deterministic_and_spd(quick_result, localizer):
     # and the ridge probes between the winner and each beam whose score is as good
     probed = sum(v is not None for v in a.diagnostics["judge_inputs"]["ridges"])
     # that ended outside the winner's 99 % ellipsoid (one inside agrees whatever its ridge)
-    from mcloc_ros.refiner import _CHI2_6DOF_99
+    from mcloc_ros.verdict import CHI2_6DOF_99
     tol = a.diagnostics["score_tolerance"]
-    assert all((o["ridge"] is not None) == (o["d2"] > _CHI2_6DOF_99 and o["dscore"] <= tol)
+    assert all((o["ridge"] is not None) == (o["d2"] > CHI2_6DOF_99 and o["dscore"] <= tol)
                for o in a.diagnostics["beams"]), a.diagnostics["beams"]
     assert a.n_candidates + a.diagnostics["gated"] == 1 + sum(s["steps"] * n * lam for s, n in zip(stages, B)) + \
         B[1] + (B[2] + 1) + probed * conf.ridge_probes
@@ -176,7 +176,8 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     beams outside the winner's ellipsoid and as good are probed."""
 
     from mcloc_ros.geometry import apply_residuals, pose_residuals
-    from mcloc_ros.refiner import JudgeInputs, _CHI2_6DOF_99, judge, result_covariance, score_tolerance
+    from mcloc_ros.probes import ridge_rises
+    from mcloc_ros.verdict import CHI2_6DOF_99, JudgeInputs, judge, result_covariance, score_tolerance
 
     q, image, conf, first = quick_result
     inp = JudgeInputs.from_json(first.diagnostics["judge_inputs"])
@@ -204,7 +205,7 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     assert valley["converged"], valley["reason"]
     assert valley["quality"] == 1.0 and all(b["one_valley"] for b in valley["diagnostics"]["beams"])
     r = pose_residuals(side, inp.poses[win])
-    assert r @ np.linalg.solve(valley["cov"], r) < _CHI2_6DOF_99 < r @ np.linalg.solve(apart["cov"], r)
+    assert r @ np.linalg.solve(valley["cov"], r) < CHI2_6DOF_99 < r @ np.linalg.solve(apart["cov"], r)
     # The probes on the real renderer: two beams 30 cm either side of the truth (outside each
     # other's 99 % ellipsoid), the winner's score the better one; the straight path between them
     # crosses the truth and scores lower. A third beam 1 mm from the winner ends inside its
@@ -221,18 +222,18 @@ def test_a_second_minimum_is_ambiguous_unless_one_valley_joins_it(quick_result, 
     poses, s_all = np.concatenate([ends, near[None]]), np.append(s_ends, ref.scorer.score(near[None], cam, query))
     info = ref.scorer.image_info(ends[w][None], cam)[0][0]
     _, d2s = result_covariance(conf, info, inp.scale, cam.fx, inp.depth_m, ends[w], [ends[1 - w], near])
-    assert d2s[0] > _CHI2_6DOF_99 >= d2s[1], d2s
+    assert d2s[0] > CHI2_6DOF_99 >= d2s[1], d2s
     n0 = ref.scorer.n_scored
-    out = ref._ridges(conf, poses, s_all, w, cam, query, 0.0, float(np.ptp(s_all)) + 1.0, info, inp.scale,
+    out = ridge_rises(ref.scorer, conf, poses, s_all, w, cam, query, 0.0, float(np.ptp(s_all)) + 1.0, info, inp.scale,
                       inp.depth_m)
     assert ref.scorer.n_scored - n0 == conf.ridge_probes  # the outside beam's probes only
     assert np.isnan(out[w]) and out[1 - w] < 0.0 and np.isnan(out[2]), (out, s_all)
     # Outside but worse than the tolerance: not probed either.
     n0 = ref.scorer.n_scored
-    tight = ref._ridges(conf, poses, s_all, w, cam, query, 0.0, 0.5 * abs(s_ends[1] - s_ends[0]), info,
+    tight = ridge_rises(ref.scorer, conf, poses, s_all, w, cam, query, 0.0, 0.5 * abs(s_ends[1] - s_ends[0]), info,
                         inp.scale, inp.depth_m)
     assert ref.scorer.n_scored == n0 and np.isnan(tight).all()
-    assert np.isnan(ref._ridges(conf.replace_flat({"ridge_probes": 0}), poses, s_all, w, cam, query, 0.0, 1.0,
+    assert np.isnan(ridge_rises(ref.scorer, conf.replace_flat({"ridge_probes": 0}), poses, s_all, w, cam, query, 0.0, 1.0,
                                 info, inp.scale, inp.depth_m)).all()
 
 

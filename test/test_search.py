@@ -143,7 +143,7 @@ def test_image_noise_covariance_caps_what_the_view_does_not_constrain():
 
 
 def test_prior_gate_keeps_the_poses_the_start_uncertainty_allows():
-    from mcloc_ros.refiner import _inside_gate
+    from mcloc_ros.verdict import inside_gate
 
     T0 = np.eye(4)
     cov = np.diag([0.5 ** 2, 0.5 ** 2, 0.1 ** 2] + [np.deg2rad(15.0) ** 2] * 3)
@@ -153,8 +153,8 @@ def test_prior_gate_keeps_the_poses_the_start_uncertainty_allows():
                   [0.0, 0.0, 0.0, 0.0, np.deg2rad(60.0), 0.0],  # 4 sigma in rotation: d2 16: inside
                   [0.0, 0.0, 0.0, 0.0, np.deg2rad(75.0), 0.0]])  # 5 sigma: outside
     poses = apply_residuals(T0, r)
-    np.testing.assert_array_equal(_inside_gate(poses, T0, inv, 22.46), [True, False, True, False])
-    assert _inside_gate(poses, T0, inv, 0.0).all()  # 0: no gate
+    np.testing.assert_array_equal(inside_gate(poses, T0, inv, 22.46), [True, False, True, False])
+    assert inside_gate(poses, T0, inv, 0.0).all()  # 0: no gate
 
 
 def test_image_shaped_noise_moves_the_image_equally_in_every_direction():
@@ -214,7 +214,7 @@ def test_an_as_good_minimum_close_to_the_winner_joins_the_covariance_when_asked(
     joins."""
     from mcloc_ros.geometry import Camera
     from mcloc_ros.presets import ConfError, get_preset
-    from mcloc_ros.refiner import JudgeInputs, _CHI2_6DOF_99, judge
+    from mcloc_ros.verdict import CHI2_6DOF_99, JudgeInputs, judge
 
     base = get_preset("standalone")
     assert base.join_minima_within_m == 0.0 and base.join_minima_within_deg == 0.0
@@ -234,11 +234,11 @@ def test_an_as_good_minimum_close_to_the_winner_joins_the_covariance_when_asked(
     near = [0.04, -0.02, 0.0, 0.0, 0.0, np.deg2rad(2.0)]  # 4.5 cm / 2 deg: outside the winner's 99 % ellipsoid
     off, r = verdict(base, near, 0.5 * rel)
     assert not off["converged"] and "found a minimum as good 0.045 m" in off["reason"], off["reason"]
-    assert r @ np.linalg.solve(off["cov"], r) > _CHI2_6DOF_99
+    assert r @ np.linalg.solve(off["cov"], r) > CHI2_6DOF_99
     joined, _ = verdict(on, near, 0.5 * rel)
     assert joined["converged"], joined["reason"]
     assert joined["quality"] == 1.0 and joined["diagnostics"]["beams"][0]["joined_near"]
-    assert r @ np.linalg.solve(joined["cov"], r) < _CHI2_6DOF_99  # the covariance reaches the other minimum
+    assert r @ np.linalg.solve(joined["cov"], r) < CHI2_6DOF_99  # the covariance reaches the other minimum
     assert np.linalg.eigvalsh(joined["cov"] - off["cov"]).min() > -1e-12
     # Outside either bound: still ambiguous.
     for far in ([0.0, 0.12, 0.0, 0.0, 0.0, 0.0], [0.0, 0.02, 0.0, 0.0, 0.0, np.deg2rad(6.0)]):
