@@ -162,24 +162,11 @@ BEAMS = {"tracking_preset": "tracking"}
 
 
 @pytest.fixture(scope="module")
-def street():
-    """A rendered street: mesh, camera, a short camera path and its images."""
-    from mcloc_ros import scenes
-    from mcloc_ros.geometry import Camera
-    from mcloc_ros.render import Renderer
-
-    scene = scenes.build_scene("street", seed=0)
-    rng = np.random.default_rng(0)
-    start = scenes.sample_camera_poses("street", 1, rng)[0]
-    cam = Camera(100.0, 100.0, 79.5, 59.5, 160, 120)
-    # Walk 0.2 m per frame along the optical axis projected on the ground.
-    fwd = start[:3, 2].copy()
-    fwd[2] = 0.0
-    fwd /= np.linalg.norm(fwd)
-    poses = np.stack([make_pose(start[:3, :3], start[:3, 3] + 0.2 * i * fwd) for i in range(4)])
-    with Renderer(scene) as r:
-        rgb = r.render(invert_pose(poses), cam).rgb
-    return scene, cam, poses, rgb
+def street(street_walk):
+    """A rendered street: scene, camera, a short camera path (4 frames 0.2 m apart along the
+    optical axis projected on the ground, from seed 0) and its images."""
+    walk = street_walk(0, 4)
+    return walk.scene, walk.camera, walk.poses, walk.rgb
 
 
 def test_tracker_states_over_the_real_refiner(street):
