@@ -84,19 +84,17 @@ def _rz(deg: float) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """Street mesh, the camera extrinsic, camera and base poses, images, the bag."""
-    from mcloc_ros import scenes
+def world(tmp_path_factory, street_walk):
+    """Street mesh, the camera extrinsic, camera and base poses, images (the street walk from
+    seed 1), the bag."""
     from mcloc_ros.bagio import BagFrame, PoseStamp, Sequence, write_sequence
-    from mcloc_ros.geometry import Camera, invert_pose, make_pose, pose_errors, rotvec_to_matrix
+    from mcloc_ros.geometry import invert_pose, make_pose, pose_errors, rotvec_to_matrix
     from mcloc_ros.render import Renderer
     from mcloc_ros.uncertainty import cam_to_base
 
     d = tmp_path_factory.mktemp("node")
-    scene = scenes.build_scene("street", seed=0)
-    mesh = d / "street.glb"
-    scene.export(mesh)
-    start = scenes.sample_camera_poses("street", 1, np.random.default_rng(1))[0]
+    walk = street_walk(1, N_FRAMES, STEP_M)
+    scene, mesh, cam, start, poses, rgb = walk.scene, walk.mesh, walk.camera, walk.start, walk.poses, walk.rgb
     # base_link stands level on the ground (z = 0) under the camera, x along its view: the
     # extrinsic base_from_cam holds the camera's height and its (small) pitch.
     fwd = start[:3, 2].copy()
@@ -105,12 +103,9 @@ def world(tmp_path_factory):
     base0 = make_pose(np.stack([fwd, np.cross([0.0, 0.0, 1.0], fwd), [0.0, 0.0, 1.0]], axis=1),
                       [start[0, 3], start[1, 3], 0.0])
     E = invert_pose(base0) @ start
-    poses = _walk(start, N_FRAMES, STEP_M)
     jump = _walk(start, 4, STEP_M, offset=-2.0)          # 2 m behind the first frame
     far = _walk(start, 8, STEP_M, offset=4.0)            # 4 m ahead: the 2-D initialpose
-    cam = Camera(100.0, 100.0, 79.5, 59.5, 160, 120)
     with Renderer(scene) as r:
-        rgb = r.render(invert_pose(poses), cam).rgb
         rgb_jump = r.render(invert_pose(jump), cam).rgb
         rgb_far = r.render(invert_pose(far), cam).rgb
     iE = invert_pose(E)
