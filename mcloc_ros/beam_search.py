@@ -76,7 +76,7 @@ def start_beams(scorer: Scorer, camera: Camera, T0: np.ndarray, conf: RefinerCon
              for _ in range(conf.total_beams)]
     # A portfolio of start widths: group g's noise starts within caps[g] px of image motion
     # (0: the start uncertainty's width), and the success rule widens it from there. Which
-    # width descends to the truth depends on the scene and the start error (RESULTS.md:
+    # width descends to the truth depends on the scene and the start error (docs/DECISIONS.md:
     # narrow starts land TUM from 0.3 m, wide ones SUN3D from 1 m); the lowest score wins.
     fx0 = camera.with_short_side(st0.short_side_px).fx
     for g, cap in enumerate(caps):
@@ -155,7 +155,7 @@ def _restart_beams(scorer: Scorer, conf: RefinerConf, si: int, st: StageConf, ca
     if si == last:
         run.initial_score = float(s[-1])
     # The last ``image_shaped_beams`` beams of each group take the image's shape: a portfolio,
-    # since which shape descends better depends on the scene (RESULTS.md); the lowest score wins.
+    # since which shape descends better depends on the scene (docs/DECISIONS.md); the lowest score wins.
     group = conf.beams if len(beams) > conf.beams else len(beams)
     n_shaped = st.image_shaped_beams if not merged else min(st.image_shaped_beams, group - 1)
     shaped = [i for i in range(len(beams)) if i % group >= group - n_shaped]  # (merged: one keeps its shape)

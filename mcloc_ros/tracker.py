@@ -159,7 +159,7 @@ class TrackerConf:
     lost_rot_deg: float = 10.0
     # Frames predicted by odometry: Gauss-Newton (align); without odometry the tracking preset's
     # beams run instead (see process_frame). On the real bags with odometry align tracked as
-    # well as the beams in about a tenth of the time (docs/RESULTS.md).
+    # well as the beams in about a tenth of the time (docs/DECISIONS.md).
     tracking_preset: str = DEFAULT_TRACKING_PRESET
     standalone_preset: str = "standalone"
     base_from_cam: tuple[float, ...] = tuple(np.eye(4).ravel())  # (16,) row-major
@@ -815,7 +815,7 @@ class Tracker:
             if prop[1] != "odometry" and _as_conf(self._conf_for("tracking")).optimizer == "align":
                 # Gauss-Newton's basin is an odometry start's: from a constant-velocity or
                 # last-pose prediction (decimetres off) it settled in wrong minima flagged
-                # converged on a real bag (docs/RESULTS.md). Such frames search with beams
+                # converged on a real bag (docs/DECISIONS.md). Such frames search with beams
                 # (the tracking_beams role: the tracking preset and its tracking_beams.* keys).
                 plan.beams_conf = self._conf_for("tracking_beams")
                 plan.source = f"{prop[1]}; the tracking preset's beams (align needs odometry)"

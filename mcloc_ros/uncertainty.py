@@ -9,7 +9,7 @@ reprojection error: a pose offset r moves the pixels of the rendered surface by 
 offsets that move them by ``sigma`` (rms) form the covariance ``sigma^2 (mean J^T J)^-1``. It is
 wide where the view does not constrain the pose (a far, flat scene: a sideways step and a turn
 look alike; little surface seen) and narrow where it does. ``sigma`` is calibrated on real
-scenes (RESULTS.md); a floor for the map's own accuracy is added by the refiner.
+scenes (docs/DECISIONS.md); a floor for the map's own accuracy is added by the refiner.
 """
 from __future__ import annotations
 

@@ -74,7 +74,7 @@ class JudgeInputs:
     """Everything the verdict on a refinement reads (:func:`judge`), as plain numbers. The
     result keeps them in ``diagnostics["judge_inputs"]``, so that saved results can be judged
     again under other settings of the covariance and of ``converged`` without searching again
-    (a calibration on real data: ``benchmarks/rejudge.py``)."""
+    (as the covariance was calibrated on real data; docs/DECISIONS.md)."""
 
     poses: np.ndarray             # (B, 4, 4) each beam's best pose at the end of the last stage
     scores: np.ndarray            # (B,) their scores
@@ -199,7 +199,7 @@ def _other_beams(conf: RefinerConf, inp: JudgeInputs, scores: np.ndarray, w: int
     # if one of the two is the truth, the result lies that close to it. On TUM's real bag such
     # pairs lay 2.6-5.2 cm / 1.8-3.6 deg apart, the results mostly 1.3-1.5 cm off; but two
     # beams can also end 3 cm apart in one wrong basin, and then the join publishes the wrong
-    # landing (docs/RESULTS.md).
+    # landing (docs/DECISIONS.md).
     res = [pose_residuals(inp.poses[i], best) for i in rest]
     near = [bool(within_join(conf, r) and scores[i] - best_score <= tol) for i, r in zip(rest, res)]
     joined = [v or n for v, n in zip(valley, near)]
@@ -232,7 +232,7 @@ def _probe_reasons(conf: RefinerConf, inp: JudgeInputs, diag: dict[str, Any], re
     ``cov_probe_rise``): adds them to ``diag`` and what they refute to ``reasons``."""
     # A Gauss-Newton result whose neighbourhood scores lower somewhere is no minimum: from far
     # outside its basin the solver stalls on a flat stretch of the score (tiny steps, its starts
-    # "agreeing"), and only the score around it tells (docs/RESULTS.md).
+    # "agreeing"), and only the score around it tells (docs/DECISIONS.md).
     if conf.minimum_probe_px > 0 and inp.minimum_rise is not None:
         diag["minimum_rise"] = inp.minimum_rise
         if not inp.minimum_rise > 0:
@@ -241,7 +241,7 @@ def _probe_reasons(conf: RefinerConf, inp: JudgeInputs, diag: dict[str, Any], re
     # The covariance is a promise that the truth lies about the result: a pose at one of its sigma
     # points that scores lower says the result is not the lowest pose of its own ellipsoid. On TUM
     # from 1 m / 30 deg the converged wrong landings (9-130 cm off) had such a pose at 1 std; the
-    # right landings almost never did (docs/RESULTS.md).
+    # right landings almost never did (docs/DECISIONS.md).
     if conf.cov_probe_sigma > 0 and inp.cov_probe_rise is not None:
         diag["cov_probe_rise"] = inp.cov_probe_rise
         if not inp.cov_probe_rise > 0:

@@ -95,7 +95,7 @@ def test_starts_that_end_apart_are_not_converged(street):
     wide first stage) do not all come back to the start's minimum: with three starts that all
     must meet (min_agree 3) the result is not converged and says why; with min_agree 1 the winner, from
     the 5 cm start, is as good as before. (A start far outside the stated start uncertainty can still settle
-    in a wrong minimum that draws all starts, as with the beams: docs/RESULTS.md.)"""
+    in a wrong minimum that draws all starts, as with the beams: docs/DECISIONS.md.)"""
     localizer, queries = street
     q = queries[0]
     image = load_image(q.image, q.camera)

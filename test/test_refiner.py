@@ -36,10 +36,10 @@ def test_street_queries_converge_from_1_5_m_10_deg(street, localizer):
 
     The median position bar is a known regression of the adaptive search (issue 7 rewrite):
     from 1.5 m / 10 deg the street's results lie on a long slope to the truth
-    (benchmarks/score_path.py), the noise collapsing on its deep views before the forward and
+    (the score along that path, measured in issue 7), the noise collapsing on its deep views before the forward and
     sideways error is removed. The test ends as an expected failure while the median stays
     above 0.15 m (0.38 m with one start width, 0.15 m with the portfolio of start widths,
-    docs/RESULTS.md) and fails outright if a query ends farther, the rotation bar is missed
+    docs/DECISIONS.md) and fails outright if a query ends farther, the rotation bar is missed
     or the median rises past 0.3 m."""
     _, queries = street
     before, after = [], []

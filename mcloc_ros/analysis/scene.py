@@ -151,7 +151,7 @@ def _rgbd(name: str, frames: Path, work: Path, width: int, height: int, seed: in
     kept = (f"simplified from {side['n_triangles_before_simplify']} to {side['n_triangles']} triangles"
             if side["n_triangles"] < side["n_triangles_before_simplify"] else f"{side['n_triangles']} triangles")
     what = {"sun3d": "SUN3D study room, fragment 2 (fragment 1 is not fused in: the two fragments' poses "
-                     "disagree by a few centimetres / about 1-2 deg, see docs/RESULTS.md)",
+                     "disagree by a few centimetres / about 1-2 deg)",
             "tum": (f"TUM RGB-D fr3/teddy, {fr.get('n_frames')} of {fr.get('n_rgb')} colour images with a depth "
                     "within 20 ms and a ground-truth pose")}[name]
     notes = [f"{what}; mesh fused by mesh-from-rgbd at its defaults (2 cm voxels, depth cut 6 m) from "

@@ -66,7 +66,7 @@ class BatchedRenderer(RendererBase):
     default): one floor level per view, the finest at which all the chunks its frustum meets fit
     (the coarsest if none does), where the distance rule would draw finer; whatever else is in
     view (a map's other rooms) coarsens the room itself. "density" (experimental, not used by any
-    preset; docs/RESULTS.md, "A detail budget spent where the view needs it"): a view that would
+    preset; docs/DECISIONS.md, "The floor budget rule stays the default"): a view that would
     draw more than the budget lowers the distance rule's density target for all its chunks, by
     factors of sqrt(2), until what it draws fits; near chunks keep the detail their size on
     screen asks for and far ones reach the coarsest level first, distances measured to the
