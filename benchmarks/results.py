@@ -150,14 +150,9 @@ def git(*args: str) -> str:
 
 def machine() -> str:
     """CPU model, cores, GPU if any, torch version."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from mcloc_ros.tools.bench import cpu_model
+
+    cpu = cpu_model()
     try:
         import torch
 

@@ -25,22 +25,26 @@ from pathlib import Path
 
 from ..render.base import BACKENDS
 
-__all__ = ["add_arguments", "run", "main", "ANALYSES"]
+__all__ = ["add_arguments", "run", "main", "ANALYSES", "cpu_model"]
 
 ANALYSES = ("views", "sets", "accuracy", "convergence", "basin", "ablations", "cost")
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _machine() -> dict:
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_model()
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parents[2], timeout=10).stdout.strip()
