@@ -82,7 +82,6 @@ DEFAULT_TRACKING_PRESET = "align"   # the tracking role's preset (TrackerConf, t
 TRACKING_BEAMS_PRESET = "tracking"  # the tracking_beams role's preset
 
 _NS = 1_000_000_000
-_up = unit_up  # the name Tracker._yaw_sweep uses
 
 
 class TrackerState(str, enum.Enum):
@@ -685,7 +684,7 @@ class Tracker:
         the best base pose, its covariance (yaw std one step) and a note. Needs a localizer
         with a ``scorer`` (LocalizerLike); without one the pose is returned as it is."""
         c = self.conf
-        u = _up(c.up_axis)
+        u = unit_up(c.up_axis)
         scorer = getattr(self.localizer, "scorer", None)
         if scorer is None or not hasattr(scorer, "score_level"):
             return world_from_base, cov, "no yaw search (the localizer has no renderer to score with)"
