@@ -101,17 +101,10 @@ class Scorer:
         the renders' budget in triangles per pixel (0: the renderer's own rule)."""
         from .features import feature_distance
 
+        _, feats = self._render_features(world_from_cam, cam, query, False, detail)
         t0 = time.perf_counter()
-        out = self.renderer.render(invert_pose(world_from_cam), cam, max_triangles_per_px=detail or None)
-        t1 = time.perf_counter()
-        feats = self.extractor.extract_levels(out.rgb, tuple(query))
-        t2 = time.perf_counter()
         scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
-        t3 = time.perf_counter()
-        self._t["render"] += t1 - t0
-        self._t["features"] += t2 - t1
-        self._t["score"] += t3 - t2
-        self._n += len(world_from_cam)
+        self._t["score"] += time.perf_counter() - t0
         return scores
 
     def render_scored(self, world_from_cam: np.ndarray, cam: Camera, query: dict,
@@ -120,16 +113,21 @@ class Scorer:
         features (level -> (N, C, h, w)) and the render (rgb, depth, mask), for Gauss-Newton."""
         from .features import feature_distance
 
-        t0 = time.perf_counter()
-        out = self.renderer.render(invert_pose(world_from_cam), cam, depth=True, max_triangles_per_px=detail or None)
-        t1 = time.perf_counter()
-        feats = self.extractor.extract_levels(out.rgb, tuple(query))
-        t2 = time.perf_counter()
-        self._t["render"] += t1 - t0
-        self._t["features"] += t2 - t1
-        self._n += len(world_from_cam)
+        out, feats = self._render_features(world_from_cam, cam, query, True, detail)
         scores = sum(feature_distance(query[lv], feats[lv]) for lv in query).cpu().numpy().astype(np.float64)
         return scores, feats, out
+
+    def _render_features(self, world_from_cam: np.ndarray, cam: Camera, query: dict, depth: bool,
+                         detail: float) -> tuple[Any, dict]:
+        """Render (N, 4, 4) poses and extract the levels of ``query``: timed, counted."""
+        t0 = time.perf_counter()
+        out = self.renderer.render(invert_pose(world_from_cam), cam, depth=depth, max_triangles_per_px=detail or None)
+        t1 = time.perf_counter()
+        feats = self.extractor.extract_levels(out.rgb, tuple(query))
+        self._t["render"] += t1 - t0
+        self._t["features"] += time.perf_counter() - t1
+        self._n += len(world_from_cam)
+        return out, feats
 
     def scene_depth(self, world_from_cam: np.ndarray, cam: Camera) -> float:
         """Median depth (m) of the mesh seen from ``world_from_cam`` (4, 4): turns pose noise into
