@@ -150,6 +150,34 @@ def test_topics_offset_and_loop(small_bag: tuple[Path, bagio.Sequence]) -> None:
     assert [_stamp(m) for _, m in rec.got[bagio.ODOM_TOPIC]] == kept + kept
 
 
+def test_loop_with_continued_stamps(small_bag: tuple[Path, bagio.Sequence]) -> None:
+    """--loop-stamps continue: the second loop's stamps are the first's plus the span and one
+    odometry gap (25 ms), so time never jumps back; the messages' content is the recorded one."""
+    path, seq = small_bag
+    rec = _Recorder({bagio.ODOM_TOPIC: "nav_msgs/msg/Odometry", bagio.IMAGE_TOPIC: "sensor_msgs/msg/Image"})
+    try:
+        stats = play.main(path, rate=4.0, topics=[bagio.ODOM_TOPIC, bagio.IMAGE_TOPIC], loop=True, max_loops=2,
+                          loop_stamps="continue", wait_for_subscribers_s=5.0)
+        rec.wait_for({bagio.ODOM_TOPIC: 2 * len(seq.odom), bagio.IMAGE_TOPIC: 2 * N_FRAMES}, timeout_s=5.0)
+    finally:
+        rec.close()
+    rec_odom = [o.stamp_ns for o in seq.odom]
+    period = rec_odom[-1] - rec_odom[0] + DT_NS // 2
+    assert stats.loops == 2 and stats.loop_period_ns == period
+    got = [_stamp(m) for _, m in rec.got[bagio.ODOM_TOPIC]]
+    assert got == rec_odom + [s + period for s in rec_odom]
+    ims = rec.got[bagio.IMAGE_TOPIC]
+    assert [_stamp(m) for _, m in ims] == [f.stamp_ns for f in seq.frames] + [f.stamp_ns + period for f in seq.frames]
+    np.testing.assert_array_equal(np.frombuffer(bytes(ims[N_FRAMES][1].data), np.uint8).reshape(24, 32, 3),
+                                  seq.frames[0].rgb)
+    poses = [m.pose.pose.position.x for _, m in rec.got[bagio.ODOM_TOPIC]]
+    assert poses[len(rec_odom)] == pytest.approx(poses[0])
+    # One schedule over the loops: the second loop takes as long as the first (no pause, no burst).
+    assert stats.wall_s >= 0.8 * (2 * period / 1e9 - DT_NS / 2e9) / 4.0
+    with pytest.raises(ValueError, match="loop_stamps must be one of recorded, continue, got 'shifted'"):
+        play.main(path, loop=True, loop_stamps="shifted")
+
+
 def test_stop_event_and_errors(small_bag: tuple[Path, bagio.Sequence]) -> None:
     path, _ = small_bag
     stop = threading.Event()

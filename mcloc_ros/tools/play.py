@@ -13,6 +13,16 @@ recorded profile is best effort, transient-local only if every one is; history k
 ``depth`` (100). Without recorded profiles: reliable, volatile, depth 100. A reliable
 publisher matches both reliable and best-effort (sensor-data) subscribers.
 
+Loops (``--loop``): by default every loop replays the recorded stamps, so time jumps back at
+each loop, as with ``ros2 bag play --loop`` (``mcloc_node`` then resets its track:
+``reset_on_time_jump``). ``loop_stamps="continue"`` (``--loop-stamps continue``) makes time run
+on instead: loop ``k`` shifts every header stamp (``header.stamp``, and each
+``transforms[i].header.stamp`` of a TF message; other messages go out as recorded) and /clock by
+``k`` loop periods (the span played plus the median gap between consecutive messages of the
+busiest topic), on a wall schedule without a pause between loops: the data repeat as if the
+robot were carried back to the start, its odometry included. Shifted messages are deserialised
+and serialised again (rclpy.serialization).
+
 ``--clock`` publishes ``rosgraph_msgs/Clock`` on /clock with the bag time (before each message
 and at ``clock_hz`` while waiting), reliable depth 10 (matches rclpy's best-effort
 ``use_sim_time`` subscription).
@@ -35,17 +45,20 @@ from typing import Any, Callable
 
 from ..bagio import BagError, bag_topics, iter_raw
 
-__all__ = ["PlayStats", "message_class", "main", "add_arguments", "run"]
+__all__ = ["PlayStats", "message_class", "main", "add_arguments", "run", "loop_period_ns", "shift_stamps",
+           "LOOP_STAMPS"]
 
 NODE_NAME = "mcloc_bag_player"
 CLOCK_TOPIC = "/clock"
+LOOP_STAMPS = ("recorded", "continue")
 
 
 @dataclass
 class PlayStats:
     """What a play run did: per-topic counts, wall time from the first to the last publish (s),
     bag time span played (s), the worst publish lateness against the schedule (s), completed
-    loops, /clock messages sent, and when the first message went out (``time.monotonic()``,
+    loops, /clock messages sent, the stamp shift of one loop (ns; 0 unless ``loop_stamps`` is
+    "continue" and a loop completed), and when the first message went out (``time.monotonic()``,
     None if nothing was published): a subscriber's receive times can be compared with it."""
 
     counts: dict[str, int] = field(default_factory=dict)
@@ -55,6 +68,7 @@ class PlayStats:
     loops: int = 0
     interrupted: bool = False
     clock_msgs: int = 0
+    loop_period_ns: int = 0
     first_publish_monotonic_s: float | None = None
 
     @property
@@ -111,6 +125,7 @@ def main(
     depth: int = 100,
     clock_hz: float = 40.0,
     max_loops: int | None = None,
+    loop_stamps: str = "recorded",
     stop_event: threading.Event | None = None,
     progress: bool = False,
     domain_id: int | None = None,
@@ -120,7 +135,8 @@ def main(
 
     rate: playback speed factor (> 0). topics: subset to play (all when None).
     start_offset_s: skip the first seconds of the bag. loop: replay until stopped (or
-    ``max_loops`` passes). Raises BagError for an unreadable bag, unknown topic or a message
+    ``max_loops`` passes); loop_stamps: "recorded" (each loop replays the recorded stamps) or
+    "continue" (each loop shifts them on by one loop period; see the module docstring). Raises BagError for an unreadable bag, unknown topic or a message
     type whose Python package is missing; ValueError for a bad rate / offset.
     """
     import rclpy
@@ -134,6 +150,8 @@ def main(
         raise ValueError(f"start_offset_s must be >= 0, got {start_offset_s!r}")
     if depth < 1:
         raise ValueError(f"depth must be >= 1, got {depth!r}")
+    if loop_stamps not in LOOP_STAMPS:
+        raise ValueError(f"loop_stamps must be one of {', '.join(LOOP_STAMPS)}, got {loop_stamps!r}")
     info = _topics_to_play(bag, topics)
     classes = {t: message_class(s.msgtype) for t, s in info.items()}
     Clock = _clock_class() if clock else None
@@ -160,7 +178,7 @@ def main(
             clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, QoSProfile(depth=10))
         if log is not None:
             log(f"playing '{bag}': {len(info)} topics, {sum(s.count for s in info.values())} messages, "
-                f"rate {rate:g}{', looped' if loop else ''}")
+                f"rate {rate:g}{f', looped ({loop_stamps} stamps)' if loop else ''}")
         _wait_for_subscribers(list(pubs.values()), wait_for_subscribers_s, settle_s, stop)
 
         publish_clock = _clock_publisher(clock_pub, Clock, stats)
@@ -169,8 +187,9 @@ def main(
 
             total = sum(s.count for s in info.values())
             bar = tqdm(total=None if loop else total, unit="msg", desc=f"play {bag.name}")
+        shift = {t: classes[t] for t in info} if loop and loop_stamps == "continue" else None
         _play_loops(bag, info, pubs, start_ns, rate, loop, max_loops, stop, stats, bar, publish_clock,
-                    clock_pub is not None, clock_hz)
+                    clock_pub is not None, clock_hz, shift)
         _drain(pubs, stop, settle_s)
     except KeyboardInterrupt:
         stats.interrupted = True
@@ -211,25 +230,44 @@ def _clock_publisher(clock_pub: Any, Clock: type | None, stats: PlayStats) -> Ca
 
 def _play_loops(bag: Path, info: dict[str, Any], pubs: dict[str, Any], start_ns: int, rate: float, loop: bool,
                 max_loops: int | None, stop: threading.Event, stats: PlayStats, bar: Any,
-                publish_clock: Callable[[int], None], clock_on: bool, clock_hz: float) -> None:
+                publish_clock: Callable[[int], None], clock_on: bool, clock_hz: float,
+                shift: dict[str, type] | None = None) -> None:
     """Publish the bag's messages from ``start_ns`` on schedule, once or (``loop``) until
-    stopped or ``max_loops`` passes; counts into ``stats``; /clock while waiting if ``clock_on``."""
+    stopped or ``max_loops`` passes; counts into ``stats``; /clock while waiting if ``clock_on``.
+    ``shift`` (topic -> message class): loop k's stamps go out ``k * stats.loop_period_ns``
+    later, on one schedule across the loops (``loop_stamps="continue"``)."""
+    t_play0: float | None = None   # continue: wall time and stamp of the first message played
+    first_ns0 = 0
+    gaps: dict[str, list[int]] = {}
+    last_of: dict[str, int] = {}
     while not stop.is_set():
         t_loop0 = time.monotonic()
-        first_ns: int | None = None
+        first_ns: int | None = None    # this loop's first recorded stamp
+        sched_ns = 0                   # the published stamp due at t_loop0
         last_ns = start_ns
+        offset = stats.loops * stats.loop_period_ns if shift is not None else 0
         for msg in iter_raw(bag, list(info)):
             if msg.timestamp_ns < start_ns:
                 continue
             if first_ns is None:  # the schedule starts with the first message read
                 first_ns = msg.timestamp_ns
-                t_loop0 = time.monotonic()
-            target = t_loop0 + (msg.timestamp_ns - first_ns) / 1e9 / rate
-            if not _sleep_until(target, stop, rate, first_ns, t_loop0, publish_clock if clock_on else None,
+                t_loop0, sched_ns = time.monotonic(), first_ns
+                if shift is not None:  # one schedule over all loops
+                    if t_play0 is None:
+                        t_play0, first_ns0 = t_loop0, first_ns
+                    t_loop0, sched_ns = t_play0, first_ns0
+            if shift is not None and stats.loops == 0:
+                if msg.topic in last_of:
+                    gaps.setdefault(msg.topic, []).append(msg.timestamp_ns - last_of[msg.topic])
+                last_of[msg.topic] = msg.timestamp_ns
+            stamp_ns = msg.timestamp_ns + offset
+            target = t_loop0 + (stamp_ns - sched_ns) / 1e9 / rate
+            if not _sleep_until(target, stop, rate, sched_ns, t_loop0, publish_clock if clock_on else None,
                                 clock_hz):
                 break
-            publish_clock(msg.timestamp_ns)
-            pubs[msg.topic].publish(msg.data)
+            publish_clock(stamp_ns)
+            data = msg.data if not offset else shift_stamps(msg.data, shift[msg.topic], offset)
+            pubs[msg.topic].publish(data)
             if stats.first_publish_monotonic_s is None:
                 stats.first_publish_monotonic_s = time.monotonic()
             stats.max_late_s = max(stats.max_late_s, time.monotonic() - target)
@@ -239,11 +277,41 @@ def _play_loops(bag: Path, info: dict[str, Any], pubs: dict[str, Any], start_ns:
             if bar is not None:
                 bar.update(1)
         else:
+            if shift is not None and stats.loops == 0 and first_ns is not None:
+                stats.loop_period_ns = loop_period_ns(first_ns, last_ns, gaps)
             stats.loops += 1
         if first_ns is not None:
             stats.bag_span_s = max(stats.bag_span_s, (last_ns - first_ns) / 1e9)
         if not loop or (max_loops is not None and stats.loops >= max_loops):
             break
+
+
+def loop_period_ns(first_ns: int, last_ns: int, gaps: dict[str, list[int]]) -> int:
+    """The stamp shift of one loop (ns): the span played (last - first) plus the median gap
+    between consecutive messages of the topic with the most gaps (1 ns where no topic has two
+    messages), so that the next loop's first message follows the last one as the bag's own
+    messages follow each other."""
+    import statistics
+
+    busiest = max(gaps.values(), key=len, default=[])
+    step = int(statistics.median(busiest)) if busiest else 1
+    return int(last_ns - first_ns) + max(step, 1)
+
+
+def shift_stamps(data: bytes, cls: type, offset_ns: int) -> bytes:
+    """CDR ``data`` of a ``cls`` message with ``header.stamp`` (and each
+    ``transforms[i].header.stamp``) moved ``offset_ns`` later; unchanged if it has neither."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    msg = deserialize_message(data, cls)
+    stamps = [msg.header] if hasattr(msg, "header") else []
+    stamps += [t.header for t in getattr(msg, "transforms", []) if hasattr(t, "header")]
+    if not stamps:
+        return data
+    for h in stamps:
+        sec, nsec = divmod(h.stamp.sec * 1_000_000_000 + h.stamp.nanosec + int(offset_ns), 1_000_000_000)
+        h.stamp.sec, h.stamp.nanosec = int(sec), int(nsec)
+    return serialize_message(msg)
 
 
 def _drain(pubs: dict[str, Any], stop: threading.Event, settle_s: float) -> None:
@@ -311,6 +379,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clock", action="store_true", help="publish /clock (rosgraph_msgs/Clock) with the bag time")
     parser.add_argument("--clock-hz", type=float, default=40.0, help="/clock rate while waiting between messages")
     parser.add_argument("--loop", action="store_true", help="replay the bag until interrupted")
+    parser.add_argument("--loop-stamps", choices=LOOP_STAMPS, default="recorded",
+                        help="with --loop: 'recorded' replays the recorded stamps (time jumps back at each loop, "
+                             "as ros2 bag play --loop; the node resets its track), 'continue' shifts each loop's "
+                             "stamps on by the bag's span plus one message gap, so time runs on")
     parser.add_argument("--topics", nargs="+", default=None, help="only these topics")
     parser.add_argument("--start-offset", type=float, default=0.0, help="skip the first S seconds of the bag")
     parser.add_argument("--wait-for-subscribers", type=float, default=2.0,
@@ -325,7 +397,8 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        stats = main(args.bag, rate=args.rate, clock=args.clock, loop=args.loop, topics=args.topics,
+        stats = main(args.bag, rate=args.rate, clock=args.clock, loop=args.loop, loop_stamps=args.loop_stamps,
+                     topics=args.topics,
                      start_offset_s=args.start_offset, wait_for_subscribers_s=args.wait_for_subscribers,
                      depth=args.depth, clock_hz=args.clock_hz, progress=sys.stderr.isatty(), stop_event=stop,
                      log=lambda line: print(line, file=sys.stderr, flush=True))
