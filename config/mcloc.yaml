@@ -61,8 +61,11 @@
     cov_floor_rot_deg: 0.1  # floor on the published rotation std (deg)
     gate_window: 10  # number of recent scores the tracking gate compares with
     gate_min_history: 3  # the gate applies once this many scores are known
-    gate_k: 3.0  # reject a tracking score above median + k * max(1.4826 MAD, gate_rel_floor * median)
+    gate_k: 3.0  # reject a tracking score above median + k * max(1.4826 MAD, gate_rel_floor * median, gate_abs_floor)
     gate_rel_floor: 0.5  # relative floor on the gate's spread
+    gate_abs_floor: 0.01  # absolute floor on the gate's spread (score units: the score's own noise where the camera sees the map itself)
+    max_failed_frames: 5  # while tracking, a frame that fails (not converged, gated) is not published and the track carries on by odometry; lost after more than this many in a row (0: at the first)
+    lost_after_s: 10.0  # ... or when a failed frame is more than this many seconds after the last published pose
     lost_trans_std_m: 1.0  # prior position std when relocalizing from the propagated last pose (m)
     lost_rot_deg: 10.0  # prior rotation std when relocalizing from the propagated last pose (deg)
     tracking_preset: "align"  # [configure] refiner preset for tracking frames (its keys are the tracking.* parameters); with align (Gauss-Newton, odometry-sized starts) a frame predicted without odometry runs the tracking preset's beams (their keys are the tracking_beams.* parameters)

@@ -32,6 +32,11 @@ Which prior a frame gets, in order:
        last refinement is not refined: the propagated pose is returned ("propagated");
     4. otherwise the frame is skipped ("no prior").
 
+A frame that fails while tracking (not converged, gated, an error; not a relocalization
+request's) is not published, and the track carries on by odometry through up to
+``max_failed_frames`` failures in a row and ``lost_after_s`` since the last published pose;
+beyond either, the state is lost.
+
 A stamp older than the newest of its stream by more than ``time_jump_tolerance_s`` (a bag
 loop, a simulation reset) resets the tracker: buffers, track and gate are cleared and the
 state goes back to waiting (``reset_on_time_jump``).
@@ -149,11 +154,22 @@ class TrackerConf:
     cov_floor_rot_deg: float = 0.1       # std floor on rotation (deg)
     gate_window: int = 10                # scores kept for the gate
     gate_min_history: int = 3            # gate only once this many scores are known
-    # Reject a tracking score > median + k * max(1.4826 MAD, rel * |median|) of the recent ones.
-    # Scores change with the view by up to 2x between frames of a normal track (measured on the
-    # synthetic street), so the default threshold is never below 2.5x the median.
+    # Reject a tracking score > median + k * max(1.4826 MAD, rel * |median|, abs) of the recent
+    # ones. Scores change with the view by up to 2x between frames of a normal track (measured
+    # on the synthetic street), so the default threshold is never below 2.5x the median; and
+    # never below median + 0.03: where the camera sees the map itself every score is about
+    # 0.001 and differences of 0.002 are the renderer's noise, not evidence (docs/DECISIONS.md).
     gate_k: float = 3.0
     gate_rel_floor: float = 0.5
+    gate_abs_floor: float = 0.01
+    # Tolerance of doubt (AMCL keeps its particles through a bad scan): a tracking frame that
+    # fails (not converged, gated, an error) is not published and the track carries on by
+    # odometry, its start uncertainty growing with the motion since the last published pose,
+    # until more than max_failed_frames frames in a row failed or the last published pose is
+    # more than lost_after_s older than the frame; then the state is lost. 0 and 0: lost at
+    # the first failure. An explicit relocalization request that fails is not carried.
+    max_failed_frames: int = 5
+    lost_after_s: float = 10.0
     lost_trans_std_m: float = 1.0        # prior std when relocalizing from the propagated last pose
     lost_rot_deg: float = 10.0
     # Frames predicted by odometry: Gauss-Newton (align); without odometry the tracking preset's
@@ -191,7 +207,8 @@ class FrameOutcome:
     error) or "skipped" (not refined). ``reason`` says why for the last three.
     ``world_from_cam`` / ``covariance`` are set when published or propagated (and for
     "failed" when a result exists, for reporting only). ``error``: the exception of a failed
-    refinement, if any.
+    refinement, if any. ``carried``: a failed frame that did not lose the track (it carries on
+    by odometry, see ``TrackerConf.max_failed_frames``).
     """
 
     stamp_ns: int
@@ -206,6 +223,7 @@ class FrameOutcome:
     seconds: float = 0.0
     request_ids: tuple[int, ...] = ()
     error: BaseException | None = None
+    carried: bool = False            # failed, and the track carries on by odometry (not lost)
 
     @property
     def published(self) -> bool:
@@ -305,6 +323,8 @@ class TrackerStats:
     tracking_retries: int = 0           # failed tracking refinements retried around the frame's prior_pose
     propagated: int = 0                 # frames not refined (motion gate), propagated pose returned
     failed: int = 0
+    carried: int = 0                    # failed frames the track carried on through by odometry
+    failed_in_row: int = 0              # consecutive failed frames since the last published pose
     skipped: collections.Counter = field(default_factory=collections.Counter)
     failed_reasons: collections.Counter = field(default_factory=collections.Counter)
     rejected_inputs: collections.Counter = field(default_factory=collections.Counter)
@@ -421,6 +441,7 @@ class Tracker:
         self._last_stamp = None
         self._scores.clear()
         self._state = TrackerState.WAITING
+        self.stats.failed_in_row = 0
         self.stats.time_jumps += int(time_jump)
         self.stats.resets += 1
         self.stats.last_reason = f"reset: {reason}"
@@ -868,6 +889,20 @@ class Tracker:
         except Exception as e:  # noqa: BLE001
             return None, e
 
+    def _carry(self, stamp_ns: int, rids: tuple[int, ...]) -> bool:
+        """Count a failed frame (under the lock); whether the track carries on through it by
+        odometry (see ``max_failed_frames``): while tracking, for a frame that answers no
+        relocalization request, within both limits."""
+        c = self.conf
+        self.stats.failed_in_row += 1
+        if self._state != TrackerState.TRACKING or rids or self._last_good is None:
+            return False
+        age_s = (stamp_ns - self._last_good[0]) / _NS
+        if self.stats.failed_in_row > c.max_failed_frames or age_s > c.lost_after_s:
+            return False
+        self.stats.carried += 1
+        return True
+
     def _judge(self, stamp_ns: int, res: Any, err: Exception | None, preset: str, source: str, secs: float,
                rids: tuple[int, ...], count_failure: bool = True) -> FrameOutcome:
         """The outcome of a refinement; ``count_failure=False``: a failure is not counted as the
@@ -881,13 +916,20 @@ class Tracker:
         self.stats.last_seconds = secs
 
         def fail(reason: str, T=None, cov=None) -> FrameOutcome:
+            carried = False
             if count_failure:
                 self.stats.failed += 1
                 self.stats.failed_reasons[_reason_key(reason)] += 1
+                carried = self._carry(stamp_ns, rids)
+                if carried:
+                    reason = (f"{reason}; carried by odometry ({self.stats.failed_in_row} of max_failed_frames "
+                              f"{c.max_failed_frames})")
             self.stats.last_reason = reason
-            self._state = TrackerState.LOST
+            if count_failure and not carried:
+                self._state = TrackerState.LOST
             e = err.with_traceback(None) if err is not None else None  # no frames (and arrays) kept alive
-            return FrameOutcome(stamp_ns, "failed", reason, self.state, preset, source, res, T, cov, secs, rids, e)
+            return FrameOutcome(stamp_ns, "failed", reason, self.state, preset, source, res, T, cov, secs, rids, e,
+                                carried)
 
         if err is not None:
             return fail(f"refiner error: {type(err).__name__}: {err}")
@@ -911,7 +953,7 @@ class Tracker:
         if preset == "tracking" and len(self._scores) >= max(1, c.gate_min_history):
             s = np.asarray(self._scores, dtype=float)
             med = float(np.median(s))
-            spread = max(1.4826 * float(np.median(np.abs(s - med))), c.gate_rel_floor * abs(med))
+            spread = max(1.4826 * float(np.median(np.abs(s - med))), c.gate_rel_floor * abs(med), c.gate_abs_floor)
             thr = med + c.gate_k * spread
             if score > thr:
                 return fail(f"score gated: {score:.4g} > {thr:.4g} (median {med:.4g} of last {len(s)})", T, cov)
@@ -925,5 +967,6 @@ class Tracker:
         self._last_good = (stamp_ns, T.copy(), cov.copy())
         self._state = TrackerState.TRACKING
         self.stats.published += 1
+        self.stats.failed_in_row = 0
         self.stats.position_std_m, self.stats.heading_std_deg = position_heading_std(cov, c.up_axis)
         return FrameOutcome(stamp_ns, "published", "", self.state, preset, source, res, T, cov, secs, rids)

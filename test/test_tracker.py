@@ -209,15 +209,24 @@ def test_tracker_states_over_the_real_refiner(street):
         assert o.status == "skipped" and "backwards" in o.reason
         assert tr.stats.skipped["stamp went backwards"] == 1
         # A prior that agrees with the track is not used while tracking. A tracking result that
-        # cannot converge (max_score below any score) -> lost (with retry_with_prior off), then
-        # the next frame relocalizes by itself with the standalone preset.
+        # cannot converge (max_score below any score; retry_with_prior off) is not published and
+        # the track carries on by odometry; the second failure in a row with max_failed_frames 1,
+        # or one more than lost_after_s after the last published pose, loses it; then the next
+        # frame relocalizes by itself with the standalone preset.
         tr.add_prior(ns[3], poses[3], np.diag([0.25] * 3 + [math.radians(5) ** 2] * 3))
         tr.refiner_confs = _beams_confs(**{"tracking.max_score": 1e-6})
-        tr.set_conf(TrackerConf(retry_with_prior=False, **BEAMS))
+        tr.set_conf(TrackerConf(retry_with_prior=False, max_failed_frames=1, **BEAMS))
         o3 = tr.process_frame(ns[3], rgb[3], cam)
         assert o3.preset == "tracking" and tr.stats.priors_agreeing == 1
-        assert o3.status == "failed" and o3.reason.startswith("not converged") and tr.state == TrackerState.LOST
+        assert o3.status == "failed" and o3.reason.startswith("not converged"), o3.reason
+        assert o3.carried and "carried by odometry (1 of max_failed_frames 1)" in o3.reason
+        assert tr.state == TrackerState.TRACKING and (tr.stats.carried, tr.stats.failed_in_row) == (1, 1)
         assert o3.world_from_cam is not None  # reported, not published
+        assert tr.last_good[0] == ns[2]  # the track is still the last published pose
+        o3b = tr.process_frame(ns[3] + 60_000_000, rgb[3], cam)
+        assert o3b.preset == "tracking" and o3b.prior_source == "odometry"
+        assert o3b.status == "failed" and not o3b.carried and tr.state == TrackerState.LOST, o3b.reason
+        assert (tr.stats.carried, tr.stats.failed_in_row) == (1, 2)
         o4 = tr.process_frame(ns[3] + 150_000_000, rgb[3], cam)  # beyond prior_tolerance_s of that prior
         assert o4.preset == "standalone" and o4.prior_source.startswith("auto relocalize")
         assert o4.published, o4.reason
@@ -231,6 +240,15 @@ def test_tracker_states_over_the_real_refiner(street):
         assert o.preset == "standalone" and o.prior_source.startswith("prior_pose (tracking failed: not converged")
         assert o.published, o.reason
         assert tr.stats.tracking_retries == 1 and tr.stats.failed == failed and tr.state == TrackerState.TRACKING
+        assert tr.stats.failed_in_row == 0
+        # lost_after_s: a failure more than that after the last published pose loses the track.
+        tr.set_conf(TrackerConf(retry_with_prior=False, lost_after_s=0.05, **BEAMS))
+        o = tr.process_frame(ns[3] + 260_000_000, rgb[3], cam)
+        assert o.preset == "tracking" and o.status == "failed" and not o.carried, o.reason
+        assert tr.state == TrackerState.LOST
+        tr.set_conf(TrackerConf(**BEAMS))
+        o = tr.process_frame(ns[3] + 280_000_000, rgb[3], cam)  # lost: the prior at +200 ms, standalone
+        assert o.preset == "standalone" and o.published and tr.state == TrackerState.TRACKING, o.reason
         # A prior 3 m off the track, with a covariance that excludes the track, is acted upon.
         far = poses[3].copy()
         far[:3, 3] += [3.0, 0.0, 0.0]

@@ -119,6 +119,8 @@ def _tracker_values(tr: Tracker) -> list[tuple[str, Any]]:
         ("frames processed", st.processed),
         ("frames published", st.published),
         ("frames propagated", st.propagated),
+        ("frames carried", st.carried),
+        ("failed in a row", st.failed_in_row),
         ("frames failed", st.failed),
         ("frames skipped", sum(st.skipped.values())),
         ("time jumps", st.time_jumps),

@@ -235,8 +235,15 @@ def _tracker_specs() -> list[ParamSpec]:
         S("gate_min_history", t("gate_min_history"), "the gate applies once this many scores are known", (1, 1000),
           when="runtime"),
         S("gate_k", t("gate_k"), "reject a tracking score above median + k * max(1.4826 MAD, gate_rel_floor * "
-          "median)", (0.0, 1000.0), when="runtime"),
+          "median, gate_abs_floor)", (0.0, 1000.0), when="runtime"),
         S("gate_rel_floor", t("gate_rel_floor"), "relative floor on the gate's spread", (0.0, 10.0), when="runtime"),
+        S("gate_abs_floor", t("gate_abs_floor"), "absolute floor on the gate's spread (score units: the score's "
+          "own noise where the camera sees the map itself)", (0.0, 1e6), when="runtime"),
+        S("max_failed_frames", t("max_failed_frames"), "while tracking, a frame that fails (not converged, gated) "
+          "is not published and the track carries on by odometry; lost after more than this many in a row "
+          "(0: at the first)", (0, 1000000), when="runtime"),
+        S("lost_after_s", t("lost_after_s"), "... or when a failed frame is more than this many seconds after the "
+          "last published pose", (0.0, 1e6), when="runtime"),
         S("lost_trans_std_m", t("lost_trans_std_m"), "prior position std when relocalizing from the propagated last "
           "pose (m)", (0.001, 1000.0), when="runtime"),
         S("lost_rot_deg", t("lost_rot_deg"), "prior rotation std when relocalizing from the propagated last pose "

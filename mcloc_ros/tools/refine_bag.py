@@ -35,6 +35,7 @@ def outcome_to_json(o: FrameOutcome) -> dict[str, Any]:
         "status": o.status,
         "reason": o.reason,
         "state": o.state.value,
+        "carried": bool(o.carried),
         "preset": o.preset,
         "prior_source": o.prior_source,
         "seconds": float(o.seconds),
@@ -123,6 +124,7 @@ def main(mesh: Path, bag: Path, out: Path, preset_tracking: str = DEFAULT_TRACKI
             "frames": len(outcomes),
             "published": len(pub),
             "failed": sum(o.status == "failed" for o in outcomes),
+            "carried": st.carried,
             "skipped": dict(st.skipped),
             "failed_reasons": dict(st.failed_reasons),
             "rejected_inputs": dict(st.rejected_inputs),
@@ -209,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {err}")
         return 2
     s = doc["summary"]
-    print(f"{s['published']} of {s['frames']} frames published, {s['failed']} failed, skipped {s['skipped']}, "
+    print(f"{s['published']} of {s['frames']} frames published, {s['failed']} failed ({s['carried']} of them carried "
+          f"by odometry), skipped {s['skipped']}, "
           f"median {s['median_seconds']:.2f} s per refinement")
     print(f"wrote {args.out / 'poses.tum'}, {args.out / 'results.json'}")
     return 0
