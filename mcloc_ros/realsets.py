@@ -42,18 +42,25 @@ from .geometry import Camera, offset_poses, pose_errors, up_vector
 from .metrics import write_tum
 from .queries import Query, pose_to_json, prior_covariance, save_queries
 from .rgbd import (RGBDError, estimate_up_axis, frames_to_mesh_distance, fuse_tsdf, load_sequence,
-                   read_intrinsics, simplify_mesh, split_every)
+                   parse_frame_ranges, read_intrinsics, simplify_mesh, split_every)
 
-__all__ = ["fuse_rgbd_mesh", "make_query_set", "neighbour_priors"]
+__all__ = ["fuse_rgbd_mesh", "make_query_set", "neighbour_priors", "nearest_views", "mesh_coverage",
+           "COVER_M", "START_KINDS"]
+
+COVER_M = 0.05  # a query's depth pixel is covered when a mesh surface lies within this (m)
+START_KINDS = ("offset", "nearest-mapping")
 
 
 def fuse_rgbd_mesh(frames: str | Path, intrinsics: str | Path | None, out: str | Path, voxel_m: float = 0.02,
                    exclude_every: int = 0, max_depth_m: float = 6.0, simplify_to: int = 0,
-                   overwrite: bool = False, progress: bool = True) -> dict:
+                   overwrite: bool = False, progress: bool = True, use: str | None = None) -> dict:
     """Fuse the frames of ``frames`` (SUN3D or TUM folder, detected; minus every
     ``exclude_every``-th, the held-out queries) into ``out`` (PLY, world frame of the poses,
     metres, vertex colours); ``intrinsics`` None: the folder's camera-intrinsics.txt (or the
-    one beside it). Returns the sidecar dict."""
+    one beside it). ``use``: fuse only the frames at these positions of the sequence
+    (:func:`mcloc_ros.rgbd.parse_frame_ranges`, e.g. ``"0:25"``), all others held out; the
+    sidecar then also records ``use`` and the fused positions. The mapping frames' poses
+    are referenced by name (``fused_frames``, read from ``frames_dir``). Returns the sidecar dict."""
     out = Path(out)
     info_path = Path(str(out) + ".json")
     if out.suffix.lower() != ".ply":
@@ -68,7 +75,15 @@ def fuse_rgbd_mesh(frames: str | Path, intrinsics: str | Path | None, out: str |
         intrinsics = seq.intrinsics
     K = read_intrinsics(intrinsics)
     all_frames = seq.frames
-    fused, held = split_every(all_frames, exclude_every)
+    if use is not None:
+        if exclude_every:
+            raise RGBDError(f"give a frame range (use={use!r}) or exclude_every={exclude_every}, not both")
+        pos = parse_frame_ranges(use, len(all_frames))
+        chosen = set(pos)
+        fused = [all_frames[i] for i in pos]
+        held = [f for i, f in enumerate(all_frames) if i not in chosen]
+    else:
+        fused, held = split_every(all_frames, exclude_every)
     t0 = time.perf_counter()
     mesh = fuse_tsdf(fused, K, voxel_m=voxel_m, max_depth_m=max_depth_m, progress=progress)
     n_full = len(mesh.faces)
@@ -104,6 +119,9 @@ def fuse_rgbd_mesh(frames: str | Path, intrinsics: str | Path | None, out: str |
         "frames": seq.stats,
         "seconds": seconds,
     }
+    if use is not None:
+        info["use"] = use
+        info["fused_positions"] = pos
     info_path.write_text(json.dumps(info, indent=1))
     return info
 
@@ -126,6 +144,73 @@ def neighbour_priors(query_stamps_s: np.ndarray, map_stamps_s: np.ndarray, offse
     target = np.where(beyond, q - sign * offset_s, target)
     idx = np.argmin(np.abs(m[None, :] - target[:, None]), axis=1)
     return idx, m[idx] - q
+
+
+def nearest_views(query_T: np.ndarray, map_T: np.ndarray) -> dict[str, np.ndarray]:
+    """Per query pose (Q, 4, 4) against the mapping poses (M, 4, 4), world_from_cam: the
+    mapping view nearest by camera-centre distance (``index``, ``dist_m``, ``angle_deg``: its
+    distance and rotation angle to the query) and the one nearest by rotation angle
+    (``angle_index``, ``min_angle_deg``, ``angle_view_dist_m``); ties go to the smaller
+    angle (resp. distance). Arrays of (Q,)."""
+    q = np.asarray(query_T, dtype=float)
+    m = np.asarray(map_T, dtype=float)
+    if m.shape[0] == 0:
+        raise RGBDError("no mapping frames to measure the nearest view against")
+    dist, ang = pose_errors(m[None, :, :, :], q[:, None, :, :])  # (Q, M)
+    by_d = np.array([np.lexsort((a, d))[0] for d, a in zip(dist, ang)], dtype=int)
+    by_a = np.array([np.lexsort((d, a))[0] for d, a in zip(dist, ang)], dtype=int)
+    r = np.arange(q.shape[0])
+    return {"index": by_d, "dist_m": dist[r, by_d], "angle_deg": ang[r, by_d],
+            "angle_index": by_a, "min_angle_deg": ang[r, by_a], "angle_view_dist_m": dist[r, by_a]}
+
+
+def mesh_coverage(mesh, frames: list, K: np.ndarray, stride: int = 4, cover_m: float = COVER_M,
+                  max_depth_m: float = np.inf) -> np.ndarray:
+    """(Q,) share of each frame's valid depth pixels (every ``stride``-th, depth up to
+    ``max_depth_m``, moved to the world with the frame's true pose) that have a mesh surface
+    within ``cover_m`` (exact point-to-triangle distance, Open3D RaycastingScene; NaN for a
+    frame without such depth)."""
+    d = frames_to_mesh_distance(mesh, frames, K, stride=stride, max_depth_m=max_depth_m, to="surface")
+    return np.array([float(np.mean(x <= cover_m)) if x.size else float("nan") for x in d])
+
+
+def _summary(v: np.ndarray) -> dict[str, float]:
+    v = np.asarray(v, dtype=float)
+    return {"median": float(np.nanmedian(v)), "min": float(np.nanmin(v)), "max": float(np.nanmax(v))}
+
+
+def _views(held: list, gt: np.ndarray, info_in: dict, by_name: dict, mesh_path: Path, K: np.ndarray,
+           mesh_info: Path) -> dict:
+    """The views record of info.json (per query and summaries: nearest mapping view, mesh
+    coverage; ``_start_T`` (Q, 4, 4): the nearest mapping views' poses). RGBDError where the
+    sidecar lists no fused frames of the sequence or the mesh is missing."""
+    fused_names = [n for n in info_in.get("fused_frames", []) if n in by_name]
+    if not fused_names or not mesh_path.is_file():
+        what = "no fused (mapping) frames of the sequence" if not fused_names else f"no mesh at '{mesh_path}'"
+        raise RGBDError(f"mesh info '{mesh_info}' gives {what}: cannot measure the nearest mapping view "
+                        "and the mesh coverage")
+    import trimesh
+
+    fused = sorted((by_name[n] for n in fused_names), key=lambda f: f.stamp_s)
+    near = nearest_views(gt, np.stack([f.world_from_cam() for f in fused]))
+    mesh = trimesh.load(mesh_path, force="mesh", process=False)
+    cov = mesh_coverage(mesh, held, K)
+    cut = float(info_in.get("max_depth_m") or np.inf)
+    cov_cut = mesh_coverage(mesh, held, K, max_depth_m=cut)
+    per = []
+    for k in range(len(held)):
+        per.append({"nearest_view": {"frame": fused[near["index"][k]].name, "dist_m": float(near["dist_m"][k]),
+                                     "angle_deg": float(near["angle_deg"][k])},
+                    "nearest_angle_view": {"frame": fused[near["angle_index"][k]].name,
+                                           "dist_m": float(near["angle_view_dist_m"][k]),
+                                           "angle_deg": float(near["min_angle_deg"][k])},
+                    "mesh_coverage": float(cov[k]), "mesh_coverage_within_cut": float(cov_cut[k])})
+    return {"metric": "nearest by camera-centre distance (angle breaks ties); also the nearest by angle",
+            "cover_m": COVER_M, "fusion_depth_cut_m": cut, "per_query": per, "start_frames": [fused[i].name for i in near["index"]],
+            "dist_m": _summary(near["dist_m"]), "angle_deg": _summary(near["angle_deg"]),
+            "min_angle_deg": _summary(near["min_angle_deg"]), "mesh_coverage": _summary(cov),
+            "mesh_coverage_within_cut": _summary(cov_cut),
+            "_start_T": np.stack([fused[i].world_from_cam() for i in near["index"]])}
 
 
 def _resize(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -216,9 +301,11 @@ def _starts(gt: np.ndarray, stamps: np.ndarray, rng: np.random.Generator, trans_
 
 def _write_queries(out: Path, held: list, init: np.ndarray, gt: np.ndarray, K: np.ndarray, width: int,
                    height: int, up: str, neighbour: dict | None, cov: np.ndarray, with_prior_covariance: bool,
-                   progress: bool) -> tuple[list[Query], list[tuple[np.ndarray, Camera]]]:
+                   progress: bool, per_query: list[dict] | None = None
+                   ) -> tuple[list[Query], list[tuple[np.ndarray, Camera]]]:
     """Resize and save the held-out images into OUT/images; returns the queries and, per
-    query, the (resized image, camera) for the bag."""
+    query, the (resized image, camera) for the bag. ``per_query``: extra fields per query
+    (appended after the usual ones)."""
     from PIL import Image
     from tqdm import tqdm
 
@@ -237,6 +324,8 @@ def _write_queries(out: Path, held: list, init: np.ndarray, gt: np.ndarray, K: n
             extra["prior_frame"] = neighbour["frames"][k]
         if with_prior_covariance:
             extra["prior_covariance"] = [float(v) for v in cov.ravel()]
+        if per_query is not None:
+            extra.update(per_query[k])
         queries.append(Query(img_path, cam, T0, extra))
         bag_frames.append((small, cam))
     return queries, bag_frames
@@ -247,8 +336,18 @@ def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | 
                    up_axis: str = "auto", bag: bool = False, rate_hz: float | None = None,
                    intrinsics: str | Path | None = None, with_prior_covariance: bool = True,
                    prior_from_neighbour_s: float | None = None, bag_odom_drift: float | None = None,
-                   bag_prior_every: int = 1, overwrite: bool = False, progress: bool = True) -> dict:
+                   bag_prior_every: int = 1, overwrite: bool = False, progress: bool = True,
+                   use: str | None = None, start: str = "offset") -> dict:
     """Write the queries of the held-out frames of ``mesh_info`` into ``out``; returns info.
+
+    ``use``: only the frames at these positions of the sequence (Python-slice-like ranges,
+    :func:`mcloc_ros.rgbd.parse_frame_ranges`; each must be held out of the mesh).
+    ``start="nearest-mapping"``: each query starts at the true pose of its nearest mapping
+    frame (by camera-centre distance), as an image-retrieval node would give, instead of the
+    exact offsets. Per query, info.json's ``views`` (and, with ``use`` or that start, each
+    query of queries.json) gives the nearest mapping view (distance m, angle deg; also the
+    nearest by angle) and the share of its depth pixels with a mesh surface within
+    :data:`COVER_M` (:func:`mesh_coverage`); without these options queries.json is as before.
 
     ``frames`` None: the sidecar's ``frames_dir``. ``rate_hz``: SUN3D stamps (default
     30 Hz; TUM frames have their own). ``with_prior_covariance=False`` writes no
@@ -261,6 +360,12 @@ def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | 
     mesh_info = Path(mesh_info)
     _check_options(trans_m, rot_deg, width, height, rate_hz, prior_from_neighbour_s, bag_odom_drift,
                    bag_prior_every)
+    if start not in START_KINDS:
+        raise ValueError(f"invalid start {start!r}: expected one of {', '.join(START_KINDS)}")
+    if start != "offset" and prior_from_neighbour_s is not None:
+        raise ValueError(f"start={start!r} and prior_from_neighbour_s={prior_from_neighbour_s} both choose the "
+                         "initial poses; give one")
+    new_views = use is not None or start != "offset"
     info_in, held_names = _read_mesh_info(mesh_info)
     if frames is None:
         if not info_in.get("frames_dir"):
@@ -276,6 +381,14 @@ def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | 
                         f"{info_in['layout']} folder")
     all_frames = seq.frames
     by_name, held = _held_frames(seq, held_names, mesh_info, frames)
+    if use is not None:
+        fused_set = set(info_in.get("fused_frames", []))
+        held = [all_frames[i] for i in parse_frame_ranges(use, len(all_frames))]
+        for f in held:
+            if f.name in fused_set:
+                raise RGBDError(f"frame {f.name!r} (chosen by {use!r}) is a mapping frame of '{mesh_info}'; "
+                                "queries must be held out of the mesh")
+        held = sorted(held, key=lambda f: f.stamp_s)
     k_path = _intrinsics_path(intrinsics, info_in, seq, mesh_info, frames)
     K = read_intrinsics(k_path)
 
@@ -287,29 +400,47 @@ def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | 
     gt = np.stack([f.world_from_cam() for f in held])
     stamps = np.array([f.stamp_s for f in held])
     rng = np.random.default_rng(seed)
-    init, cov, neighbour = _starts(gt, stamps, rng, trans_m, rot_deg, up, prior_from_neighbour_s, info_in, by_name,
-                                   mesh_info, frames)
+    mesh_path = mesh_info.parent / info_in.get("mesh", mesh_info.name[:-len(".json")])
+    views = _views(held, gt, info_in, by_name, mesh_path, K, mesh_info) if new_views else None
+    if start == "nearest-mapping":
+        init = views["_start_T"]
+        te, re = pose_errors(init, gt)
+        cov = prior_covariance(float(np.median(te)), float(np.median(re)), up)
+        neighbour = None
+    else:
+        init, cov, neighbour = _starts(gt, stamps, rng, trans_m, rot_deg, up, prior_from_neighbour_s, info_in,
+                                       by_name, mesh_info, frames)
     t_err, r_err = pose_errors(init, gt)
+    per_query = None
+    if new_views:
+        per_query = [dict(v) for v in views["per_query"]]
+        if start == "nearest-mapping":
+            for v, name in zip(per_query, views["start_frames"]):
+                v["prior_frame"] = name
 
     queries, bag_frames = _write_queries(out, held, init, gt, K, width, height, up, neighbour, cov,
-                                         with_prior_covariance, progress)
+                                         with_prior_covariance, progress, per_query)
     save_queries(qpath, queries)
     write_tum(out / "gt.tum", stamps, gt)
     write_tum(out / "initial.tum", stamps, init)
 
-    mesh_path = mesh_info.parent / info_in.get("mesh", mesh_info.name[:-len(".json")])
     info = {
         "queries": qpath.name, "gt_tum": "gt.tum", "initial_tum": "initial.tum",
         "mesh": str(mesh_path.resolve()), "layout": seq.layout, "frames_dir": str(Path(frames).resolve()),
         "intrinsics": str(k_path.resolve()), "n_queries": len(held), "names": [f.name for f in held],
-        "start": "neighbour" if neighbour else "offset",
-        "trans_m": None if neighbour else trans_m, "rot_deg": None if neighbour else rot_deg,
+        "start": "neighbour" if neighbour else start,
+        "trans_m": trans_m if start == "offset" and not neighbour else None,
+        "rot_deg": rot_deg if start == "offset" and not neighbour else None,
         "neighbour": neighbour,
         "start_trans_m": {"median": float(np.median(t_err)), "max": float(np.max(t_err)), "all": t_err.tolist()},
         "start_rot_deg": {"median": float(np.median(r_err)), "max": float(np.max(r_err)), "all": r_err.tolist()},
         "prior_covariance": with_prior_covariance, "seed": seed, "width": width, "height": height,
         "up_axis": up, "rate_hz": seq.stats.get("rate_hz"), "frames": seq.stats, "bag": None,
     }
+    if use is not None:
+        info["use"] = use
+    if views is not None:
+        info["views"] = {k: v for k, v in views.items() if not k.startswith("_")}
     if bag:
         _write_bag(out, info, seq, held, all_frames, bag_frames, gt, init, cov if with_prior_covariance else None,
                    up, seed, bag_odom_drift, bag_prior_every, overwrite)

@@ -48,6 +48,8 @@ __all__ = [
     "read_depth_m",
     "read_color",
     "split_every",
+    "parse_frame_ranges",
+    "select_frames",
     "estimate_up_axis",
     "backproject",
     "fusion_bounds",
@@ -440,6 +442,45 @@ def split_every(frames: Sequence[RGBDFrame], every: int) -> tuple[list[RGBDFrame
     held = [f for i, f in enumerate(frames) if (i + 1) % every == 0]
     fused = [f for i, f in enumerate(frames) if (i + 1) % every != 0]
     return fused, held
+
+
+def parse_frame_ranges(spec: str, n: int) -> list[int]:
+    """Sorted unique positions (0-based, in the sequence's frame order) chosen by ``spec``:
+    comma-separated Python-slice-like items ``START:STOP[:STEP]`` (START/STOP may be empty or
+    negative, as in Python; STEP a positive integer) or single positions ``I``, over ``n``
+    frames. RGBDError naming the bad item where one does not parse, has STEP <= 0, lies out
+    of range or selects nothing."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise RGBDError(f"empty frame range {spec!r}: expected START:STOP[:STEP][,...] (e.g. 0:25 or 25:50:2)")
+    chosen: set[int] = set()
+    for item in spec.split(","):
+        item = item.strip()
+        parts = item.split(":")
+        try:
+            vals = [int(v) if v.strip() else None for v in parts]
+        except ValueError:
+            raise RGBDError(f"bad frame range {item!r} in {spec!r}: expected START:STOP[:STEP] or I, integers") from None
+        if len(parts) == 1:
+            i = vals[0]
+            if i is None or not -n <= i < n:
+                raise RGBDError(f"frame position {item!r} in {spec!r} is outside the sequence's {n} frames")
+            chosen.add(i % n)
+            continue
+        if len(parts) > 3:
+            raise RGBDError(f"bad frame range {item!r} in {spec!r}: at most START:STOP:STEP")
+        step = vals[2] if len(vals) == 3 else None
+        if step is not None and step <= 0:
+            raise RGBDError(f"bad frame range {item!r} in {spec!r}: STEP must be a positive integer, got {step}")
+        sel = range(n)[slice(vals[0], vals[1], step)]
+        if len(sel) == 0:
+            raise RGBDError(f"frame range {item!r} in {spec!r} selects none of the sequence's {n} frames")
+        chosen.update(sel)
+    return sorted(chosen)
+
+
+def select_frames(frames: Sequence[RGBDFrame], spec: str) -> list[RGBDFrame]:
+    """The frames at the positions of :func:`parse_frame_ranges` (``spec`` over ``frames``), in order."""
+    return [frames[i] for i in parse_frame_ranges(spec, len(frames))]
 
 
 def estimate_up_axis(world_from_cam: np.ndarray) -> tuple[str, float]:

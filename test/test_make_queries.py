@@ -200,3 +200,125 @@ def test_neighbour_priors_and_no_prior_covariance(tmp_path):
     seq = bagio.read_sequence(out / "bag")
     assert len(seq.priors) == len(held) and all(p.covariance is None for p in seq.priors)
     assert res["prior_covariance"] is False and res["layout"] == "sun3d"
+
+
+# ---- novel-viewpoint splits (issue 38): frame ranges, nearest mapping view, mesh coverage ----
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    """A real mesh fused from the first 8 frames of SUN3D fragment 2 (``--use 0:8``); the
+    other 42 frames are held out."""
+    pytest.importorskip("open3d", reason="TSDF fusion needs open3d")
+    from mcloc_ros.tools.mesh_from_rgbd import main as mesh_main
+
+    frames_dir = _data() / "fragment-2-rgbd-frames"
+    out = tmp_path_factory.mktemp("split")
+    info = mesh_main(frames_dir, None, out / "mesh.ply", voxel_m=0.03, max_depth_m=4.0, use="0:8", progress=False)
+    return frames_dir, out / "mesh.ply.json", info
+
+
+def test_frame_ranges_parse_and_bad_values_are_named(split, capsys):
+    from mcloc_ros.cli import main as cli_main
+    from mcloc_ros.rgbd import parse_frame_ranges
+
+    assert parse_frame_ranges("25:50:2", 50) == list(range(25, 50, 2))
+    assert parse_frame_ranges("0:3, 10 ,-2:", 50) == [0, 1, 2, 10, 48, 49]
+    assert parse_frame_ranges(":4,2:6", 50) == [0, 1, 2, 3, 4, 5]
+    for bad in ("0:x", "5:5", "1:9:0", "1:9:-1", "50", "1:2:3:4", ",", ""):
+        with pytest.raises(RGBDError) as e:
+            parse_frame_ranges(bad, 50)
+        assert repr(bad.split(",")[0].strip()) in str(e.value) or repr(bad) in str(e.value)
+    frames_dir, info_path, _ = split
+    for cmd in (["mesh-from-rgbd", "--frames", str(frames_dir), "--out", str(info_path.parent / "x.ply"),
+                 "--use", "0:8:0"],
+                ["make-queries", "--mesh-info", str(info_path), "--out", str(info_path.parent / "bad"),
+                 "--use", "20:2a"]):
+        capsys.readouterr()
+        assert cli_main([*cmd, "--no-progress"]) == 1
+        msg = capsys.readouterr().out
+        assert ("'0:8:0'" in msg if cmd[0] == "mesh-from-rgbd" else "'20:2a'" in msg), msg
+    assert not (info_path.parent / "x.ply").exists() and not (info_path.parent / "bad" / "queries.json").exists()
+
+
+def test_split_sidecar_and_mapping_frames_rejected_as_queries(split, tmp_path):
+    frames_dir, info_path, info = split
+    names = [f.name for f in list_frames(frames_dir)]
+    assert info["use"] == "0:8" and info["fused_frames"] == names[:8] and info["held_out_frames"] == names[8:]
+    assert info["fused_positions"] == list(range(8)) and info["n_fused"] == 8
+    with pytest.raises(RGBDError, match=names[7]):
+        make_queries(None, info_path, tmp_path / "q", use="7:9", progress=False)
+    from mcloc_ros.tools.mesh_from_rgbd import main as mesh_main
+    with pytest.raises(RGBDError, match="0:8"):
+        mesh_main(frames_dir, None, tmp_path / "m.ply", exclude_every=5, use="0:8", progress=False)
+
+
+def test_split_queries_report_nearest_view_and_coverage(split, tmp_path):
+    """Queries from frames 10, 20, 30, 40: the nearest mapping view is the brute-force nearest
+    camera centre among the 8 mapping frames, and the coverage (exact distance to the mesh's
+    triangles) is at least the one measured to the mesh's vertices with a KD-tree."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from mcloc_ros.rgbd import backproject
+
+    frames_dir, info_path, _ = split
+    frames = list_frames(frames_dir)
+    out = tmp_path / "q"
+    res = make_queries(None, info_path, out, use="10:41:10", width=64, height=48, with_prior_covariance=False,
+                       progress=False)
+    qs = load_queries(out / "queries.json")
+    assert [q.extra["name"] for q in qs] == [frames[i].name for i in (10, 20, 30, 40)]
+    t, r = pose_errors(np.stack([q.world_from_cam for q in qs]), np.stack([q.gt_world_from_cam for q in qs]))
+    assert np.allclose(t, 0.3) and np.allclose(r, 10.0, atol=1e-4)  # the offsets are as without --use
+    mapping = np.stack([f.world_from_cam() for f in frames[:8]])
+    K = read_intrinsics(_data() / "camera-intrinsics.txt")
+    mesh = trimesh.load(info_path.parent / "mesh.ply", force="mesh", process=False)
+    tree = cKDTree(np.asarray(mesh.vertices))
+    for q, i in zip(qs, (10, 20, 30, 40)):
+        T = frames[i].world_from_cam()
+        d = np.linalg.norm(mapping[:, :3, 3] - T[:3, 3], axis=1)
+        nv = q.extra["nearest_view"]
+        assert nv["frame"] == frames[int(np.argmin(d))].name and nv["dist_m"] == pytest.approx(d.min())
+        _, ang = pose_errors(mapping[int(np.argmin(d))], T)
+        assert nv["angle_deg"] == pytest.approx(float(ang))
+        _, angs = pose_errors(mapping, np.repeat(T[None], 8, axis=0))
+        assert q.extra["nearest_angle_view"]["angle_deg"] == pytest.approx(angs.min())
+        P = backproject(frames[i].depth_m(), K, T, stride=4)
+        by_vertex = float(np.mean(tree.query(P)[0] <= 0.05))
+        cov = q.extra["mesh_coverage"]
+        assert by_vertex - 1e-9 <= cov <= 1.0 and cov > 0.5
+        assert q.extra["mesh_coverage_within_cut"] >= cov - 0.2  # 4 m cut: fewer far (uncovered) pixels
+    v = res["views"]
+    assert v["dist_m"]["median"] == pytest.approx(np.median([q.extra["nearest_view"]["dist_m"] for q in qs]))
+    assert v["mesh_coverage"]["min"] == pytest.approx(min(q.extra["mesh_coverage"] for q in qs))
+    # Farther along the trajectory from the 8 mapping frames, farther from the nearest view.
+    assert np.all(np.diff([q.extra["nearest_view"]["dist_m"] for q in qs]) > 0)
+
+
+def test_nearest_mapping_start_and_plain_queries_unchanged(split, tmp_path, capsys):
+    from mcloc_ros.cli import main as cli_main
+
+    frames_dir, info_path, _ = split
+    frames = {f.name: f for f in list_frames(frames_dir)}
+    out = tmp_path / "near"
+    rc = cli_main(["make-queries", "--mesh-info", str(info_path), "--out", str(out), "--use", "12,30",
+                   "--start", "nearest-mapping", "--no-prior-covariance", "--width", "64", "--height", "48",
+                   "--no-progress"])
+    assert rc == 0 and "nearest mapping view (by distance): median" in capsys.readouterr().out
+    qs = load_queries(out / "queries.json")
+    info = json.loads((out / "info.json").read_text())
+    assert info["start"] == "nearest-mapping" and info["trans_m"] is None and len(qs) == 2
+    for q, t0 in zip(qs, info["start_trans_m"]["all"]):
+        assert q.extra["prior_frame"] == q.extra["nearest_view"]["frame"] and "prior_covariance" not in q.extra
+        assert np.allclose(q.world_from_cam, frames[q.extra["prior_frame"]].world_from_cam())
+        assert t0 == pytest.approx(q.extra["nearest_view"]["dist_m"])
+    assert cli_main(["make-queries", "--mesh-info", str(info_path), "--out", str(tmp_path / "x"),
+                     "--start", "nearest-mapping", "--trans-m", "0.3"]) == 2
+    assert "--start nearest-mapping replaces" in capsys.readouterr().out
+    # Without the new options: no per-query figures, no views record (the files as before).
+    plain = tmp_path / "plain"
+    make_queries(None, info_path, plain, width=64, height=48, progress=False)
+    doc = json.loads((plain / "queries.json").read_text())
+    assert len(doc["queries"]) == 42 and all("nearest_view" not in q and "mesh_coverage" not in q
+                                             for q in doc["queries"])
+    assert "views" not in json.loads((plain / "info.json").read_text())

@@ -16,10 +16,11 @@ __all__ = ["add_arguments", "run", "main"]
 
 def main(frames: str | Path, intrinsics: str | Path | None, out: str | Path, voxel_m: float = 0.02,
          exclude_every: int = 0, max_depth_m: float = 6.0, simplify_to: int = 0,
-         overwrite: bool = False, progress: bool = True) -> dict:
+         overwrite: bool = False, progress: bool = True, use: str | None = None) -> dict:
     """:func:`mcloc_ros.realsets.fuse_rgbd_mesh` (same arguments); returns the sidecar dict."""
     return fuse_rgbd_mesh(frames, intrinsics, out, voxel_m=voxel_m, exclude_every=exclude_every,
-                          max_depth_m=max_depth_m, simplify_to=simplify_to, overwrite=overwrite, progress=progress)
+                          max_depth_m=max_depth_m, simplify_to=simplify_to, overwrite=overwrite, progress=progress,
+                          use=use)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--voxel-m", type=float, default=0.02, help="TSDF voxel size in metres")
     parser.add_argument("--exclude-every", type=int, default=0,
                         help="hold out every N-th frame (the N-th, 2N-th, ...) as queries; 0 = none")
+    parser.add_argument("--use", default=None, metavar="RANGES",
+                        help="fuse only these frames, positions in the sequence's frame order as Python-slice-like "
+                             "START:STOP[:STEP] items or single positions, comma-separated (e.g. 0:25 or "
+                             "0:50,100:150); all others are held out (not with --exclude-every)")
     parser.add_argument("--max-depth-m", type=float, default=6.0, help="ignore depth beyond this")
     parser.add_argument("--simplify-to", type=int, default=0,
                         help="decimate to about this many triangles (0 = keep all); render cost grows with them")
@@ -43,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         info = main(args.frames, args.intrinsics, args.out, voxel_m=args.voxel_m,
                     exclude_every=args.exclude_every, max_depth_m=args.max_depth_m,
-                    simplify_to=args.simplify_to, overwrite=args.overwrite, progress=not args.no_progress)
+                    simplify_to=args.simplify_to, overwrite=args.overwrite, progress=not args.no_progress,
+                    use=args.use)
     except (RGBDError, FileExistsError, ImportError) as err:
         print(f"mcloc mesh-from-rgbd: error: {err}")
         return 1
