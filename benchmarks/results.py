@@ -76,6 +76,20 @@ QUERY_SETS = (
     QuerySet("sun3d_q01", "real", "SUN3D study room", "0.1 m / 5 deg", "sun3d/mesh.ply", "sun3d/q01/queries.json",
              "refine"),
     QuerySet("tum_q01", "real", "TUM fr3 teddy", "0.1 m / 5 deg", "tum/mesh.ply", "tum/q01/queries.json", "refine"),
+    # Novel viewpoints (issue 38): mesh from the first half of the trajectory, 12-13 queries spread
+    # over the second half; from 0.3 m / 10 deg and from the nearest mapping frame's pose.
+    QuerySet("sun3d_split_q03", "real", "SUN3D study room, split", "0.3 m / 10 deg", "sun3d_split/mesh.ply",
+             "sun3d_split/q03/queries.json", "standalone"),
+    QuerySet("tum_split_q03", "real", "TUM fr3 teddy, split", "0.3 m / 10 deg", "tum_split/mesh.ply",
+             "tum_split/q03/queries.json", "standalone"),
+    QuerySet("sun3d_split_near", "real", "SUN3D study room, split", "nearest mapping frame", "sun3d_split/mesh.ply",
+             "sun3d_split/near/queries.json", "standalone"),
+    QuerySet("tum_split_near", "real", "TUM fr3 teddy, split", "nearest mapping frame", "tum_split/mesh.ply",
+             "tum_split/near/queries.json", "standalone"),
+    QuerySet("sun3d_near", "real", "SUN3D study room", "nearest mapping frame", "sun3d/mesh.ply",
+             "sun3d/near/queries.json", "standalone"),
+    QuerySet("tum_near", "real", "TUM fr3 teddy", "nearest mapping frame", "tum/mesh.ply", "tum/near/queries.json",
+             "standalone"),
     QuerySet("street", "synthetic", "street", "1.5 m / 10 deg", "street/mesh.glb", "street/queries.json",
              "standalone"),
     QuerySet("room", "synthetic", "room", "1.5 m / 10 deg", "room/mesh.glb", "room/queries.json", "standalone"),
@@ -85,6 +99,10 @@ BAG_SETS = (
            "sun3d/q01/bag"),
     BagSet("tum_bag", "real", "TUM fr3 teddy", "priors 0.1 m / 5 deg, every 4th frame", "tum/mesh.ply",
            "tum/q01/bag"),
+    BagSet("sun3d_split_bag", "real", "SUN3D study room, split", "priors 0.1 m / 5 deg, every 7th frame",
+           "sun3d_split/mesh.ply", "sun3d_split/q01/bag"),
+    BagSet("tum_split_bag", "real", "TUM fr3 teddy, split", "priors 0.1 m / 5 deg, every 4th frame",
+           "tum_split/mesh.ply", "tum_split/q01/bag"),
     BagSet("street_bag", "synthetic", "street", "make-bag priors", "street/mesh.glb", "bag"),
 )
 ALL_KEYS = tuple(s.key for s in QUERY_SETS + BAG_SETS)
@@ -96,6 +114,10 @@ REAL_FRAMES = {"sun3d": "sun3d_studyroom/fragment-2-rgbd-frames", "tum": "tum_fr
 Q03_ARGS = ["--trans-m", "0.3", "--rot-deg", "10", "--no-prior-covariance"]
 Q01_ARGS = ["--trans-m", "0.1", "--rot-deg", "5", "--no-prior-covariance", "--bag"]
 BAG_PRIOR_EVERY = {"sun3d": 7, "tum": 4}
+NEAR_ARGS = ["--start", "nearest-mapping", "--no-prior-covariance"]
+# The novel-viewpoint split: mapping frames, query frames, bag frames (positions in the sequence's
+# frame order: SUN3D fragment 2 has 50 posed frames, TUM teddy 188).
+SPLIT_USE = {"sun3d": ("0:25", "25:50:2", "25:50"), "tum": ("0:94", "94:188:8", "94:188")}
 STREET_BAG_FRAMES = 12
 
 
@@ -111,6 +133,18 @@ def make_steps(work: Path, data: Path) -> list[tuple[Path, list[str]]]:
             steps.append((work / scene / sub / "queries.json",
                           ["mcloc", "make-queries", "--mesh-info", f"{mesh}.json", "--out", str(work / scene / sub),
                            *extra, "--no-progress"]))
+        steps.append((work / scene / "near" / "queries.json",
+                      ["mcloc", "make-queries", "--mesh-info", f"{mesh}.json", "--out", str(work / scene / "near"),
+                       *NEAR_ARGS, "--no-progress"]))
+        fuse, queries, bag = SPLIT_USE[scene]
+        split = work / f"{scene}_split"
+        steps.append((split / "mesh.ply", ["mcloc", "mesh-from-rgbd", "--frames", str(data / frames), "--out",
+                                           str(split / "mesh.ply"), "--use", fuse, "--no-progress"]))
+        for sub, extra in (("q03", [*Q03_ARGS, "--use", queries]), ("near", [*NEAR_ARGS, "--use", queries]),
+                           ("q01", [*q01, "--use", bag])):
+            steps.append((split / sub / "queries.json",
+                          ["mcloc", "make-queries", "--mesh-info", f"{split / 'mesh.ply'}.json", "--out",
+                           str(split / sub), *extra, "--no-progress"]))
     for kind in ("street", "room"):
         steps.append((work / kind / "queries.json",
                       ["mcloc", "make-scene", "--kind", kind, "--out", str(work / kind), "--no-progress"]))
@@ -410,7 +444,9 @@ def render(out: Path, page: Path, plots: Path, draw: bool = True) -> None:
     synth = [r for r in rows if r.group == "synthetic"]
     lines += ["## Today's figures", ""]
     lines += ["Real photos against a TSDF mesh fused from the other frames of the same sequence "
-              "(every 5th frame held out as a query), and synthetic scenes with exact ground truth. "
+              "(every 5th frame held out as a query; *split* sets: mesh from the first half of the trajectory, "
+              "queries from the second half, where no mapping camera stood), and synthetic scenes with exact "
+              "ground truth. "
               "Query sets start at an exact offset from the truth without prior covariance; bags run "
               "the node's tracker (`mcloc refine-bag`: standalone for the first frame and relocalizations, "
               "then tracking) and are scored by `mcloc evaluate`.", ""]
@@ -497,6 +533,10 @@ def regenerate_lines() -> list[str]:
             "--exclude-every 5` (SUN3D: fragment 2; 2 cm voxels);",
             f"- queries: `mcloc make-queries --mesh-info W/<scene>/mesh.ply.json --out W/<scene>/q03 {q03}` "
             f"and `... --out W/<scene>/q01 {q01} --bag-prior-every 7|4` (SUN3D, TUM; no odometry);",
+            f"- retrieval-like starts: `... --out W/<scene>/near {shlex.join(NEAR_ARGS)}` (each query starts at "
+            "the true pose of its nearest mapping frame);",
+            "- split: `mcloc mesh-from-rgbd ... --out W/<scene>_split/mesh.ply --use 0:25|0:94`, the same three "
+            "query sets with `--use 25:50:2|94:188:8` (q01 and its bag: `--use 25:50|94:188`);",
             "- synthetic: `mcloc make-scene --kind street|room --out W/<kind>` (20 queries from 1.5 m / 10 deg), "
             f"`mcloc make-bag --scene W/street --out W/bag --frames {STREET_BAG_FRAMES}`;",
             "- a query set: `python benchmarks/bench_truth.py --set KEY:MESH:QUERIES --preset P [--n N] "

@@ -206,7 +206,8 @@ def _views(held: list, gt: np.ndarray, info_in: dict, by_name: dict, mesh_path: 
                                            "angle_deg": float(near["min_angle_deg"][k])},
                     "mesh_coverage": float(cov[k]), "mesh_coverage_within_cut": float(cov_cut[k])})
     return {"metric": "nearest by camera-centre distance (angle breaks ties); also the nearest by angle",
-            "cover_m": COVER_M, "fusion_depth_cut_m": cut, "per_query": per, "start_frames": [fused[i].name for i in near["index"]],
+            "cover_m": COVER_M, "fusion_depth_cut_m": cut, "per_query": per,
+            "start_frames": [fused[i].name for i in near["index"]],
             "dist_m": _summary(near["dist_m"]), "angle_deg": _summary(near["angle_deg"]),
             "min_angle_deg": _summary(near["min_angle_deg"]), "mesh_coverage": _summary(cov),
             "mesh_coverage_within_cut": _summary(cov_cut),

@@ -459,7 +459,8 @@ def parse_frame_ranges(spec: str, n: int) -> list[int]:
         try:
             vals = [int(v) if v.strip() else None for v in parts]
         except ValueError:
-            raise RGBDError(f"bad frame range {item!r} in {spec!r}: expected START:STOP[:STEP] or I, integers") from None
+            raise RGBDError(f"bad frame range {item!r} in {spec!r}: expected START:STOP[:STEP] or I, "
+                            "integers") from None
         if len(parts) == 1:
             i = vals[0]
             if i is None or not -n <= i < n:
