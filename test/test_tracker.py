@@ -387,6 +387,34 @@ def test_align_tracks_only_frames_with_odometry(street):
         loc.close()
 
 
+def test_a_long_relocalization_is_brought_forward_by_odometry(street_walk):
+    """A relocalization that took a minute: the next frame the worker takes is 3 m further on.
+    The track is the relocalized pose moved by the odometry between the two image stamps (2 %
+    drift), so the frame tracks with Gauss-Newton from there and lands; nothing in between is
+    replayed."""
+    from mcloc_ros.refiner import Localizer
+
+    w = street_walk(0, 16)
+    ns = [1_000_000_000 + 4_000_000_000 * i for i in range(len(w.poses))]  # 4 s a frame: 60 s in all
+    loc = Localizer(w.scene)
+    try:
+        confs = build_refiner_confs(overrides={k: v for k, v in FAST.items() if k.startswith("standalone.")})
+        tr = Tracker(loc, TrackerConf(), confs)
+        for i, s in enumerate(ns):
+            tr.add_odom(s, make_pose(np.eye(3), [0.02 * 0.2 * i, 0.0, 0.0]) @ w.poses[i])
+        tr.add_prior(ns[0], w.poses[0], np.diag([0.01] * 3 + [math.radians(2) ** 2] * 3))
+        first = tr.process_frame(ns[0], w.rgb[0], w.camera)
+        assert first.published and first.preset == "standalone", first.reason
+        o = tr.process_frame(ns[-1], w.rgb[-1], w.camera)
+        assert (o.preset, o.prior_source) == ("tracking", "odometry") and o.published, o.reason
+        moved = np.linalg.norm(w.poses[-1][:3, 3] - w.poses[0][:3, 3])
+        t, r = pose_errors(o.world_from_cam, w.poses[-1])
+        print(f"moved {moved:.2f} m in {(ns[-1] - ns[0]) * 1e-9:.0f} s; landed {100 * t:.1f} cm / {r:.2f} deg")
+        assert moved > 2.9 and t < 0.05 and r < 1.0, (moved, t, r)
+    finally:
+        loc.close()
+
+
 # ----------------------------------------------------------------------------- node logic: frames, 2-D poses, resets
 def test_map_from_odom_is_amcls():
     # The robot is at (2, 1) heading 90 deg in map; odometry believes it is at (1, 0) heading 0.
