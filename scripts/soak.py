@@ -1,28 +1,45 @@
 #!/usr/bin/env python3
-"""Soak of ``mcloc_node``: flood it with images and odometry for minutes while it refines.
+"""Soak of ``mcloc_node``: feed it images and odometry for minutes while it refines.
 
-    python scripts/soak.py [--minutes 10] [--image-hz 30] [--odom-hz 100] [--out runs/soak]
+    python scripts/soak.py [--mode street|bag] [--minutes 10] [--out runs/soak] [--domain-id 71]
 
-The real node runs in a subprocess on a synthetic street (real mesh, renderer, network, DDS on
-loopback, its own ROS_DOMAIN_ID); this process renders a camera walking up and down the
-street and publishes ``image`` + ``camera_info`` at ``--image-hz`` and base odometry at
-``--odom-hz``, a prior at the start (until the first pose), and calls services while it runs: ``get_parameters``
-and the lifecycle ``get_state`` every 5 s, ``~/relocalize`` every 3 minutes. Every minute it
-prints the node's RSS (from /proc, at the minute mark, and its min / median / max over the minute,
-sampled every second), images sent / received / processed / published /
-dropped, the pose latency (image published -> its pose received, wall clock), the service
-answer times and how stale the frames the worker took were (see ``staleness`` below).
-Every minute also the node's own RSS right after its last refinement (``/diagnostics``: the heap
-trimmed, its live memory; the figure that a leak raises whatever the worker is doing).
-At the end: RSS growth after the first minute (at the marks, of the per-minute medians, lows
-and post-refinement values, and the trends of the last three), whether the node stayed up, a JSON summary
-and a PNG plot in ``--out``.
+The real node runs in a subprocess (real mesh, renderer, network, DDS on loopback, its own
+ROS_DOMAIN_ID; ``scripts/soak_node.py``: the node with every frame's outcome recorded), fed by
+one of two modes (inputs: ``scripts/soak_scene.py``):
+
+- ``street``: the node localizes against the street TSDF-fused from simulated RGB-D
+  (``mcloc make-scene --kind street-fused``), while this process publishes renders of the
+  original textured street with the fused scenes' camera-like domain shift (``image`` +
+  ``camera_info`` at ``--image-hz``, 320x240) and base odometry at ``--odom-hz`` (2 mm/s of
+  drift) of a camera walking 6 m of the mapped road and back, looping; a prior 0.18 m off at
+  the start (re-sent every 2 s until the first pose).
+- ``bag``: ``mcloc play --loop --loop-stamps continue`` of a real bag (default: the SUN3D study
+  room's held-out frames with odometry, made with ``mcloc make-queries --bag`` from the mesh
+  fused by ``mcloc mesh-from-rgbd``, as benchmarks/results.py does) into the node localizing
+  against that mesh. Each loop's stamps run on (the player shifts them by the bag's span plus
+  one message gap), so the camera appears carried back to the start with its odometry, not a
+  clock that jumps back (which resets the track: reset_on_time_jump); this process sends the
+  bag's own prior (0.1 m / 5 deg off) for the next image every 2 s until the first pose.
+
+While it runs, ``get_parameters`` and the lifecycle ``get_state`` every 5 s, ``~/relocalize``
+every ``--relocalize-every`` s (180). Every minute it prints the node's RSS (from /proc, at the
+minute mark, and its min / median / max over the minute, sampled every second; and the node's
+own RSS right after its last refinement, from /diagnostics), images sent / received / processed /
+published / dropped, the pose latency (image published -> its pose received, wall clock), the
+service answer times, how stale the frames the worker took were (see ``staleness`` below) and
+the true error of the poses. At the end: a summary (printed and in OUT/soak.json) with the
+figures of issue 40's "Done when": the share of time tracking after the first relocalization
+(``state`` on /diagnostics, 1 Hz; also without the relocalizations the soak itself requested),
+poses published per second, every failed frame with its reason and the true error of the pose
+the node refined and refused, RSS growth after the first minute, service answer times; a PNG
+plot OUT/soak.png, OUT/outcomes.jsonl (every frame's outcome), OUT/node.log.
 
 Staleness: when the worker finishes frame k-1 it takes the newest image after
 ``input_settle_s``; so the image of frame k cannot have been published much before the pose of
 k-1 arrived. ``staleness_k = (pose k-1 received + settle) - (image k published)``: at most
 about one image period plus transport when the newest frame is always taken, seconds if the
-node worked through a backlog.
+node worked through a backlog. (Bag mode: "published" is when this process received the
+image's camera_info, sent with it.)
 """
 from __future__ import annotations
 
@@ -36,40 +53,46 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
 from mcloc_ros.ros.memory import rss_mb  # the node's own reader: one definition of RSS
 
 ROOT = Path(__file__).resolve().parents[1]
-DOMAIN_ID = 71
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+DOMAIN_ID = 71  # default; --domain-id sets it
+GOOD_M, GOOD_DEG = 0.05, 2.0  # a failed frame whose refined pose was this close to the truth was a good one
+BAG_TOPICS = ["/camera/image_raw", "/camera/camera_info", "/odom"]
 
 
-def _path(start: np.ndarray, n_frames: int, length_m: float) -> np.ndarray:
-    """(2 n, 4, 4) camera poses walking ``length_m`` along the street and back."""
-    from mcloc_ros.geometry import make_pose
+@dataclass
+class Feed:
+    """One mode's inputs: the node's parameters and remappings, how to start and stop the
+    inputs, and the truth: ``truth_base(stamp_ns)`` -> (4, 4) world_from_base or None."""
 
-    fwd = start[:3, 2].copy()
-    fwd[2] = 0.0
-    fwd /= np.linalg.norm(fwd)
-    s = np.concatenate([np.linspace(0.0, length_m, n_frames), np.linspace(length_m, 0.0, n_frames)])
-    # Turn around at the ends: the camera faces the walking direction.
-    back = make_pose(np.diag([-1.0, 1.0, -1.0]) @ np.eye(3), [0, 0, 0])  # 180 deg about optical y (up)
-    out = []
-    for i, d in enumerate(s):
-        R = start[:3, :3] if i < n_frames else start[:3, :3] @ back[:3, :3]
-        out.append(make_pose(R, start[:3, 3] + d * fwd))
-    return np.stack(out)
+    name: str
+    params: dict
+    remaps: list[str]
+    base_from_cam: np.ndarray
+    truth_base: Callable[[int], np.ndarray | None]
+    start: Callable[[], None]
+    stop: Callable[[], None]
+    describe: dict = field(default_factory=dict)
+    loop_of: Callable[[int], int] | None = None
 
 
 def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, width: int = 320, height: int = 240,
-         out: Path = ROOT / "runs" / "soak", speed_mps: float = 0.5, overrides: dict | None = None) -> dict:
+         out: Path = ROOT / "runs" / "soak", speed_mps: float = 0.5, overrides: dict | None = None,
+         mode: str = "street", domain_id: int = DOMAIN_ID, work: Path = ROOT / "runs" / "soak_work",
+         data: Path = ROOT.parent / "shared" / "data", bag: Path | None = None, mesh: Path | None = None,
+         rate: float = 1.0, relocalize_every_s: float = 180.0, shift_strength: float = 1.0) -> dict:
     import rclpy
-    import yaml
     from rclpy.context import Context
     from rclpy.executors import MultiThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from tqdm import tqdm
 
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -80,64 +103,28 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
     from sensor_msgs.msg import CameraInfo, Image
     from std_srvs.srv import Trigger
 
-    from mcloc_ros import scenes
-    from mcloc_ros.geometry import Camera, invert_pose, make_pose, pose_errors, pose_to_pq
-    from mcloc_ros.render import Renderer
+    from mcloc_ros.geometry import pose_errors, pose_to_pq
     from mcloc_ros.ros import conversions as cv
 
+    if mode not in ("street", "bag"):
+        raise ValueError(f"mode must be street or bag, got {mode!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix="mcloc_soak_"))
-    # --- scene, camera path, images
-    scene = scenes.build_scene("street", seed=0)
-    mesh = work / "street.glb"
-    scene.export(mesh)
-    start = scenes.sample_camera_poses("street", 1, np.random.default_rng(1))[0]
-    fwd = start[:3, 2].copy()
-    fwd[2] = 0.0
-    fwd /= np.linalg.norm(fwd)
-    base0 = make_pose(np.stack([fwd, np.cross([0.0, 0.0, 1.0], fwd), [0.0, 0.0, 1.0]], axis=1), [start[0, 3], start[1, 3], 0.0])
-    E = invert_pose(base0) @ start                       # base_from_cam
-    length = 6.0
-    n_leg = int(round(length / speed_mps * image_hz))
-    cams = _path(start, n_leg, length)
-    cam = Camera(width * 0.9, width * 0.9, (width - 1) / 2, (height - 1) / 2, width, height)
-    print(f"rendering {len(cams)} images of {width}x{height} ...", flush=True)
-    with Renderer(scene) as r:
-        rgb = np.concatenate([r.render(invert_pose(cams[i:i + 60]), cam).rgb for i in range(0, len(cams), 60)])
-    bases = cams @ invert_pose(E)
-    period = len(cams)
-
-    def base_at(t_s: float) -> np.ndarray:
-        """Base pose at time t (s since start): interpolated along the looping path."""
-        from mcloc_ros.geometry import interpolate_pose
-
-        x = t_s * image_hz
-        i = int(math.floor(x))
-        return interpolate_pose(bases[i % period], bases[(i + 1) % period], x - i)
-
-    # --- the node
-    p, q = pose_to_pq(E)
-    params = {"mesh_path": str(mesh), "autostart": True, "base_from_cam": [float(v) for v in (*p, *q)],
-              "update_min_d": 0.0, "update_min_a": 0.0, "saved_pose_path": str(work / "pose.yaml"),
-              **(overrides or {})}
-    (work / "params.yaml").write_text(yaml.safe_dump({"/**/mcloc_node": {"ros__parameters": params}}))
-    env = {**os.environ, "ROS_DOMAIN_ID": str(DOMAIN_ID), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+    tmp = Path(tempfile.mkdtemp(prefix="mcloc_soak_"))
+    env = {**os.environ, "ROS_DOMAIN_ID": str(domain_id), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
            "PYOPENGL_PLATFORM": "egl", "PYTHONUNBUFFERED": "1"}
-    log = open(out / "node.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "mcloc_ros.ros.node", "--ros-args", "--params-file",
-                             str(ROOT / "config" / "mcloc.yaml"), "--params-file", str(work / "params.yaml")],
-                            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=str(ROOT))
-    # --- this side: publishers, recorders, service clients
+    # --- this side: the soak's own ROS node (publishers, recorders, service clients)
     ctx = Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    rclpy.init(context=ctx, domain_id=domain_id)
     node = rclpy.create_node("mcloc_soak", context=ctx)
     lock = threading.Lock()
     sent: dict[int, float] = {}                     # image stamp -> publish wall time
     poses: list[tuple[float, int, np.ndarray]] = []  # receive wall time, stamp, pose
-    diags: list[dict] = []
+    diags: list[tuple[float, dict]] = []
     n_tf = [0]
     status_in: list[tuple[float, dict]] = []
+    stop = threading.Event()
+    t_start = [math.inf]
 
     def on_pose(m):
         with lock:
@@ -147,7 +134,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
         for st in arr.status:
             if st.name.startswith("/mcloc_node:"):
                 with lock:
-                    diags.append({kv.key: kv.value for kv in st.values})
+                    diags.append((time.monotonic(), {kv.key: kv.value for kv in st.values}))
 
     def on_status(st):
         with lock:
@@ -161,10 +148,33 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     node.create_subscription(DiagnosticStatus, "/mcloc_node/relocalize_status", on_status, latched)
     node.create_subscription(TransformStamped, "/mcloc_node/map_to_odom", on_tf, 10)
-    pub_img = node.create_publisher(Image, "/image", 5)
-    pub_info = node.create_publisher(CameraInfo, "/camera_info", 5)
-    pub_odom = node.create_publisher(Odometry, "/odom", 50)
     pub_prior = node.create_publisher(PoseWithCovarianceStamped, "/prior_pose", 10)
+
+    def no_pose() -> bool:
+        with lock:
+            return not poses
+
+    if mode == "street":
+        feed = _street_feed(node, Path(work), tmp, image_hz, odom_hz, width, height, speed_mps, shift_strength,
+                            lock, sent, no_pose, pub_prior, stop, t_start, Image, CameraInfo, Odometry, cv)
+    else:
+        feed = _bag_feed(node, Path(work), Path(data), bag, mesh, rate, env, out, lock, sent, no_pose, pub_prior,
+                         CameraInfo, cv, qos_profile_sensor_data)
+    p, q = pose_to_pq(feed.base_from_cam)
+    params = {"autostart": True, "base_from_cam": [float(v) for v in (*p, *q)],
+              "update_min_d": 0.0, "update_min_a": 0.0, "saved_pose_path": str(tmp / "pose.yaml"),
+              **feed.params, **(overrides or {})}
+    (tmp / "params.yaml").write_text(_params_yaml(params))
+    print(f"soak ({mode}): {json.dumps(feed.describe)}", flush=True)
+    # --- the node
+    outcomes_path = out / "outcomes.jsonl"
+    outcomes_path.unlink(missing_ok=True)
+    log = open(out / "node.log", "w")
+    remap_args = [a for r in feed.remaps for a in ("-r", r)]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "soak_node.py"), str(outcomes_path), "--ros-args",
+                             "--params-file", str(ROOT / "config" / "mcloc.yaml"), "--params-file",
+                             str(tmp / "params.yaml"), *remap_args],
+                            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=str(ROOT))
     ex = MultiThreadedExecutor(num_threads=3, context=ctx)
     ex.add_node(node)
     threading.Thread(target=ex.spin, daemon=True).start()
@@ -183,80 +193,33 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
 
     print("waiting for the node to be active ...", flush=True)
     t_wait = time.monotonic()
+    label = "no answer"
     while time.monotonic() - t_wait < 300:
         r, _ = call(GetState, "/mcloc_node/get_state", GetState.Request(), 5.0)
-        if r is not None and r.current_state.label == "active":
+        label = r.current_state.label if r is not None else "no answer"
+        if label == "active":
             break
         if proc.poll() is not None:
             raise SystemExit(f"node exited with {proc.returncode}; see {out / 'node.log'}")
         time.sleep(0.5)
-    t0_ns = 1_000_000_000_000
-    stop = threading.Event()
-    t_start = time.monotonic()
-
-    def stamp_at(t_wall: float) -> int:
-        return t0_ns + int(round((t_wall - t_start) * 1e9))
-
-    def odom_loop():
-        err = make_pose(np.eye(3), [0.0, 0.0, 0.0])
-        k = 0
-        while not stop.is_set():
-            t = t_start + k / odom_hz
-            dt = t - time.monotonic()
-            if dt > 0:
-                time.sleep(dt)
-            s = stamp_at(t)
-            drift = make_pose(np.eye(3), [0.002 * (t - t_start), 0.0, 0.0])  # 2 mm/s of drift in odom
-            m = Odometry()
-            m.header.stamp = cv.ns_to_stamp(s)
-            m.header.frame_id, m.child_frame_id = "odom", "base_link"
-            m.pose.pose = cv.matrix_to_pose_msg(drift @ base_at(t - t_start) @ err)
-            pub_odom.publish(m)
-            k += 1
-
-    def image_loop():
-        info = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
-        info.k = cam.K.reshape(-1).astype(float)
-        info.d = [0.0] * 5
-        info.header.frame_id = "camera_optical_frame"
-        k = 0
-        while not stop.is_set():
-            t = t_start + k / image_hz
-            dt = t - time.monotonic()
-            if dt > 0:
-                time.sleep(dt)
-            s = stamp_at(t)
-            info.header.stamp = cv.ns_to_stamp(s)
-            pub_info.publish(info)
-            msg = cv.rgb_to_image(rgb[k % period], s, "camera_optical_frame")
-            with lock:
-                sent[s] = time.monotonic()
-            pub_img.publish(msg)
-            # a prior to start from (0.2 m / 3 deg off), as a retrieval node would give; re-sent every
-            # 2 s until the first pose arrives (a run once lost its only prior to late discovery)
-            with lock:
-                no_pose = not poses
-            if k % int(2 * image_hz) == 2 and no_pose:
-                T = bases[k % period].copy()
-                T[:3, 3] += [0.15, -0.1, 0.0]
-                Tc, Cc = T, np.diag([0.3 ** 2, 0.3 ** 2, 0.05 ** 2] + [math.radians(5.0) ** 2] * 3)
-                pub_prior.publish(cv.pose_with_cov_to_msg(Tc, Cc, s, "map"))
-            k += 1
-
-    threads = [threading.Thread(target=odom_loop, daemon=True), threading.Thread(target=image_loop, daemon=True)]
-    for th in threads:
-        th.start()
+    if label != "active":
+        proc.send_signal(signal.SIGINT)
+        proc.wait(60)
+        raise SystemExit(f"the node did not become active in 300 s (state: {label}); see {out / 'node.log'}")
+    t_start[0] = time.monotonic()
+    feed.start()
     service_times: list[tuple[float, str, float]] = []
     minutes_rows: list[dict] = []
     total_s = minutes * 60.0
-    next_srv, next_reloc, next_min, next_rss = 5.0, 180.0, 60.0, 1.0
+    every = float(relocalize_every_s) if relocalize_every_s and relocalize_every_s > 0 else math.inf
+    next_srv, next_reloc, next_min, next_rss = 5.0, every, 60.0, 1.0
     rss_window: list[float] = []
     last_counts = {"sent": 0, "poses": 0}
     bar = tqdm(total=int(total_s), unit="s", desc="soak", disable=not sys.stderr.isatty())
     t_bar = 0
     crashed = False
     while True:
-        el = time.monotonic() - t_start
+        el = time.monotonic() - t_start[0]
         if proc.poll() is not None:
             crashed = True
             break
@@ -270,13 +233,14 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
             next_rss += 1.0
             rss_window.append(rss_mb(proc.pid))
         if el >= next_reloc:
-            next_reloc += 180.0
+            next_reloc += every
             _, dt = call(Trigger, "/mcloc_node/relocalize", Trigger.Request())
             service_times.append((el, "relocalize", dt))
         if el >= next_min:
             next_min += 60.0
-            row = _minute_row(el, proc.pid, lock, sent, poses, diags, service_times, last_counts, image_hz,
-                              float(params.get("input_settle_s", 0.05)), base_at, t_start, t0_ns, pose_errors, n_tf[0])
+            row = _minute_row(el, proc.pid, lock, sent, poses, [d for _, d in diags], service_times, last_counts,
+                              feed.describe.get("image_hz") or image_hz, float(params.get("input_settle_s", 0.05)),
+                              feed.truth_base, pose_errors, n_tf[0])
             row["rss_min_mb"] = round(min(rss_window), 1) if rss_window else math.nan
             row["rss_max_mb"] = round(max(rss_window), 1) if rss_window else math.nan
             row["rss_median_mb"] = round(float(np.median(rss_window)), 1) if rss_window else math.nan
@@ -291,9 +255,9 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
             t_bar = int(el)
         time.sleep(0.05)
     bar.close()
+    t_end = time.monotonic()
     stop.set()
-    for th in threads:
-        th.join(timeout=5.0)
+    feed.stop()
     rc = None
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
@@ -310,19 +274,181 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
     log.close()
     import shutil
 
-    shutil.rmtree(work, ignore_errors=True)
+    shutil.rmtree(tmp, ignore_errors=True)
     text = (out / "node.log").read_text()
-    summary = _summary(minutes_rows, service_times, status_in, crashed, rc, "Traceback" in text, diags)
+    outcomes = _read_outcomes(outcomes_path)
+    with lock:
+        got = list(poses)
+    summary = _summary(minutes_rows, service_times, status_in, crashed, rc, "Traceback" in text,
+                       [d for _, d in diags])
+    summary = {"mode": mode, "inputs": feed.describe, **summary,
+               **_localization(diags, got, outcomes, status_in, service_times, t_start[0], t_end, feed, pose_errors)}
     (out / "soak.json").write_text(json.dumps({"minutes": minutes_rows, "summary": summary,
                                                "service_times": service_times}, indent=1))
-    _plot(minutes_rows, service_times, out / "soak.png")
-    print(json.dumps(summary, indent=1))
-    print(f"wrote {out / 'soak.json'}, {out / 'soak.png'}, {out / 'node.log'}")
+    _plot(minutes_rows, service_times, out / "soak.png", diags, got, outcomes, t_start[0], feed, pose_errors)
+    print(json.dumps({k: v for k, v in summary.items() if k != "failures"}, indent=1))
+    _print_checks(summary)
+    print(f"wrote {out / 'soak.json'}, {out / 'soak.png'}, {out / 'outcomes.jsonl'}, {out / 'node.log'}")
     return summary
 
 
-def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz, settle, base_at, t_start, t0_ns,
-                pose_errors, n_tf) -> dict:
+def _params_yaml(params: dict) -> str:
+    """The node's params file; strings double-quoted (rcl's YAML reads a bare y as a boolean)."""
+    import yaml
+
+    class Dumper(yaml.SafeDumper):
+        pass
+
+    Dumper.add_representer(str, lambda d, v: d.represent_scalar("tag:yaml.org,2002:str", v, style='"'))
+    return yaml.dump({"/**/mcloc_node": {"ros__parameters": params}}, Dumper=Dumper)
+
+
+# --------------------------------------------------------------------------- the two feeds
+def _street_feed(node, work, tmp, image_hz, odom_hz, width, height, speed_mps, shift_strength, lock, sent, no_pose,
+                 pub_prior, stop, t_start, Image, CameraInfo, Odometry, cv) -> Feed:
+    """The street mode: the fused map, the shifted renders, their publishers and the truth."""
+    from mcloc_ros.geometry import interpolate_pose, make_pose
+
+    import soak_scene
+
+    walk = soak_scene.street_walk(work, image_hz, speed_mps, width, height, shift_strength=shift_strength)
+    bases, rgb, cam = walk.bases, walk.rgb, walk.camera
+    period = len(bases)
+    t0_ns = 1_000_000_000_000
+    pub_img = node.create_publisher(Image, "/image", 5)
+    pub_info = node.create_publisher(CameraInfo, "/camera_info", 5)
+    pub_odom = node.create_publisher(Odometry, "/odom", 50)
+
+    def base_at(t_s: float) -> np.ndarray:
+        """Base pose at time t (s since start): interpolated along the looping path."""
+        x = t_s * image_hz
+        i = int(math.floor(x))
+        return interpolate_pose(bases[i % period], bases[(i + 1) % period], x - i)
+
+    def stamp_at(t_wall: float) -> int:
+        return t0_ns + int(round((t_wall - t_start[0]) * 1e9))
+
+    def odom_loop():
+        k = 0
+        while not stop.is_set():
+            t = t_start[0] + k / odom_hz
+            dt = t - time.monotonic()
+            if dt > 0:
+                time.sleep(dt)
+            s = stamp_at(t)
+            drift = make_pose(np.eye(3), [0.002 * (t - t_start[0]), 0.0, 0.0])  # 2 mm/s of drift in odom
+            m = Odometry()
+            m.header.stamp = cv.ns_to_stamp(s)
+            m.header.frame_id, m.child_frame_id = "odom", "base_link"
+            m.pose.pose = cv.matrix_to_pose_msg(drift @ base_at(t - t_start[0]))
+            pub_odom.publish(m)
+            k += 1
+
+    def image_loop():
+        info = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
+        info.k = cam.K.reshape(-1).astype(float)
+        info.d = [0.0] * 5
+        info.header.frame_id = "camera_optical_frame"
+        k = 0
+        while not stop.is_set():
+            t = t_start[0] + k / image_hz
+            dt = t - time.monotonic()
+            if dt > 0:
+                time.sleep(dt)
+            s = stamp_at(t)
+            info.header.stamp = cv.ns_to_stamp(s)
+            pub_info.publish(info)
+            msg = cv.rgb_to_image(rgb[k % period], s, "camera_optical_frame")
+            with lock:
+                sent[s] = time.monotonic()
+            pub_img.publish(msg)
+            # a prior to start from (0.18 m / 0 deg off the base), as a retrieval node would
+            # give; re-sent every 2 s until the first pose arrives (a run once lost its only
+            # prior to late discovery)
+            if k % int(2 * image_hz) == 2 and no_pose():
+                T = bases[k % period].copy()
+                T[:3, 3] += [0.15, -0.1, 0.0]
+                C = np.diag([0.3 ** 2, 0.3 ** 2, 0.05 ** 2] + [math.radians(5.0) ** 2] * 3)
+                pub_prior.publish(cv.pose_with_cov_to_msg(T, C, s, "map"))
+            k += 1
+
+    threads = [threading.Thread(target=odom_loop, daemon=True), threading.Thread(target=image_loop, daemon=True)]
+
+    def start():
+        for th in threads:
+            th.start()
+
+    def stop_feed():
+        for th in threads:
+            th.join(timeout=5.0)
+
+    return Feed("street", {"mesh_path": str(walk.map_mesh)}, [], walk.base_from_cam,
+                lambda s: base_at((s - t0_ns) * 1e-9), start, stop_feed,
+                {"map": str(walk.map_mesh), "camera_images": f"renders of {walk.truth_mesh} + domain_shift "
+                 f"{shift_strength:g} (one draw an image)", "images_per_loop": period, "image_hz": image_hz,
+                 "odom_hz": odom_hz, "size": f"{width}x{height}", "speed_mps": speed_mps,
+                 "map_holes_share_on_the_walk": round(walk.map_holes_share, 3)},
+                lambda s: int((s - t0_ns) * 1e-9 * image_hz) // period)
+
+
+def _bag_feed(node, work, data, bag, mesh, rate, env, out, lock, sent, no_pose, pub_prior, CameraInfo, cv,
+              qos_sensor) -> Feed:
+    """The bag mode: mcloc play --loop --loop-stamps continue of the bag, the bag's prior, the truth."""
+    import soak_scene
+
+    if bag is None:
+        mesh, bag = soak_scene.sun3d_inputs(work, data, mesh)
+    elif mesh is None:
+        raise ValueError("--bag needs --mesh (the map the bag's scene was fused into)")
+    truth = soak_scene.BagTruth(Path(bag), BAG_TOPICS)
+    last_prior = [-math.inf]
+
+    def on_info(m):
+        s = cv.stamp_to_ns(m.header.stamp)
+        now = time.monotonic()
+        with lock:
+            sent[s] = now
+        # the bag's own prior for the next image, every 2 s until the first pose: a prior must
+        # arrive before its image (the node takes an image input_settle_s after it arrives)
+        if no_pose() and now - last_prior[0] >= 2.0:
+            nxt = truth.next_prior(s)
+            if nxt is not None:
+                last_prior[0] = now
+                ps, T, C = nxt
+                pub_prior.publish(cv.pose_with_cov_to_msg(T, np.zeros((6, 6)) if C is None else C, ps, "map"))
+
+    node.create_subscription(CameraInfo, BAG_TOPICS[1], on_info, qos_sensor)
+    play_log = open(out / "play.log", "w")
+    procs: list[subprocess.Popen] = []
+    cmd = [sys.executable, "-m", "mcloc_ros.cli", "play", str(bag), "--loop", "--loop-stamps", "continue",
+           "--rate", str(rate), "--topics", *BAG_TOPICS, "--wait-for-subscribers", "30"]
+
+    def start():
+        procs.append(subprocess.Popen(cmd, env=env, stdout=play_log, stderr=subprocess.STDOUT, cwd=str(ROOT)))
+
+    def stop_feed():
+        for pr in procs:
+            if pr.poll() is None:
+                pr.send_signal(signal.SIGINT)
+                try:
+                    pr.wait(30)
+                except subprocess.TimeoutExpired:
+                    pr.kill()
+        play_log.close()
+
+    n_img = len(truth.stamps)
+    return Feed("bag", {"mesh_path": str(mesh), "up_axis": soak_scene.bag_up_axis(Path(bag))},
+                [f"image:={BAG_TOPICS[0]}", f"camera_info:={BAG_TOPICS[1]}", f"odom:={BAG_TOPICS[2]}"],
+                np.eye(4), truth.truth, start, stop_feed,
+                {"bag": str(bag), "map": str(mesh), "player": "mcloc " + " ".join(cmd[3:]),
+                 "images_per_loop": n_img, "loop_period_s": truth.period_ns * 1e-9, "rate": rate,
+                 "image_hz": round(rate * (n_img - 1) / ((truth.stamps[-1] - truth.stamps[0]) * 1e-9), 3)
+                 if n_img > 1 else None},
+                lambda s: truth.recorded(s)[0])
+
+
+def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz, settle, truth_base, pose_errors,
+                n_tf) -> dict:
     with lock:
         d = dict(diags[-1]) if diags else {}
         got = list(poses)
@@ -342,8 +468,9 @@ def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz
                 stale.append(v)
     errs = []
     for _, s, T in new:
-        gt = base_at((s - t0_ns) * 1e-9)
-        errs.append(pose_errors(T, gt))
+        gt = truth_base(s)
+        if gt is not None:
+            errs.append(pose_errors(T, gt))
     srv = [dt for t, _, dt in service_times if t > el - 60.0]
     row = {
         "minute": round(el / 60.0, 2), "rss_mb": round(rss_mb(pid), 1),
@@ -435,7 +562,128 @@ def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> d
     }
 
 
-def _plot(rows, service_times, path: Path) -> None:
+def _read_outcomes(path: Path) -> list[dict]:
+    """The node's frame outcomes (scripts/soak_node.py), in order; [] if none."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass  # a line cut by the node's exit
+    return rows
+
+
+def _cam_error(entry: dict, feed: Feed, pose_errors) -> tuple[float, float] | None:
+    """True error (m, deg) of an outcome's camera pose, None without a pose or a truth."""
+    T = entry.get("world_from_cam")
+    gt = feed.truth_base(int(entry["stamp_ns"]))
+    if T is None or gt is None:
+        return None
+    e = pose_errors(np.asarray(T, dtype=float), gt @ feed.base_from_cam)
+    return float(e[0]), float(e[1])
+
+
+def _tracking_share(diags, since: float, exclude: list[tuple[float, float]]) -> tuple[float, int]:
+    """Share of the /diagnostics samples after ``since`` whose state is tracking, leaving out
+    those inside the ``exclude`` windows (wall times); and the number of samples counted."""
+    n = k = 0
+    for t, d in diags:
+        if t < since or any(a <= t <= b for a, b in exclude):
+            continue
+        n += 1
+        k += d.get("state") == "tracking"
+    return (k / n if n else math.nan), n
+
+
+def _localization(diags, poses, outcomes, status_in, service_times, t_start, t_end, feed, pose_errors) -> dict:
+    """Issue 40's figures: time tracking, poses per second, each failure with its true error."""
+    t_track = next((t for t, d in diags if d.get("state") == "tracking"), None)
+    # windows of the relocalizations this soak requested: from the call to its outcome
+    requested = []
+    for el, name, dt in service_times:
+        if name == "relocalize":
+            a = t_start + el
+            b = next((t for t, kv in status_in if t > a and kv.get("status") not in ("queued", None)), t_end)
+            requested.append((a, b))
+    share, n = _tracking_share(diags, t_track, []) if t_track is not None else (math.nan, 0)
+    share_x, _ = _tracking_share(diags, t_track, requested) if t_track is not None else (math.nan, 0)
+    t_pose0 = poses[0][0] if poses else None
+    states = [d.get("state") for t, d in diags if t_track is not None and t >= t_track]
+    lost_times = sum(1 for a, b in zip(states, states[1:]) if a == "tracking" and b != "tracking")
+    errs = [pose_errors(T, gt) for _, s, T in poses if (gt := feed.truth_base(s)) is not None]
+    e_m = np.array([float(e[0]) for e in errs])
+    e_d = np.array([float(e[1]) for e in errs])
+    refined = [o for o in outcomes if o.get("preset")]
+    failures = []
+    for o in outcomes:
+        if o.get("status") != "failed":
+            continue
+        e = _cam_error(o, feed, pose_errors)
+        failures.append({"stamp": round(o["stamp_ns"] * 1e-9, 3),
+                         "loop": feed.loop_of(int(o["stamp_ns"])) if feed.loop_of else None,
+                         "state_after": o.get("state"), "preset": o.get("preset"), "prior": o.get("prior_source"),
+                         "reason": o.get("reason"), "score": o.get("score"), "seconds": round(o.get("seconds", 0.0), 2),
+                         "true_error_m": None if e is None else round(e[0], 4),
+                         "true_error_deg": None if e is None else round(e[1], 3),
+                         "good_frame_refused": None if e is None else bool(e[0] < GOOD_M and e[1] < GOOD_DEG)})
+    by_status: dict[str, int] = {}
+    for o in outcomes:
+        by_status[o.get("status", "?")] = by_status.get(o.get("status", "?"), 0) + 1
+    span = (t_end - t_pose0) if t_pose0 is not None else math.nan
+    return {
+        "first_pose_after_s": (t_pose0 - t_start) if t_pose0 is not None else None,
+        "first_tracking_after_s": (t_track - t_start) if t_track is not None else None,
+        "tracking_share_after_first_relocalization": share,
+        "tracking_share_without_requested_relocalizations": share_x,
+        "diagnostics_samples_counted": n,
+        "tracking_lost_or_left": lost_times,
+        "poses_per_s_after_first_pose": (len(poses) / span) if poses and span > 0 else 0.0,
+        "refinements_per_s": len(refined) / (t_end - t_start) if t_end > t_start else math.nan,
+        "frame_outcomes": by_status,
+        "pose_true_error_median_m": float(np.median(e_m)) if len(e_m) else math.nan,
+        "pose_true_error_median_deg": float(np.median(e_d)) if len(e_d) else math.nan,
+        "pose_true_error_p95_m": float(np.percentile(e_m, 95)) if len(e_m) else math.nan,
+        "pose_true_error_max_m": float(np.max(e_m)) if len(e_m) else math.nan,
+        "pose_true_error_max_deg": float(np.max(e_d)) if len(e_d) else math.nan,
+        "poses_over_0.25m_or_5deg": int(np.sum((e_m > 0.25) | (e_d > 5.0))) if len(e_m) else 0,
+        "failures": failures,
+        "failures_n": len(failures),
+        "failures_of_good_frames": sum(1 for f in failures if f["good_frame_refused"]),
+        "failures_without_a_pose": sum(1 for f in failures if f["good_frame_refused"] is None),
+    }
+
+
+def _print_checks(s: dict) -> None:
+    """The failures, one a line, and issue 40's targets against this run."""
+    print(f"failures ({s['failures_n']}; true error of the refined pose the node refused):")
+    for f in s["failures"]:
+        e = "no pose" if f["true_error_m"] is None else f"{100 * f['true_error_m']:.1f} cm / {f['true_error_deg']:.2f} deg"
+        good = "  <- a GOOD frame refused" if f["good_frame_refused"] else ""
+        loop = f" loop {f['loop']}" if f["loop"] is not None else ""
+        print(f"  {f['stamp']:.3f}{loop} {f['preset']} -> {f['state_after']}: true error {e}{good}; {f['reason']}")
+    rss = s.get("rss_median_growth_after_minute_1_pct", math.nan)
+    ok = lambda c: "ok " if c else "NOT"  # noqa: E731
+    share = s["tracking_share_after_first_relocalization"]
+    print("targets (issue 40):")
+    print(f"  [{ok(share >= 0.95)}] tracking {100 * share:.1f} % of the time after the first relocalization "
+          f"({100 * s['tracking_share_without_requested_relocalizations']:.1f} % without the soak's own "
+          f"~/relocalize requests; target >= 95 %)")
+    print(f"  [{ok(s['poses_per_s_after_first_pose'] >= 1.0)}] {s['poses_per_s_after_first_pose']:.2f} poses/s "
+          f"published ({s['refinements_per_s']:.2f} refinements/s over the run; target >= 1)")
+    print(f"  [{ok(s['failures_of_good_frames'] == 0)}] {s['failures_of_good_frames']} of {s['failures_n']} failures "
+          f"refused a pose within {100 * GOOD_M:.0f} cm / {GOOD_DEG:g} deg of the truth (target 0)")
+    print(f"  [{ok(math.isfinite(rss) and rss < 5.0)}] RSS growth after the first minute {rss:.1f} % "
+          f"(medians over the minute; at the marks {s['rss_growth_after_minute_1_pct']:.1f} %; target < 5 %)")
+    srv = s["service_answer_max_s"]
+    print(f"  [{ok(srv < 1.0)}] services answered in {1e3 * s['service_answer_median_s']:.0f} ms median, "
+          f"{1e3 * srv:.0f} ms max (target < 1 s)")
+    print(f"  node crashed: {s['node_crashed']}, exit code {s['node_exit_code']}, traceback in log: "
+          f"{s['traceback_in_log']}")
+
+
+def _plot(rows, service_times, path: Path, diags, poses, outcomes, t_start, feed, pose_errors) -> None:
     if not rows:
         return
     import matplotlib
@@ -444,7 +692,7 @@ def _plot(rows, service_times, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     m = [r["minute"] for r in rows]
-    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    fig, ax = plt.subplots(4, 1, figsize=(8, 10.5), sharex=True)
     ax[0].plot(m, [r["rss_mb"] for r in rows], "o-", label="at the minute")
     ax[0].plot(m, [r["rss_median_mb"] for r in rows], "s-", label="median over the minute")
     ax[0].plot(m, [r["rss_after_refinement_mb"] for r in rows], "^-", label="after the last refinement (node)")
@@ -461,8 +709,33 @@ def _plot(rows, service_times, path: Path) -> None:
         if pts:
             ax[2].plot(*zip(*pts), ".", label=name)
     ax[2].set_ylabel("service answer (ms)")
-    ax[2].set_xlabel("minute")
     ax[2].legend(fontsize=8)
+    # true error of the published poses and of the refused ones; the tracking state below
+    pts = [((r - t_start) / 60.0, 100 * float(pose_errors(T, gt)[0])) for r, s, T in poses
+           if (gt := feed.truth_base(s)) is not None]
+    if pts:
+        ax[3].semilogy(*zip(*pts), ".", ms=3, label="published pose")
+    t_of = {s: r for r, s, _ in poses}
+    fails = []
+    for o in outcomes:
+        if o.get("status") == "failed":
+            e = _cam_error(o, feed, pose_errors)
+            # a failed frame has no pose message: place it at the next pose's arrival
+            t = next((r for r, s, _ in poses if s >= o["stamp_ns"]), None) or t_of.get(o["stamp_ns"])
+            if e is not None and t is not None:
+                fails.append(((t - t_start) / 60.0, max(100 * e[0], 0.1)))
+    if fails:
+        ax[3].semilogy(*zip(*fails), "rx", label="failed frame (refined, refused)")
+    ax[3].axhline(100 * GOOD_M, color="g", lw=0.8, ls="--", label=f"{100 * GOOD_M:.0f} cm")
+    trk = [((t - t_start) / 60.0, d.get("state") == "tracking") for t, d in diags if t >= t_start]
+    if trk:
+        tt, on = zip(*trk)
+        ax[3].fill_between(tt, 0.1, 1e3, where=[not v for v in on], color="0.85", step="post",
+                           label="not tracking (/diagnostics)")
+    ax[3].set_ylim(0.1, 1e3)
+    ax[3].set_ylabel("true error (cm)")
+    ax[3].set_xlabel("minute")
+    ax[3].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -470,12 +743,24 @@ def _plot(rows, service_times, path: Path) -> None:
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--mode", choices=("street", "bag"), default="street",
+                    help="street: the fused street and shifted renders; bag: mcloc play --loop of a real bag")
     ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--image-hz", type=float, default=30.0)
-    ap.add_argument("--odom-hz", type=float, default=100.0)
-    ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--speed", type=float, default=0.5, help="walking speed (m/s)")
+    ap.add_argument("--image-hz", type=float, default=30.0, help="street: image rate")
+    ap.add_argument("--odom-hz", type=float, default=100.0, help="street: odometry rate")
+    ap.add_argument("--width", type=int, default=320, help="street: image width")
+    ap.add_argument("--height", type=int, default=240, help="street: image height")
+    ap.add_argument("--speed", type=float, default=0.5, help="street: walking speed (m/s)")
+    ap.add_argument("--shift", type=float, default=1.0, help="street: domain_shift strength of the camera images")
+    ap.add_argument("--bag", type=Path, default=None,
+                    help="bag: the bag to loop (default: the SUN3D one, made under --work); needs --mesh")
+    ap.add_argument("--mesh", type=Path, default=None, help="bag: the map (default: SUN3D, fused under --work)")
+    ap.add_argument("--rate", type=float, default=1.0, help="bag: playback rate")
+    ap.add_argument("--work", type=Path, default=ROOT / "runs" / "soak_work",
+                    help="where the fused street and the SUN3D mesh and bag are made (kept for the next run)")
+    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data", help="the RGB-D sequences")
+    ap.add_argument("--relocalize-every", type=float, default=180.0, help="call ~/relocalize every S s (0: never)")
+    ap.add_argument("--domain-id", type=int, default=DOMAIN_ID, help="ROS_DOMAIN_ID of the node and the soak")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "soak")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                     help="a node parameter, e.g. tracking.beams=1 (YAML value)")
@@ -486,5 +771,7 @@ if __name__ == "__main__":
     for kv in a.overrides:
         k, _, v = kv.partition("=")
         ov[k] = _yaml.safe_load(v)
-    s = main(a.minutes, a.image_hz, a.odom_hz, a.width, a.height, a.out, a.speed, ov)
+    s = main(a.minutes, a.image_hz, a.odom_hz, a.width, a.height, a.out, a.speed, ov, mode=a.mode,
+             domain_id=a.domain_id, work=a.work, data=a.data, bag=a.bag, mesh=a.mesh, rate=a.rate,
+             relocalize_every_s=a.relocalize_every, shift_strength=a.shift)
     sys.exit(0 if not s["node_crashed"] and s["node_exit_code"] == 0 else 1)
