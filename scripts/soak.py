@@ -521,6 +521,12 @@ def _growth_pct(y: list[float]) -> float:
     return 100.0 * (v[-1] - v[0]) / v[0] if len(v) > 1 else math.nan
 
 
+def _nan_stat(f, v) -> float:
+    """``f`` (np.nanmedian, np.nanmax) of the finite values of ``v``; NaN if none (no warning)."""
+    v = [x for x in v if math.isfinite(x)]
+    return float(f(v)) if v else math.nan
+
+
 def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> dict:
     rss = [r["rss_mb"] for r in rows]
     peak = [r["rss_max_mb"] for r in rows]
@@ -556,9 +562,9 @@ def _summary(rows, service_times, status_in, crashed, rc, traceback, diags) -> d
         "images_sent": sum(r["images_sent"] for r in rows),
         "poses": sum(r["poses"] for r in rows),
         "node_last": diags[-1] if diags else {},
-        "latency_median_s": float(np.nanmedian([r["latency_median_s"] for r in rows])) if rows else math.nan,
-        "latency_max_s": float(np.nanmax([r["latency_max_s"] for r in rows])) if rows else math.nan,
-        "staleness_max_s": float(np.nanmax([r["staleness_max_s"] for r in rows])) if rows else math.nan,
+        "latency_median_s": _nan_stat(np.nanmedian, [r["latency_median_s"] for r in rows]),
+        "latency_max_s": _nan_stat(np.nanmax, [r["latency_max_s"] for r in rows]),
+        "staleness_max_s": _nan_stat(np.nanmax, [r["staleness_max_s"] for r in rows]),
     }
 
 

@@ -8,7 +8,10 @@ original textured street through the camera-like ``domain_shift`` of the fused s
 each query of a fused scene has). The camera walks the stretch the mapping run covered: 1.5 m
 up at y = +1.5 m (the mapping run's first pass), looking left towards the facades 60 +- 15 deg
 off the walking direction (the mapping run looked 5-85 deg off it), forwards along x over
-``length_m`` and back in reverse, as a robot re-driving part of its mapped route.
+``length_m`` and back in reverse, as a robot re-driving part of its mapped route. The stretch,
+x in -8..-2 m, was chosen among the mapped ones for views of the facades (median depth 6 m; 14 %
+of the view nearer than 3 m, e.g. a parked car) over a map with 10 % of the true surface empty
+(x in -3..3 m: 4.4 m, 37 % near, 6 % empty; x in 2..8 m: 30-40 % empty).
 
 Real bag (``sun3d_inputs``, ``BagTruth``): the SUN3D study-room mesh and a bag of its held-out
 frames with odometry, made by ``mcloc mesh-from-rgbd`` and ``mcloc make-queries --bag`` as in
@@ -33,6 +36,7 @@ EYE_HEIGHT_M = 1.5
 LOOK_LEFT_DEG = 60.0  # camera yaw off the walking direction (towards the +y facades)
 SWEEP_DEG = 15.0      # ... +- this, over one leg
 PITCH_DEG = 5.0       # camera pitch (up), as the mapping run (0-10 deg)
+WALK_CENTRE_X_M = -5.0  # the walk's middle: facades 6 m away (median depth), 10 % of their surface unmapped
 
 
 @dataclass
@@ -65,7 +69,7 @@ def street_fused(work: Path, seed: int = 0) -> Path:
     return out
 
 
-def walk_poses(n_leg: int, length_m: float, x0_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def walk_poses(n_leg: int, length_m: float, x0_m: float = WALK_CENTRE_X_M) -> tuple[np.ndarray, np.ndarray]:
     """(2 n_leg, 4, 4) world_from_base and the (4, 4) base_from_cam of the walk: the base
     level at z = 0 on y = ROAD_Y_M, heading +x (yawing +- SWEEP_DEG), from ``x0_m - length/2``
     to ``x0_m + length/2`` and back in reverse; the camera EYE_HEIGHT_M up, LOOK_LEFT_DEG left,
