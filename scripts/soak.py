@@ -21,8 +21,10 @@ one of two modes (inputs: ``scripts/soak_scene.py``):
   clock that jumps back (which resets the track: reset_on_time_jump); this process sends the
   bag's own prior (0.1 m / 5 deg off) for the next image every 2 s until the first pose.
 
-While it runs, ``get_parameters`` and the lifecycle ``get_state`` every 5 s, ``~/relocalize``
-every ``--relocalize-every`` s (180). Every minute it prints the node's RSS (from /proc, at the
+With ``--after-first-pose`` the minutes start at the node's first pose (its first
+relocalization can take minutes on a loaded CPU): the minute marks, the RSS baseline and the
+services then count from there. While it runs, ``get_parameters`` and the lifecycle
+``get_state`` every 5 s, ``~/relocalize`` every ``--relocalize-every`` s (180). Every minute it prints the node's RSS (from /proc, at the
 minute mark, and its min / median / max over the minute, sampled every second; and the node's
 own RSS right after its last refinement, from /diagnostics), images sent / received / processed /
 published / dropped, the pose latency (image published -> its pose received, wall clock), the
@@ -88,7 +90,8 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
          out: Path = ROOT / "runs" / "soak", speed_mps: float = 0.5, overrides: dict | None = None,
          mode: str = "street", domain_id: int = DOMAIN_ID, work: Path = ROOT / "runs" / "soak_work",
          data: Path = ROOT.parent / "shared" / "data", bag: Path | None = None, mesh: Path | None = None,
-         rate: float = 1.0, relocalize_every_s: float = 180.0, shift_strength: float = 1.0) -> dict:
+         rate: float = 1.0, relocalize_every_s: float = 180.0, shift_strength: float = 1.0,
+         after_first_pose: bool = False, after_first_pose_max_s: float = 900.0) -> dict:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import MultiThreadedExecutor
@@ -208,18 +211,21 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
         raise SystemExit(f"the node did not become active in 300 s (state: {label}); see {out / 'node.log'}")
     t_start[0] = time.monotonic()
     feed.start()
+    waited = _wait_first_pose(proc, no_pose, diags, lock, after_first_pose_max_s, t_start[0]) if after_first_pose else 0.0
+    t_clock0 = time.monotonic()  # the soak's minutes count from here
     service_times: list[tuple[float, str, float]] = []
     minutes_rows: list[dict] = []
     total_s = minutes * 60.0
     every = float(relocalize_every_s) if relocalize_every_s and relocalize_every_s > 0 else math.inf
     next_srv, next_reloc, next_min, next_rss = 5.0, every, 60.0, 1.0
     rss_window: list[float] = []
-    last_counts = {"sent": 0, "poses": 0}
+    with lock:
+        last_counts = {"sent": len(sent), "poses": 0}
     bar = tqdm(total=int(total_s), unit="s", desc="soak", disable=not sys.stderr.isatty())
     t_bar = 0
     crashed = False
     while True:
-        el = time.monotonic() - t_start[0]
+        el = time.monotonic() - t_clock0
         if proc.poll() is not None:
             crashed = True
             break
@@ -281,11 +287,13 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
         got = list(poses)
     summary = _summary(minutes_rows, service_times, status_in, crashed, rc, "Traceback" in text,
                        [d for _, d in diags])
-    summary = {"mode": mode, "inputs": feed.describe, **summary,
-               **_localization(diags, got, outcomes, status_in, service_times, t_start[0], t_end, feed, pose_errors)}
+    summary = {"mode": mode, "inputs": feed.describe, "minutes_started_after_first_pose": bool(after_first_pose),
+               "waited_for_the_first_pose_s": waited, **summary,
+               **_localization(diags, got, outcomes, status_in, service_times, t_start[0], t_clock0, t_end, feed,
+                               pose_errors)}
     (out / "soak.json").write_text(json.dumps({"minutes": minutes_rows, "summary": summary,
                                                "service_times": service_times}, indent=1))
-    _plot(minutes_rows, service_times, out / "soak.png", diags, got, outcomes, t_start[0], feed, pose_errors)
+    _plot(minutes_rows, service_times, out / "soak.png", diags, got, outcomes, t_clock0, feed, pose_errors)
     print(json.dumps({k: v for k, v in summary.items() if k != "failures"}, indent=1))
     _print_checks(summary)
     print(f"wrote {out / 'soak.json'}, {out / 'soak.png'}, {out / 'outcomes.jsonl'}, {out / 'node.log'}")
@@ -301,6 +309,20 @@ def _params_yaml(params: dict) -> str:
 
     Dumper.add_representer(str, lambda d, v: d.represent_scalar("tag:yaml.org,2002:str", v, style='"'))
     return yaml.dump({"/**/mcloc_node": {"ros__parameters": params}}, Dumper=Dumper)
+
+
+def _wait_first_pose(proc, no_pose, diags, lock, max_s: float, t0: float) -> float:
+    """Wait (at most ``max_s``) until the node published its first pose; returns the seconds waited."""
+    next_note = 30.0
+    while no_pose() and proc.poll() is None and time.monotonic() - t0 < max_s:
+        el = time.monotonic() - t0
+        if el >= next_note:
+            next_note += 30.0
+            with lock:
+                st = diags[-1][1].get("state", "?") if diags else "?"
+            print(f"waiting for the first pose: {el:.0f} s (node: {st})", flush=True)
+        time.sleep(0.2)
+    return time.monotonic() - t0
 
 
 # --------------------------------------------------------------------------- the two feeds
@@ -603,14 +625,16 @@ def _tracking_share(diags, since: float, exclude: list[tuple[float, float]]) -> 
     return (k / n if n else math.nan), n
 
 
-def _localization(diags, poses, outcomes, status_in, service_times, t_start, t_end, feed, pose_errors) -> dict:
-    """Issue 40's figures: time tracking, poses per second, each failure with its true error."""
+def _localization(diags, poses, outcomes, status_in, service_times, t_start, t_clock0, t_end, feed,
+                  pose_errors) -> dict:
+    """Issue 40's figures: time tracking, poses per second, each failure with its true error.
+    t_start: the inputs started; t_clock0: the soak's minutes started (service times count from it)."""
     t_track = next((t for t, d in diags if d.get("state") == "tracking"), None)
     # windows of the relocalizations this soak requested: from the call to its outcome
     requested = []
     for el, name, dt in service_times:
         if name == "relocalize":
-            a = t_start + el
+            a = t_clock0 + el
             b = next((t for t, kv in status_in if t > a and kv.get("status") not in ("queued", None)), t_end)
             requested.append((a, b))
     share, n = _tracking_share(diags, t_track, []) if t_track is not None else (math.nan, 0)
@@ -647,6 +671,10 @@ def _localization(diags, poses, outcomes, status_in, service_times, t_start, t_e
         "tracking_lost_or_left": lost_times,
         "poses_per_s_after_first_pose": (len(poses) / span) if poses and span > 0 else 0.0,
         "refinements_per_s": len(refined) / (t_end - t_start) if t_end > t_start else math.nan,
+        # what bounds the pose rate with update_min_d 0: one refinement at a time
+        "tracking_refinement_median_s": _nan_stat(np.median, [o.get("seconds", math.nan) for o in refined
+                                                              if o.get("preset") == "tracking"]),
+        "standalone_refinements_s": [round(o.get("seconds", 0.0), 1) for o in refined if o.get("preset") == "standalone"],
         "frame_outcomes": by_status,
         "pose_true_error_median_m": float(np.median(e_m)) if len(e_m) else math.nan,
         "pose_true_error_median_deg": float(np.median(e_d)) if len(e_d) else math.nan,
@@ -672,12 +700,17 @@ def _print_checks(s: dict) -> None:
     rss = s.get("rss_median_growth_after_minute_1_pct", math.nan)
     ok = lambda c: "ok " if c else "NOT"  # noqa: E731
     share = s["tracking_share_after_first_relocalization"]
+    first = s["first_pose_after_s"]
+    print(f"first pose {'never' if first is None else f'{first:.0f} s'} after the inputs started (the first "
+          f"relocalization); {s['frame_outcomes']}")
     print("targets (issue 40):")
     print(f"  [{ok(share >= 0.95)}] tracking {100 * share:.1f} % of the time after the first relocalization "
           f"({100 * s['tracking_share_without_requested_relocalizations']:.1f} % without the soak's own "
           f"~/relocalize requests; target >= 95 %)")
     print(f"  [{ok(s['poses_per_s_after_first_pose'] >= 1.0)}] {s['poses_per_s_after_first_pose']:.2f} poses/s "
-          f"published ({s['refinements_per_s']:.2f} refinements/s over the run; target >= 1)")
+          f"published after the first pose ({s['refinements_per_s']:.2f} refinements/s over the run; a tracking "
+          f"refinement takes {s['tracking_refinement_median_s']:.2f} s median, standalone ones "
+          f"{s['standalone_refinements_s']} s; target >= 1)")
     print(f"  [{ok(s['failures_of_good_frames'] == 0)}] {s['failures_of_good_frames']} of {s['failures_n']} failures "
           f"refused a pose within {100 * GOOD_M:.0f} cm / {GOOD_DEG:g} deg of the truth (target 0)")
     print(f"  [{ok(math.isfinite(rss) and rss < 5.0)}] RSS growth after the first minute {rss:.1f} % "
@@ -766,6 +799,9 @@ if __name__ == "__main__":
                     help="where the fused street and the SUN3D mesh and bag are made (kept for the next run)")
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data", help="the RGB-D sequences")
     ap.add_argument("--relocalize-every", type=float, default=180.0, help="call ~/relocalize every S s (0: never)")
+    ap.add_argument("--after-first-pose", action="store_true",
+                    help="the minutes (and their marks, the RSS baseline) start at the node's first pose, after its "
+                         "first relocalization (waited for at most 15 minutes; the wait is reported)")
     ap.add_argument("--domain-id", type=int, default=DOMAIN_ID, help="ROS_DOMAIN_ID of the node and the soak")
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "soak")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
@@ -779,5 +815,5 @@ if __name__ == "__main__":
         ov[k] = _yaml.safe_load(v)
     s = main(a.minutes, a.image_hz, a.odom_hz, a.width, a.height, a.out, a.speed, ov, mode=a.mode,
              domain_id=a.domain_id, work=a.work, data=a.data, bag=a.bag, mesh=a.mesh, rate=a.rate,
-             relocalize_every_s=a.relocalize_every, shift_strength=a.shift)
+             relocalize_every_s=a.relocalize_every, shift_strength=a.shift, after_first_pose=a.after_first_pose)
     sys.exit(0 if not s["node_crashed"] and s["node_exit_code"] == 0 else 1)
