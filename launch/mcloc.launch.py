@@ -12,19 +12,29 @@ Arguments:
                   manager (e.g. nav2_lifecycle_manager with 'mcloc_node' in node_names) does it
     use_respawn   restart the node if it exits (respawn_delay 2 s), as in nav2_bringup
     log_level     rcutils log level of the node (debug, info, warn, error, fatal)
+
+Middleware: when neither FASTDDS_DEFAULT_PROFILES_FILE nor FASTRTPS_DEFAULT_PROFILES_FILE is
+set, the node gets share/mcloc_ros/config/fastdds.xml (a 16 MB shared-memory segment: FastDDS's
+default 512 kB loses almost every image of 640x480 rgb8 or larger). The camera's publisher needs
+the same profile (export it before launching the camera driver).
 """
 import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
+from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
 
 def generate_launch_description() -> LaunchDescription:
-    default_params = os.path.join(get_package_share_directory("mcloc_ros"), "config", "mcloc.yaml")
+    share = get_package_share_directory("mcloc_ros")
+    default_params = os.path.join(share, "config", "mcloc.yaml")
+    middleware = []  # the package's FastDDS profile, unless the user has chosen one
+    if not (os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")):
+        middleware.append(SetEnvironmentVariable("FASTDDS_DEFAULT_PROFILES_FILE",
+                                                 os.path.join(share, "config", "fastdds.xml")))
     params_file = LaunchConfiguration("params_file")
     namespace = LaunchConfiguration("namespace")
     use_sim_time = LaunchConfiguration("use_sim_time")
@@ -32,6 +42,7 @@ def generate_launch_description() -> LaunchDescription:
     use_respawn = LaunchConfiguration("use_respawn")
     log_level = LaunchConfiguration("log_level")
     return LaunchDescription([
+        *middleware,
         DeclareLaunchArgument("params_file", default_value=default_params,
                               description="parameters YAML of mcloc_node"),
         DeclareLaunchArgument("namespace", default_value="", description="namespace of the node and its topics"),

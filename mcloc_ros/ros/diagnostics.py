@@ -17,9 +17,11 @@ from ..tracker import Tracker, TrackerState
 from . import conversions as cv
 from .worker import Worker
 
-__all__ = ["INPUTS", "NodeView", "Rate", "diagnostics_status", "publish_diagnostics"]
+__all__ = ["INPUTS", "ImageArrival", "NodeView", "Rate", "diagnostics_status", "image_arrival", "publish_diagnostics"]
 
 INPUTS = ("image", "camera_info", "prior_pose", "odom")   # the input topics whose rates are reported
+ARRIVAL_WARN_SHARE = 0.5   # images / camera_info over the window below which /diagnostics warns
+ARRIVAL_MIN_INFOS = 5      # camera_info messages in the window needed to judge the arrival
 
 
 class Rate:
@@ -34,10 +36,15 @@ class Rate:
         self._t.append(time.monotonic())
         self.count += 1
 
-    def hz(self) -> float:
+    def recent(self) -> int:
+        """Messages received in the last ``window_s`` seconds."""
         now = time.monotonic()
         while self._t and now - self._t[0] > self.window_s:
             self._t.popleft()
+        return len(self._t)
+
+    def hz(self) -> float:
+        self.recent()
         if len(self._t) < 2:
             return 0.0
         return (len(self._t) - 1) / max(1e-9, self._t[-1] - self._t[0])
@@ -61,9 +68,48 @@ class NodeView:
     saved_pose_note: str
 
 
+@dataclass(frozen=True)
+class ImageArrival:
+    """Images against camera_info over the last window: a camera driver publishes one
+    camera_info (a few hundred bytes, which always arrives) with every image, so their ratio is
+    the share of the camera's images that reached the node."""
+
+    images: int          # images received in the window
+    infos: int           # camera_info messages received in the window
+    window_s: float
+
+    @property
+    def share(self) -> float | None:
+        """images / camera_info, None without enough camera_info to judge."""
+        return None if self.infos < ARRIVAL_MIN_INFOS else self.images / self.infos
+
+    @property
+    def low(self) -> bool:
+        return self.share is not None and self.share < ARRIVAL_WARN_SHARE
+
+    def text(self) -> str:
+        if self.share is None:
+            return f"not judged: {self.infos} camera_info in the last {self.window_s:g} s"
+        return (f"{100 * self.share:.0f} % ({self.images / self.window_s:.1f} images/s, "
+                f"{self.infos / self.window_s:.1f} camera_info/s, last {self.window_s:g} s)")
+
+    def warning(self) -> str:
+        return (f"images arrive at {self.images / self.window_s:.1f} Hz, camera_info at "
+                f"{self.infos / self.window_s:.1f} Hz: images are lost on the way (large raw images need the "
+                f"FastDDS profile config/fastdds.xml in FASTDDS_DEFAULT_PROFILES_FILE of both ends, or "
+                f"image_transport: compressed), or the image topic / image_transport is not the camera's")
+
+
+def image_arrival(rates: Mapping[str, Rate]) -> ImageArrival:
+    """The share of the camera's images received (see :class:`ImageArrival`)."""
+    img, info = rates["image"], rates["camera_info"]
+    return ImageArrival(img.recent(), info.recent(), info.window_s)
+
+
 def _level_message(v: NodeView, tr: Tracker | None, w: Worker) -> tuple[Any, str]:
     """The status's level and message: the first that applies of config errors, a dead
-    worker, the last frame's failure, a map error, inactive, lost, a bad camera_info."""
+    worker, the last frame's failure, a map error, images arriving at under half the camera_info
+    rate, inactive, lost, a bad camera_info."""
     o = w.last_outcome
     if v.config_errors:
         return DiagnosticStatus.ERROR, "; ".join(v.config_errors)
@@ -74,6 +120,8 @@ def _level_message(v: NodeView, tr: Tracker | None, w: Worker) -> tuple[Any, str
         return level, f"{o.state.value}: {o.reason}"
     if w.map_error:
         return DiagnosticStatus.ERROR, w.map_error
+    if (arrival := image_arrival(v.rates)).low:
+        return DiagnosticStatus.WARN, arrival.warning()
     if not v.active:
         return DiagnosticStatus.OK, f"{v.lifecycle_state}: not processing frames"
     if tr is not None and tr.state == TrackerState.LOST:
@@ -98,6 +146,8 @@ def _node_values(v: NodeView, tr: Tracker | None, w: Worker) -> list[tuple[str, 
         ("prior_pose rate (Hz)", v.rates["prior_pose"].hz()),
         ("odom rate (Hz)", v.rates["odom"].hz()),
         ("frames received", v.rates["image"].count),
+        ("camera_info received", v.rates["camera_info"].count),
+        ("image arrival", image_arrival(v.rates).text()),
         ("frames ignored while inactive", v.ignored_inactive),
         ("frames dropped", w.dropped),
         ("latency (s)", w.last_latency_s),  # image arrival -> pose published, wall clock

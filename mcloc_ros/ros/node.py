@@ -6,8 +6,8 @@ transition with a message naming it) and loads mesh, renderer and network in the
 thread; frames are processed only while active; cleanup frees them; shutdown exits.
 
 Topics (relative, so that namespaces and remaps apply):
-    in   image (sensor_msgs/Image) or image/compressed (CompressedImage), sensor-data QoS;
-         camera_info (sensor-data QoS, latest kept); prior_pose (PoseWithCovarianceStamped,
+    in   image (sensor_msgs/Image) or image/compressed (CompressedImage), best effort, keep last 1;
+         camera_info (best effort, keep last 5, the latest used); prior_pose (PoseWithCovarianceStamped,
          best effort: matches reliable and best-effort publishers); initialpose (reliable,
          as AMCL / rviz); odom (nav_msgs/Odometry, best effort)
     out  ~/pose (PoseWithCovarianceStamped of base_frame_id in global_frame_id, reliable +
@@ -77,8 +77,15 @@ __all__ = ["MclocNode", "main", "NODE_NAME"]
 
 NODE_NAME = prm.NODE_NAME
 TF_PERIOD_S = 0.1          # map->odom is re-sent at this period with the newest image stamp
+# Images: best effort (matches a camera driver's best-effort sensor-data publisher and a reliable one alike; a
+# reliable subscription would not match the former), keep last 1 (only the newest frame is wanted: the worker
+# takes the newest, and a deeper queue would hold stale images of up to MBs each).
 SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                         durability=DurabilityPolicy.VOLATILE)
+# camera_info: a few kept, so that one arriving right behind its image is not overwritten before it is
+# taken (at depth 1, 6 of 150 were lost at 30 Hz beside 1280x720 images; none at depth 5).
+CAMERA_INFO_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
 
 
 class MclocNode(LifecycleNodeMixin, Node):
@@ -360,7 +367,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         else:
             self._entities.append(sub(Image, "image", self._on_image, SENSOR_QOS, callback_group=inputs))
         self._entities += [
-            sub(CameraInfo, "camera_info", self._on_camera_info, SENSOR_QOS, callback_group=inputs),
+            sub(CameraInfo, "camera_info", self._on_camera_info, CAMERA_INFO_QOS, callback_group=inputs),
             sub(PoseWithCovarianceStamped, "prior_pose", self._on_prior, best_effort, callback_group=inputs),
             sub(PoseWithCovarianceStamped, "initialpose", self._on_initialpose, reliable, callback_group=inputs),
             sub(Odometry, "odom", self._on_odom, odom_qos, callback_group=inputs),
