@@ -132,7 +132,7 @@ def _photo(w: int, h: int, index: int = 0) -> np.ndarray:
     import cv2
 
     data = ROOT.parent / "shared" / "data" / "tum_fr3_teddy" / "rgb"
-    files = sorted(data.glob("*.png")) if data.is_dir() else []
+    files = sorted([*data.glob("*.png"), *data.glob("*.jpg")]) if data.is_dir() else []
     if not files:
         return np.random.default_rng(index).integers(0, 256, (h, w, 3), dtype=np.uint8)
     bgr = cv2.imread(str(files[(index * 7) % len(files)]), cv2.IMREAD_COLOR)

@@ -14,7 +14,7 @@ Arguments:
     log_level     rcutils log level of the node (debug, info, warn, error, fatal)
 
 Middleware: when neither FASTDDS_DEFAULT_PROFILES_FILE nor FASTRTPS_DEFAULT_PROFILES_FILE is
-set, the node gets share/mcloc_ros/config/fastdds.xml (a 16 MB shared-memory segment: FastDDS's
+set, the node gets share/mcloc_ros/config/fastdds.xml (an 8 MB shared-memory segment: FastDDS's
 default 512 kB loses almost every image of 640x480 rgb8 or larger). The camera's publisher needs
 the same profile (export it before launching the camera driver).
 """

@@ -4,7 +4,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-57}
 export RMW_IMPLEMENTATION=${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}
 export PYTHONUNBUFFERED=1
-# FastDDS profile for images of real size (config/fastdds.xml: a 16 MB shared-memory segment,
+# FastDDS profile for images of real size (config/fastdds.xml: an 8 MB shared-memory segment,
 # 4 MB socket buffers; the default 512 kB segment loses almost every 640x480 rgb8 image), unless
 # the user has chosen one. Every process of the graph needs it, the camera's publisher first.
 if [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ]; then
