@@ -22,6 +22,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "mesh-from-rgbd": ("mcloc_ros.tools.mesh_from_rgbd", "fuse posed RGB-D frames into a vertex-coloured mesh (TSDF)"),
     "make-queries": ("mcloc_ros.tools.make_queries", "queries, ground truth and a bag from held-out RGB-D frames"),
     "bench": ("mcloc_ros.tools.bench", "accuracy, convergence, basin, ablation and cost report with plots"),
+    "make-index": ("mcloc_ros.tools.make_index", "views over a mesh's free space and their descriptors, for retrieval"),
 }
 
 
