@@ -347,54 +347,58 @@ def _street_feed(node, work, tmp, image_hz, odom_hz, width, height, speed_mps, s
         i = int(math.floor(x))
         return interpolate_pose(bases[i % period], bases[(i + 1) % period], x - i)
 
-    def stamp_at(t_wall: float) -> int:
-        return t0_ns + int(round((t_wall - t_start[0]) * 1e9))
+    info = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
+    info.k = cam.K.reshape(-1).astype(float)
+    info.d = [0.0] * 5
+    info.header.frame_id = "camera_optical_frame"
 
-    def odom_loop():
-        k = 0
+    def publish_odom(k: int) -> None:
+        t = k / odom_hz
+        s = t0_ns + int(round(t * 1e9))
+        drift = make_pose(np.eye(3), [0.002 * t, 0.0, 0.0])  # 2 mm/s of drift in odom
+        m = Odometry()
+        m.header.stamp = cv.ns_to_stamp(s)
+        m.header.frame_id, m.child_frame_id = "odom", "base_link"
+        m.pose.pose = cv.matrix_to_pose_msg(drift @ base_at(t))
+        pub_odom.publish(m)
+
+    def publish_image(k: int) -> None:
+        s = t0_ns + int(round(k / image_hz * 1e9))
+        info.header.stamp = cv.ns_to_stamp(s)
+        pub_info.publish(info)
+        msg = cv.rgb_to_image(rgb[k % period], s, "camera_optical_frame")
+        with lock:
+            sent[s] = time.monotonic()
+        pub_img.publish(msg)
+        # a prior to start from (0.18 m / 0 deg off the base), as a retrieval node would give;
+        # re-sent every 2 s until the first pose arrives (a run once lost its only prior to
+        # late discovery)
+        if k % int(2 * image_hz) == 2 and no_pose():
+            T = bases[k % period].copy()
+            T[:3, 3] += [0.15, -0.1, 0.0]
+            C = np.diag([0.3 ** 2, 0.3 ** 2, 0.05 ** 2] + [math.radians(5.0) ** 2] * 3)
+            pub_prior.publish(cv.pose_with_cov_to_msg(T, C, s, "map"))
+
+    def feed_loop():
+        """Odometry and images from one thread in stamp order, each at its time (back to back
+        when behind): the odometry of an image's stamp always goes out before the image, as a
+        robot's 100 Hz driver leads its camera (two threads starved of the GIL let odometry
+        fall behind the images)."""
+        ko = ki = 0
         while not stop.is_set():
-            t = t_start[0] + k / odom_hz
-            dt = t - time.monotonic()
+            to, ti = ko / odom_hz, ki / image_hz
+            t = min(to, ti)
+            dt = t_start[0] + t - time.monotonic()
             if dt > 0:
                 time.sleep(dt)
-            s = stamp_at(t)
-            drift = make_pose(np.eye(3), [0.002 * (t - t_start[0]), 0.0, 0.0])  # 2 mm/s of drift in odom
-            m = Odometry()
-            m.header.stamp = cv.ns_to_stamp(s)
-            m.header.frame_id, m.child_frame_id = "odom", "base_link"
-            m.pose.pose = cv.matrix_to_pose_msg(drift @ base_at(t - t_start[0]))
-            pub_odom.publish(m)
-            k += 1
+            if to <= ti:
+                publish_odom(ko)
+                ko += 1
+            else:
+                publish_image(ki)
+                ki += 1
 
-    def image_loop():
-        info = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
-        info.k = cam.K.reshape(-1).astype(float)
-        info.d = [0.0] * 5
-        info.header.frame_id = "camera_optical_frame"
-        k = 0
-        while not stop.is_set():
-            t = t_start[0] + k / image_hz
-            dt = t - time.monotonic()
-            if dt > 0:
-                time.sleep(dt)
-            s = stamp_at(t)
-            info.header.stamp = cv.ns_to_stamp(s)
-            pub_info.publish(info)
-            msg = cv.rgb_to_image(rgb[k % period], s, "camera_optical_frame")
-            with lock:
-                sent[s] = time.monotonic()
-            pub_img.publish(msg)
-            # a prior to start from (0.18 m / 0 deg off the base), as a retrieval node would
-            # give; re-sent every 2 s until the first pose arrives (a run once lost its only
-            # prior to late discovery)
-            if k % int(2 * image_hz) == 2 and no_pose():
-                T = bases[k % period].copy()
-                T[:3, 3] += [0.15, -0.1, 0.0]
-                C = np.diag([0.3 ** 2, 0.3 ** 2, 0.05 ** 2] + [math.radians(5.0) ** 2] * 3)
-                pub_prior.publish(cv.pose_with_cov_to_msg(T, C, s, "map"))
-            k += 1
-
-    threads = [threading.Thread(target=odom_loop, daemon=True), threading.Thread(target=image_loop, daemon=True)]
+    threads = [threading.Thread(target=feed_loop, daemon=True)]
 
     def start():
         for th in threads:
@@ -753,7 +757,7 @@ def _plot(rows, service_times, path: Path, diags, poses, outcomes, t_start, feed
     pts = [((r - t_start) / 60.0, 100 * float(pose_errors(T, gt)[0])) for r, s, T in poses
            if (gt := feed.truth_base(s)) is not None]
     if pts:
-        ax[3].semilogy(*zip(*pts), ".", ms=3, label="published pose")
+        ax[3].semilogy(*zip(*pts), ".", ms=5, label="published pose")
     t_of = {s: r for r, s, _ in poses}
     fails = []
     for o in outcomes:
