@@ -171,6 +171,8 @@ def idle_node(env, street_scene, tmp_path_factory):
                 proc.kill()
                 proc.wait(10)
         log.close()
+    assert proc.returncode == 0, f"node exit code {proc.returncode}:\n{log_path.read_text()[-3000:]}"
+    assert "Traceback" not in log_path.read_text(), log_path.read_text()[-3000:]
 
 
 def _counts(d: dict) -> tuple[int, int]:
