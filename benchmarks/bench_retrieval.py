@@ -30,8 +30,10 @@ SCENES = {
     "sun3d": ("/tmp/novel/sun3d_split/mesh.ply", "/tmp/novel/sun3d_split/q03/queries.json", "y"),
     "street": ("/tmp/vindex/street/mesh_colour.ply", "/tmp/vindex/street/queries.json", None),
     "room": ("/tmp/vindex/room/mesh_colour.ply", "/tmp/vindex/room/queries.json", None),
+    # the textured room the queries were rendered from (less the domain shift): the appearance gap
+    "room-tex": ("/tmp/vindex/room/mesh.glb", "/tmp/vindex/room/queries.json", None),
 }
-STEP_M = {"tum": 0.4, "sun3d": 0.4, "street": 1.0, "room": 0.4}
+STEP_M = {"tum": 0.4, "sun3d": 0.4, "street": 1.0, "room": 0.4, "room-tex": 0.4}
 
 
 def within(index_poses: np.ndarray, gt: np.ndarray, trans_m: float, rot_deg: float) -> np.ndarray:
@@ -45,7 +47,7 @@ def run_scene(name: str, mesh: str, queries: str, up: str | None, args, extracto
     cam = qs[0].camera
     up = up or qs[0].extra.get("up_axis") or mesh_up_axis(mesh)
     base = IndexSettings(up_axis=up, step_m=args.step_m or STEP_M[name], camera=cam.scaled(160, 120),
-                         height_step_m=args.height_step_m)
+                         height_step_m=args.height_step_m, min_coverage=args.min_coverage)
     images = [load_image(q.image) for q in qs]
     gts = [q.gt_world_from_cam for q in qs]
     rows = []
@@ -80,6 +82,7 @@ def main() -> int:
     p.add_argument("--scenes", default="tum,sun3d,street,room")
     p.add_argument("--step-m", type=float, default=None, help="grid step (default per scene: rooms 0.4, street 1.0)")
     p.add_argument("--height-step-m", type=float, default=0.6, help="grid step along up (m)")
+    p.add_argument("--min-coverage", type=float, default=0.5, help="least covered share of a view's image")
     p.add_argument("--trans-m", type=float, default=0.5)
     p.add_argument("--rot-deg", type=float, default=30.0)
     p.add_argument("--cache-dir", default=None, help="index cache (default: beside the LOD cache)")

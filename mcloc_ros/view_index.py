@@ -16,7 +16,8 @@ Descriptors (one backbone pass, several kept): ``gem-L`` is GeM (p = ``gem_p``) 
 of level L's L2-normalised features split into their positive and negative parts (2C values,
 as GeM needs non-negative input); ``mean-L`` the plain mean (C values); ``gem-L1+L2`` both
 levels' vectors, each L2-normalised, concatenated. Every descriptor is L2-normalised; ranking
-is by cosine (dot product).
+is by cosine (dot product). :meth:`ViewIndex.retrieve` ranks by ``gem-coarse`` by default
+(benchmarks/bench_retrieval.py; docs/DECISIONS.md, "The view index").
 
 The index is cached as ``.npz`` (poses, descriptors, coverage, settings) in :func:`default_index_dir`
 (``index/`` beside the renderer's level-of-detail cache), named by the SHA-256 of the mesh
@@ -370,6 +371,32 @@ class ViewIndex:
         order = np.argsort(-np.take_along_axis(sim, top, 1), axis=1)
         top = np.take_along_axis(top, order, 1)
         return top, np.take_along_axis(sim, top, 1)
+
+    def retrieve(self, image: np.ndarray, camera: Camera, extractor, k: int = 5, descriptor: str = "gem-coarse",
+                 min_separation_m: float = 1.0, min_separation_deg: float = 45.0, pool: int = 200) -> list[Hypothesis]:
+        """The ``k`` best views for a photo (H, W, 3) uint8 taken with ``camera``, made spatially
+        distinct: best first, a view is kept unless a kept one lies within ``min_separation_m``
+        of its centre and ``min_separation_deg`` of its rotation (looked for among the ``pool``
+        best). Fewer than ``k`` when the pool runs out."""
+        from .geometry import pose_errors
+
+        if not (isinstance(k, int) and k >= 1):
+            raise ViewIndexError(f"invalid k {k!r}: must be an int >= 1")
+        if not (min_separation_m >= 0 and min_separation_deg >= 0):
+            raise ViewIndexError(f"invalid separation {min_separation_m!r} m / {min_separation_deg!r} deg: "
+                                 "must be >= 0")
+        top, scores = self.rank(self.describe([image], camera, extractor, descriptor), descriptor, max(pool, k))
+        kept: list[Hypothesis] = []
+        for row, score in zip(top[0], scores[0]):
+            T = self.poses[row]
+            if kept:
+                t, r = pose_errors(np.stack([h.world_from_cam for h in kept]), np.broadcast_to(T, (len(kept), 4, 4)))
+                if np.any((t < min_separation_m) & (r < min_separation_deg)):
+                    continue
+            kept.append(Hypothesis(np.array(T, dtype=float), float(score), int(row)))
+            if len(kept) == k:
+                break
+        return kept
 
 
 def _render_views(front, extractor, poses: np.ndarray, s: IndexSettings) -> tuple[np.ndarray, np.ndarray, dict]:

@@ -174,3 +174,25 @@ def test_make_index_command_builds_then_loads(tmp_path: Path, capsys: pytest.Cap
     assert "built in" in first and "loaded in" in second and " views (" in second
     assert main(argv[:3] + ["--step-m", "0"]) == 2
     assert "step_m 0.0" in capsys.readouterr().out
+
+
+def test_retrieve_gives_distinct_hypotheses_best_first(room_index, room_mesh: Path, extractor) -> None:
+    from mcloc_ros.render import Renderer
+
+    index, _ = room_index
+    row = len(index) // 3
+    with Renderer(str(room_mesh)) as r:
+        photo = r.render(invert_pose(index.poses[row][None]), COARSE.view_camera).rgb[0]
+    hyps = index.retrieve(photo, COARSE.view_camera, extractor, k=4, descriptor="gem-mid", min_separation_m=1.5,
+                          min_separation_deg=60.0)
+    assert len(hyps) == 4 and [h.score for h in hyps] == sorted((h.score for h in hyps), reverse=True)
+    t, a = pose_errors(hyps[0].world_from_cam[None], index.poses[row][None])
+    assert t[0] <= 0.5 and a[0] <= 30.0
+    for i in range(4):
+        for j in range(i):
+            t, a = pose_errors(hyps[i].world_from_cam[None], hyps[j].world_from_cam[None])
+            assert t[0] >= 1.5 or a[0] >= 60.0
+    with pytest.raises(ViewIndexError, match="k 0"):
+        index.retrieve(photo, COARSE.view_camera, extractor, k=0, descriptor="gem-mid")
+    with pytest.raises(ViewIndexError, match="gem-coarse"):  # the default descriptor, not in this index
+        index.retrieve(photo, COARSE.view_camera, extractor)
