@@ -47,7 +47,7 @@ def run_scene(name: str, mesh: str, queries: str, up: str | None, args, extracto
     cam = qs[0].camera
     up = up or qs[0].extra.get("up_axis") or mesh_up_axis(mesh)
     base = IndexSettings(up_axis=up, step_m=args.step_m or STEP_M[name], camera=cam.scaled(160, 120),
-                         height_step_m=args.height_step_m, min_coverage=args.min_coverage)
+                         height_step_m=args.height_step_m, min_coverage=args.min_coverage, margin_m=args.margin_m)
     images = [load_image(q.image) for q in qs]
     gts = [q.gt_world_from_cam for q in qs]
     rows = []
@@ -83,6 +83,7 @@ def main() -> int:
     p.add_argument("--step-m", type=float, default=None, help="grid step (default per scene: rooms 0.4, street 1.0)")
     p.add_argument("--height-step-m", type=float, default=0.6, help="grid step along up (m)")
     p.add_argument("--min-coverage", type=float, default=0.5, help="least covered share of a view's image")
+    p.add_argument("--margin-m", type=float, default=1.0, help="grid beyond the mesh's bounds, across up (m)")
     p.add_argument("--trans-m", type=float, default=0.5)
     p.add_argument("--rot-deg", type=float, default=30.0)
     p.add_argument("--cache-dir", default=None, help="index cache (default: beside the LOD cache)")

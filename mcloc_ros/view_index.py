@@ -1,7 +1,8 @@
 """A view index of the map: rendered virtual cameras over the mesh's free space, a global
 descriptor each, for retrieving where a photo was taken from the mesh alone (issue 39, part 1).
 
-Views: positions on a grid over the mesh's bounds, ``step_m`` apart across the up axis and
+Views: positions on a grid over the mesh's bounds (``margin_m`` wider across the up axis: a camera
+may stand off the edge of a partial map), ``step_m`` apart across the up axis and
 ``height_step_m`` along it, in a height band above the floor (``band_m``; the floor is the
 1st area-weighted percentile of the surface's heights) or over the mesh's whole height
 (``band_m=None``); at each position ``n_yaw`` yaws times ``pitches_deg`` (no roll).
@@ -56,7 +57,8 @@ class IndexSettings:
 
     step_m: grid step across ``up_axis``; height_step_m: along it (None: ``step_m``);
     band_m: (low, high) heights above the floor where cameras stand, or None for the mesh's
-    whole height (from its lowest to its highest point, ``clearance_m`` inside);
+    whole height (from its lowest to its highest point, ``clearance_m`` inside); margin_m: the grid
+    reaches this far beyond the mesh's bounds across the up axis (a camera may stand off a partial map);
     clearance_m: least distance of a view's centre to any surface; max_back_share: most share of
     a position's cube-map rays that may first hit a back face; min_coverage: least share of a
     view's image covered by the mesh's front faces; n_yaw, pitches_deg: orientations per position
@@ -69,6 +71,7 @@ class IndexSettings:
     step_m: float = 0.4
     height_step_m: float | None = 0.6
     band_m: tuple[float, float] | None = (0.8, 2.0)
+    margin_m: float = 1.0
     clearance_m: float = 0.2
     max_back_share: float = 0.02
     min_coverage: float = 0.5
@@ -93,6 +96,8 @@ class IndexSettings:
             lo, hi = (float(v) for v in self.band_m)
             if not (math.isfinite(lo) and math.isfinite(hi)) or hi < lo:
                 raise ViewIndexError(f"invalid band_m {self.band_m!r}: an empty height band (need low <= high)")
+        if not (self.margin_m >= 0 and math.isfinite(self.margin_m)):
+            raise ViewIndexError(f"invalid margin_m {self.margin_m!r}: must be >= 0")
         if not (self.clearance_m >= 0 and math.isfinite(self.clearance_m)):
             raise ViewIndexError(f"invalid clearance_m {self.clearance_m!r}: must be >= 0")
         if not 0 <= self.max_back_share <= 1:
@@ -438,7 +443,8 @@ def build_index(mesh: str | Path, settings: IndexSettings, extractor=None, progr
                           f"mesh heights {hs.min():.3f}..{hs.max():.3f} m)")
     n_h = int(math.floor((hi - lo) / hstep + 1e-9)) + 1
     heights = lo + (hi - lo - (n_h - 1) * hstep) / 2 + np.arange(n_h) * hstep  # centred in the band
-    grid = grid_positions(bounds, s.up_axis, s.step_m, heights)
+    across = np.ones(3) - np.abs(up)
+    grid = grid_positions(bounds + np.array([-1.0, 1.0])[:, None] * s.margin_m * across, s.up_axis, s.step_m, heights)
     if extractor is None:
         extractor = FeatureExtractor(s.backbone)
     front = Renderer(str(mesh), cull_faces=True)

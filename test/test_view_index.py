@@ -94,7 +94,8 @@ def test_views_keep_clearance_band_and_coverage(room_index, room_mesh: Path) -> 
     floor = floor_height(np.asarray(tm.vertices), np.asarray(tm.faces), np.array([0.0, 0.0, 1.0]))
     assert abs(floor - tm.bounds[0, 2]) < 0.05
     assert np.all((centres[:, 2] >= floor + 1.2 - 1e-6) & (centres[:, 2] <= floor + 1.5 + 1e-6))
-    assert np.all((centres >= tm.bounds[0]) & (centres <= tm.bounds[1]))
+    reach = np.array([COARSE.margin_m, COARSE.margin_m, 0.0])  # the grid's margin, across up only
+    assert np.all((centres >= tm.bounds[0] - reach) & (centres <= tm.bounds[1] + reach))
     assert index.coverage.min() >= COARSE.min_coverage
     with Renderer(str(room_mesh), cull_faces=True) as r:
         out = r.render(invert_pose(index.poses[:5]), COARSE.view_camera, max_triangles_per_px=COARSE.detail)
@@ -147,6 +148,7 @@ def test_render_at_an_index_pose_retrieves_it(room_index, room_mesh: Path, extra
                                        ({"band_m": (2.0, 1.0)}, "band_m (2.0, 1.0)"),
                                        ({"height_step_m": 0.0}, "height_step_m 0.0"),
                                        ({"n_yaw": 0}, "n_yaw 0"), ({"descriptors": ("gem-deep",)}, "gem-deep"),
+                                       ({"margin_m": -1.0}, "margin_m -1.0"),
                                        ({"up_axis": "w"}, "'w'")])
 def test_bad_settings_raise_naming_the_value(bad: dict, word: str) -> None:
     with pytest.raises(ValueError, match=word.replace("(", r"\(").replace(")", r"\)")):

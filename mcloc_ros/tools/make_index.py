@@ -26,6 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--band-m", type=_floats, default=(0.8, 2.0), metavar="LOW,HIGH",
                         help="camera heights above the floor (m)")
     parser.add_argument("--whole-height", action="store_true", help="no height band: the mesh's whole height")
+    parser.add_argument("--margin-m", type=float, default=1.0, help="grid beyond the mesh's bounds, across up (m)")
     parser.add_argument("--clearance-m", type=float, default=0.2, help="least distance of a view to any surface (m)")
     parser.add_argument("--min-coverage", type=float, default=0.5, help="least share of a view's image the mesh covers")
     parser.add_argument("--n-yaw", type=int, default=12, help="yaws per position")
@@ -47,8 +48,8 @@ def run(args: argparse.Namespace) -> int:
             raise ViewIndexError(f"invalid --band-m {args.band_m!r}: expected LOW,HIGH")
         settings = IndexSettings(up_axis=args.up_axis or mesh_up_axis(args.mesh), step_m=args.step_m,
                                  height_step_m=args.height_step_m, band_m=None if args.whole_height else args.band_m,
-                                 clearance_m=args.clearance_m, min_coverage=args.min_coverage, n_yaw=args.n_yaw,
-                                 pitches_deg=args.pitches_deg, width=args.width, height=args.height,
+                                 margin_m=args.margin_m, clearance_m=args.clearance_m, min_coverage=args.min_coverage,
+                                 n_yaw=args.n_yaw, pitches_deg=args.pitches_deg, width=args.width, height=args.height,
                                  hfov_deg=args.hfov_deg)
         index = load_or_build(args.mesh, settings, cache_dir=args.cache_dir, progress=not args.no_progress,
                               rebuild=args.rebuild)
