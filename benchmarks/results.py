@@ -105,7 +105,24 @@ BAG_SETS = (
            "tum_split/mesh.ply", "tum_split/q01/bag"),
     BagSet("street_bag", "synthetic", "street", "make-bag priors", "street/mesh.glb", "bag"),
 )
-ALL_KEYS = tuple(s.key for s in QUERY_SETS + BAG_SETS)
+
+
+@dataclass(frozen=True)
+class SoakSet:
+    """A 10-minute soak of the node (``scripts/soak.py``), its minutes counted from the first pose."""
+
+    key: str
+    mode: str         # "street" or "bag"
+    label: str
+    domain_id: int
+
+
+SOAK_SETS = (
+    SoakSet("soak_street", "street", "street fused from simulated RGB-D, shifted renders at 30 Hz", 73),
+    SoakSet("soak_bag", "bag", "SUN3D bag looped (mcloc play --loop --loop-stamps continue)", 74),
+)
+SOAK_MINUTES = 10.0
+ALL_KEYS = tuple(s.key for s in QUERY_SETS + BAG_SETS + SOAK_SETS)
 
 # What step 1 runs for a missing path (relative to --work). The bag of q01 has no odometry and a
 # prior on every 4th (TUM: 1.3 s) or 7th (SUN3D) held-out frame, as a retrieval node that answers
@@ -245,6 +262,14 @@ def run_sets(keys: list[str], work: Path, out: Path, n: int | None, command: str
         run(ev, log)
         (out / f"{b.key}.meta.json").write_text(
             json.dumps({**meta, "run": shlex.join(cmd) + " && " + shlex.join(ev)}, indent=1))
+    for k in SOAK_SETS:
+        if k.key not in keys:
+            continue
+        meta = {**stamp(command, mach), "work": str(work), "made": made}
+        cmd = [py, "scripts/soak.py", "--mode", k.mode, "--minutes", f"{SOAK_MINUTES:g}", "--after-first-pose",
+               "--work", str(work / "soak"), "--domain-id", str(k.domain_id), "--out", str(out / k.key)]
+        run(cmd, log)
+        (out / f"{k.key}.meta.json").write_text(json.dumps({**meta, "run": shlex.join(cmd)}, indent=1))
 
 
 # ---- rows -> figures ------------------------------------------------------------------------
@@ -485,6 +510,7 @@ def render(out: Path, page: Path, plots: Path, draw: bool = True) -> None:
         lines.append(f"| `{r.key}` | {r.preset} | {num(r.seconds, '.2f')} | {num(slow, '.2f')} |")
     lines += ["", "CPU figures unless the machine line above names a GPU; one job at a time.", "",
               f"![time against error]({rel}/speed.png)", ""]
+    lines += soak_lines(out)
     lines += regenerate_lines()
     made = sorted({c for r in rows for c in r.meta.get("made", [])})
     works = sorted({r.meta["work"] for r in rows if "work" in r.meta})
@@ -520,6 +546,37 @@ def max_seconds(out: Path, r: Row) -> float:
         s = [x["seconds"] for x in json.loads(f.read_text())["frames"] if x.get("steps")]
         return float(max(s)) if s else math.nan
     return math.nan
+
+
+def soak_lines(out: Path) -> list[str]:
+    """The soaks' section: one row per soak run found in ``out``."""
+    rows = []
+    for k in SOAK_SETS:
+        f = out / k.key / "soak.json"
+        if not f.is_file():
+            continue
+        sm, meta = json.loads(f.read_text())["summary"], read_meta(out, k.key)
+        rows.append(
+            f"| {k.label} | {sm.get('minutes', float('nan')):.0f} | {sm.get('first_pose_after_s') or float('nan'):.0f} s "
+            f"| {pct(sm.get('tracking_share_after_first_relocalization', float('nan')))} "
+            f"({pct(sm.get('tracking_share_without_requested_relocalizations', float('nan')))}) "
+            f"| {sm.get('poses_per_s_after_first_pose', float('nan')):.2f} "
+            f"| {num(100 * sm.get('pose_true_error_median_m', float('nan')), '.1f')} cm / "
+            f"{num(sm.get('pose_true_error_median_deg', float('nan')), '.2f')} deg "
+            f"| {sm.get('failures_n', 0)} ({sm.get('failures_of_good_frames', 0)}) "
+            f"| {num(sm.get('rss_median_growth_after_minute_1_pct', float('nan')), '+.1f')} % "
+            f"| {1000 * sm.get('service_answer_median_s', float('nan')):.0f} / "
+            f"{1000 * sm.get('service_answer_max_s', float('nan')):.0f} ms | {meta.get('commit', '?')} |")
+    if not rows:
+        return []
+    return ["## Staying on track (10-minute soaks)", "",
+            "The real node over DDS, fed images, camera_info and odometry for ten minutes from its first pose "
+            "(`scripts/soak.py --after-first-pose`); `~/relocalize` is called every 3 minutes. *Tracking*: share of "
+            "/diagnostics samples in the tracking state (in brackets: without the soak's own relocalize requests). "
+            "*Failures*: frames refined and not published (in brackets: those whose refused pose was within "
+            "5 cm / 2 deg of the truth).", "",
+            "| soak | min | first pose | tracking | poses/s | true error, median | failures | RSS after min 1 "
+            "| services median / max | commit |", "|" + "---|" * 10, *rows, ""]
 
 
 def regenerate_lines() -> list[str]:
