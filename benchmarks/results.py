@@ -566,7 +566,8 @@ def soak_lines(out: Path) -> list[str]:
             f"| {sm.get('failures_n', 0)} ({sm.get('failures_of_good_frames', 0)}) "
             f"| {num(sm.get('rss_median_growth_after_minute_1_pct', float('nan')), '+.1f')} % "
             f"| {1000 * sm.get('service_answer_median_s', float('nan')):.0f} / "
-            f"{1000 * sm.get('service_answer_max_s', float('nan')):.0f} ms | {meta.get('commit', '?')} |")
+            f"{1000 * sm.get('service_answer_max_s', float('nan')):.0f} ms | {meta.get('commit', '?')}, "
+            f"{meta.get('date', '?')}, load {meta.get('load_1min', float('nan')):.1f} |")
     if not rows:
         return []
     return ["## Staying on track (10-minute soaks)", "",
@@ -576,7 +577,7 @@ def soak_lines(out: Path) -> list[str]:
             "*Failures*: frames refined and not published (in brackets: those whose refused pose was within "
             "5 cm / 2 deg of the truth).", "",
             "| soak | min | first pose | tracking | poses/s | true error, median | failures | RSS after min 1 "
-            "| services median / max | commit |", "|" + "---|" * 10, *rows, ""]
+            "| services median / max | commit, date, load at start |", "|" + "---|" * 10, *rows, ""]
 
 
 def regenerate_lines() -> list[str]:
