@@ -20,7 +20,6 @@ Figures only (printed, and as JSON with --json); it asserts nothing.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import statistics
@@ -58,7 +57,9 @@ def _message(kind: str, w: int, h: int):
         return msg
     from sensor_msgs.msg import CompressedImage
 
-    return CompressedImage(format=kind, data=_encode(rgb, kind))
+    from mcloc_ros.bagio import encode_compressed
+
+    return CompressedImage(format=kind, data=encode_compressed(rgb, kind))
 
 
 def role_sub(args: argparse.Namespace) -> None:
@@ -139,22 +140,11 @@ def _photo(w: int, h: int, index: int = 0) -> np.ndarray:
     return np.ascontiguousarray(cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)[:, :, ::-1])
 
 
-def _encode(rgb: np.ndarray, fmt: str) -> bytes:
-    from PIL import Image as PILImage
-
-    buf = io.BytesIO()
-    im = PILImage.fromarray(rgb, mode="RGB")
-    if fmt == "png":
-        im.save(buf, format="PNG", compress_level=1)
-    else:
-        im.save(buf, format="JPEG", quality=92)
-    return buf.getvalue()
-
-
 def codec_figures(sizes: list[str], frames: int) -> list[dict]:
     """Size, encode and decode time (medians over frames) of JPEG and PNG, and raw's conversion."""
     from sensor_msgs.msg import CompressedImage, Image
 
+    from mcloc_ros.bagio import encode_compressed
     from mcloc_ros.ros import conversions as cv
 
     rows = []
@@ -174,7 +164,7 @@ def codec_figures(sizes: list[str], frames: int) -> list[dict]:
             enc_t, dec_t, nbytes = [], [], []
             for rgb in imgs:
                 t = time.perf_counter()
-                data = _encode(rgb, fmt)
+                data = encode_compressed(rgb, fmt)
                 enc_t.append(time.perf_counter() - t)
                 nbytes.append(len(data))
                 m = CompressedImage(format=fmt, data=data)

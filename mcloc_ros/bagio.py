@@ -72,6 +72,7 @@ __all__ = [
     "bag_topics",
     "iter_raw",
     "decode_image",
+    "encode_compressed",
 ]
 
 IMAGE_TOPIC = "/camera/image_raw"
@@ -223,7 +224,8 @@ def _check_pose(T: Any, what: str) -> np.ndarray:
     return T
 
 
-def _encode_compressed(rgb: np.ndarray, fmt: str) -> bytes:
+def encode_compressed(rgb: np.ndarray, fmt: str) -> bytes:
+    """(H, W, 3) uint8 RGB -> the bytes of a CompressedImage: "png" (level 1) or JPEG (quality 92)."""
     from PIL import Image
 
     buf = io.BytesIO()
@@ -314,7 +316,7 @@ def _message_factories(ts: Any, seq: Sequence, gt: list[PoseStamp], image_format
         if image_format == "raw":
             return T[IMAGE_T](header=header, height=h, width=w, encoding="rgb8", is_bigendian=0, step=3 * w,
                               data=rgb.reshape(-1))
-        data = np.frombuffer(_encode_compressed(rgb, image_format), dtype=np.uint8)
+        data = np.frombuffer(encode_compressed(rgb, image_format), dtype=np.uint8)
         return T[COMPRESSED_T](header=header, format=f"rgb8; {image_format} compressed bgr8", data=data)
 
     def info_msg(i: int) -> Any:
