@@ -19,11 +19,10 @@ import numpy as np
 
 
 def main() -> None:
-    from PIL import Image
-
     from mcloc_ros.geometry import Camera
     from mcloc_ros.presets import get_preset
     from mcloc_ros.queries import load_image, load_queries
+    from mcloc_ros.realsets import resize_query_image
     from mcloc_ros.refiner import Localizer
     from mcloc_ros.rgbd import list_frames, read_intrinsics
 
@@ -53,7 +52,7 @@ def main() -> None:
             f = frames[name]
             rgb = f.color()
             cam = Camera.from_K(K, rgb.shape[1], rgb.shape[0]).scaled(qs[0].camera.width, qs[0].camera.height)
-            small = np.asarray(Image.fromarray(rgb).resize((cam.width, cam.height), Image.Resampling.BOX))
+            small = resize_query_image(rgb, cam.width, cam.height)
             res["mapping"].append({"name": name, **scores(small, cam, f.world_from_cam())})
     finally:
         loc.close()

@@ -45,7 +45,7 @@ from .rgbd import (RGBDError, estimate_up_axis, frames_to_mesh_distance, fuse_ts
                    parse_frame_ranges, read_intrinsics, simplify_mesh, split_every)
 
 __all__ = ["fuse_rgbd_mesh", "make_query_set", "neighbour_priors", "nearest_views", "mesh_coverage",
-           "COVER_M", "START_KINDS"]
+           "resize_query_image", "COVER_M", "START_KINDS"]
 
 COVER_M = 0.05  # a query's depth pixel is covered when a mesh surface lies within this (m)
 START_KINDS = ("offset", "nearest-mapping")
@@ -214,7 +214,8 @@ def _views(held: list, gt: np.ndarray, info_in: dict, by_name: dict, mesh_path: 
             "_start_T": np.stack([fused[i].world_from_cam() for i in near["index"]])}
 
 
-def _resize(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+def resize_query_image(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A frame's (H, W, 3) uint8 colour as make-queries writes its query image (PIL box filter)."""
     from PIL import Image
 
     if (rgb.shape[1], rgb.shape[0]) == (width, height):
@@ -317,7 +318,7 @@ def _write_queries(out: Path, held: list, init: np.ndarray, gt: np.ndarray, K: n
                                           disable=not progress)):
         rgb = f.color()
         cam = Camera.from_K(K, rgb.shape[1], rgb.shape[0]).scaled(width, height)
-        small = _resize(rgb, width, height)
+        small = resize_query_image(rgb, width, height)
         img_path = img_dir / f"{f.name}.png"
         Image.fromarray(small).save(img_path)
         extra = {"name": f.name, "stamp": float(f.stamp_s), "gt_world_from_cam": pose_to_json(Tgt), "up_axis": up}
