@@ -221,19 +221,11 @@ def stamp(command: str, mach: str) -> dict:
             "machine": mach, "command": command, "load_1min": round(os.getloadavg()[0], 2)}
 
 
-def up_axis_of(bag: Path, default: str) -> str:
-    """The up axis written beside a make-queries bag (queries.json), else ``default``."""
-    q = bag.parent / "queries.json"
-    if q.is_file():
-        qs = json.loads(q.read_text()).get("queries", [])
-        if qs and qs[0].get("up_axis"):
-            return str(qs[0]["up_axis"])
-    return default
-
-
 def run_sets(keys: list[str], work: Path, out: Path, n: int | None, command: str, made: list[str]) -> None:
     """Step 2: each selected set's rows and its meta stamp (``made``: step 1's commands of this run;
     what else the sets read was found in ``work``)."""
+    from mcloc_ros.queries import bag_up_axis
+
     mach = machine()
     log = out / "results.log"
     py = sys.executable
@@ -253,7 +245,7 @@ def run_sets(keys: list[str], work: Path, out: Path, n: int | None, command: str
         meta = {**stamp(command, mach), "work": str(work), "made": made}
         bag, dst = work / b.bag, out / b.key
         cmd = ["mcloc", "refine-bag", "--mesh", str(work / b.mesh), "--bag", str(bag), "--out", str(dst),
-               "--up-axis", up_axis_of(bag, b.up_default), "--overwrite"]
+               "--up-axis", bag_up_axis(bag, b.up_default), "--overwrite"]
         if n:
             cmd += ["--max-frames", str(n)]
         run(cmd, log)

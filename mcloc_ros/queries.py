@@ -20,7 +20,7 @@ import numpy as np
 from .geometry import Camera, pose_from_pq, pose_to_pq, up_vector
 
 __all__ = ["QueryError", "Query", "load_queries", "save_queries", "pose_to_json", "pose_from_json", "load_image",
-           "prior_covariance"]
+           "prior_covariance", "bag_up_axis"]
 
 
 def prior_covariance(trans_m: float, rot_deg: float, up: str, vert_ratio: float = 0.1) -> np.ndarray:
@@ -98,6 +98,16 @@ def _parse_query(entry: Any, base: Path, i: int) -> Query:
     pose = pose_from_json(entry["world_from_cam"], f"query {i} world_from_cam")
     extra = {k: v for k, v in entry.items() if k not in ("image", "K", "width", "height", "world_from_cam")}
     return Query(image, camera, pose, extra)
+
+
+def bag_up_axis(bag: str | Path, default: str = "z") -> str:
+    """The up axis that ``mcloc make-queries`` wrote beside its bag (queries.json), else ``default``."""
+    q = Path(bag).parent / "queries.json"
+    if q.is_file():
+        qs = json.loads(q.read_text()).get("queries", [])
+        if qs and qs[0].get("up_axis"):
+            return str(qs[0]["up_axis"])
+    return default
 
 
 def load_queries(path: str | Path) -> list[Query]:

@@ -422,6 +422,8 @@ def _bag_feed(node, work, data, bag, mesh, rate, env, out, lock, sent, no_pose, 
     """The bag mode: mcloc play --loop --loop-stamps continue of the bag, the bag's prior, the truth."""
     import soak_scene
 
+    from mcloc_ros.queries import bag_up_axis
+
     if bag is None:
         mesh, bag = soak_scene.sun3d_inputs(work, data, mesh)
     elif mesh is None:
@@ -463,7 +465,7 @@ def _bag_feed(node, work, data, bag, mesh, rate, env, out, lock, sent, no_pose, 
         play_log.close()
 
     n_img = len(truth.stamps)
-    return Feed("bag", {"mesh_path": str(mesh), "up_axis": soak_scene.bag_up_axis(Path(bag))},
+    return Feed("bag", {"mesh_path": str(mesh), "up_axis": bag_up_axis(Path(bag))},
                 [f"image:={BAG_TOPICS[0]}", f"camera_info:={BAG_TOPICS[1]}", f"odom:={BAG_TOPICS[2]}"],
                 np.eye(4), truth.truth, start, stop_feed,
                 {"bag": str(bag), "map": str(mesh), "player": "mcloc " + " ".join(cmd[3:]),

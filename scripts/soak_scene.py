@@ -20,7 +20,6 @@ benchmarks/results.py (0.1 m / 5 deg priors, no prior covariance), plus ``--bag-
 from __future__ import annotations
 
 import bisect
-import json
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["StreetWalk", "street_fused", "walk_poses", "street_walk", "sun3d_inputs", "BagTruth", "bag_up_axis"]
+__all__ = ["StreetWalk", "street_fused", "walk_poses", "street_walk", "sun3d_inputs", "BagTruth"]
 
 SUN3D_FRAMES = "sun3d_studyroom/fragment-2-rgbd-frames"
 ROAD_Y_M = 1.5        # the fused street's first mapping pass runs along y = +1.5 m
@@ -137,16 +136,6 @@ def sun3d_inputs(work: Path, data: Path, mesh: Path | None = None) -> tuple[Path
 def _run(args: list[str]) -> None:
     print("mcloc " + " ".join(args), flush=True)
     subprocess.run([sys.executable, "-m", "mcloc_ros.cli", *args], check=True)
-
-
-def bag_up_axis(bag: Path, default: str = "z") -> str:
-    """The up axis written by make-queries beside its bag (queries.json), else ``default``."""
-    q = Path(bag).parent / "queries.json"
-    if q.exists():
-        qs = json.loads(q.read_text()).get("queries", [])
-        if qs and qs[0].get("up_axis"):
-            return str(qs[0]["up_axis"])
-    return default
 
 
 class BagTruth:
