@@ -1,7 +1,8 @@
 """Image transport over FastDDS on this machine (issue 40): how many images of a size arrive.
 
 A publisher process sends N ``sensor_msgs/Image`` (rgb8) or ``CompressedImage`` messages at a
-rate to a subscriber process with the node's image QoS (best effort, keep last 1); each
+rate to a subscriber process with the node's image QoS (best effort, keep last 1) and its
+executor (single-threaded; ``--executor multi``: rclpy's multi-threaded one); each
 (size, profile, publisher QoS) case runs in fresh processes, so that the middleware profile
 is read the way a node reads it (at its first participant). Profiles: ``none`` (FastDDS
 defaults: shared memory with a 512 kB segment, UDPv4) and the package's
@@ -14,6 +15,7 @@ photos (640x480; 1280x720 by resizing them), and their arrival without a profile
 
     python benchmarks/bench_transport.py [--n 60] [--hz 5 30] [--sizes 640x480 1280x720]
         [--profiles none config/fastdds.xml] [--pub-qos reliable best_effort] [--codec]
+        [--executor single|multi]
 
 Figures only (printed, and as JSON with --json); it asserts nothing.
 """
@@ -65,7 +67,8 @@ def _message(kind: str, w: int, h: int):
 def role_sub(args: argparse.Namespace) -> None:
     """Count what arrives until a line on stdin; print {"received": n} as JSON."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
     from sensor_msgs.msg import CompressedImage, Image
 
     rclpy.init()
@@ -74,10 +77,14 @@ def role_sub(args: argparse.Namespace) -> None:
 
     got, infos = [], []
     cls = Image if args.kind == "raw" else CompressedImage
-    node.create_subscription(cls, TOPIC, lambda m: got.append(time.monotonic()), _qos("best_effort", args.sub_depth))
+    # "multi": the executor the node had before issue 40 (6 threads, its inputs in one mutually
+    # exclusive group); 2 threads or a group per subscription lost as many.
+    group = MutuallyExclusiveCallbackGroup() if args.executor == "multi" else None
+    node.create_subscription(cls, TOPIC, lambda m: got.append(time.monotonic()), _qos("best_effort", args.sub_depth),
+                             callback_group=group)
     node.create_subscription(CameraInfo, INFO_TOPIC, lambda m: infos.append(time.monotonic()),
-                             _qos("best_effort", args.sub_depth))
-    ex = SingleThreadedExecutor()
+                             _qos("best_effort", args.sub_depth), callback_group=group)
+    ex = MultiThreadedExecutor(num_threads=6) if args.executor == "multi" else SingleThreadedExecutor()
     ex.add_node(node)
     threading.Thread(target=ex.spin, daemon=True).start()
     print("ready", flush=True)
@@ -189,14 +196,16 @@ def _env(profile: str, domain: str, discovery_range: str = "LOCALHOST") -> dict:
 
 
 def run_case(size: str, hz: float, n: int, profile: str, pub_qos: str, kind: str, domain: str,
-             discovery_range: str = "LOCALHOST", profile_at: str = "both", sub_depth: int = 1) -> dict:
+             discovery_range: str = "LOCALHOST", profile_at: str = "both", sub_depth: int = 1,
+             executor: str = "single") -> dict:
     """One case in two fresh processes (the profile exported to both, or only to the "sub" or
     "pub" one); returns the counts."""
     env = _env(profile, domain, discovery_range)
     bare = _env("none", domain, discovery_range)
     env_sub, env_pub = (env if profile_at in ("both", "sub") else bare), (env if profile_at in ("both", "pub") else bare)
     me = [sys.executable, str(Path(__file__).resolve())]
-    sub = subprocess.Popen(me + ["--role", "sub", "--kind", kind, "--sub-depth", str(sub_depth)], stdin=subprocess.PIPE,
+    sub = subprocess.Popen(me + ["--role", "sub", "--kind", kind, "--sub-depth", str(sub_depth),
+                                 "--executor", executor], stdin=subprocess.PIPE,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env_sub)
     try:
         assert sub.stdout.readline().strip() == "ready", sub.stderr.read()
@@ -211,7 +220,7 @@ def run_case(size: str, hz: float, n: int, profile: str, pub_qos: str, kind: str
         if sub.poll() is None:
             sub.kill()
     return {"size": size, "hz": hz, "kind": kind, "profile": profile, "profile_at": profile_at, "sub_depth": sub_depth,
-            "pub_qos": pub_qos, "n": n,
+            "executor": executor, "pub_qos": pub_qos, "n": n,
             "received": r["received"], "camera_info": r["camera_info"], "bytes": p["bytes"], "share": r["received"] / n}
 
 
@@ -237,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile-at", nargs="+", default=["both"], choices=("both", "sub", "pub"),
                     help="which process gets the profile")
     ap.add_argument("--sub-depth", type=int, default=1, help="subscriber history depth (the node's: 1)")
+    ap.add_argument("--executor", default="single", choices=("single", "multi"),
+                    help="subscriber's executor: single-threaded (the node's), or multi-threaded (6 threads)")
     ap.add_argument("--json", type=Path, help="write every row here")
     args = ap.parse_args(argv)
     if args.role == "sub":
@@ -256,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
                     for prof in args.profiles:
                         for at in (args.profile_at if prof != "none" else ["both"]):
                             r = run_case(size, hz, args.n, prof, pq, kind, args.domain, args.discovery_range, at,
-                                         args.sub_depth)
+                                         args.sub_depth, args.executor)
                             rows.append(r)
                             name = Path(prof).name[:11] + ("" if at == "both" else f"@{at}")
                             print(f"{size:>9} {kind:>5} {hz:>4g} {pq:>11} {name:>16} {r['bytes'] / 1e3:>7.0f} "

@@ -94,7 +94,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
          after_first_pose: bool = False, after_first_pose_max_s: float = 900.0) -> dict:
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from tqdm import tqdm
 
@@ -178,7 +178,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
                              "--params-file", str(ROOT / "config" / "mcloc.yaml"), "--params-file",
                              str(tmp / "params.yaml"), *remap_args],
                             env=env, stdout=log, stderr=subprocess.STDOUT, cwd=str(ROOT))
-    ex = MultiThreadedExecutor(num_threads=3, context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)  # rclpy's multi-threaded executor delays callbacks (DECISIONS)
     ex.add_node(node)
     threading.Thread(target=ex.spin, daemon=True).start()
 

@@ -200,17 +200,6 @@ def _play(bag: Path, env: dict, idle_node) -> tuple[int, int, list[dict]]:
     return img - img0, info - info0, during
 
 
-# Known open bug (issue 40): on a quiet machine the idle node receives only 17-30 of 40 such images
-# even with the profile (and 29-39 of 40 camera_info), while on a loaded one (load 3-10) it receives
-# 37-40 of 40 and benchmarks/bench_transport.py (plain rclpy processes) 40 of 40. The cause is not
-# found yet; a lead: rmw_fastrtps adds its own 512 kB shared-memory transport beside the profile's
-# under ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST. These tests run and print their counts; they are
-# reported XFAIL / XPASS until that is fixed, and must become plain tests again then.
-KNOWN_LOSS = pytest.mark.xfail(reason="issue 40: real-size images still lost on a quiet machine with the profile",
-                               strict=False)
-
-
-@KNOWN_LOSS
 @pytest.mark.parametrize("size", ["640x480", "1280x720"])
 def test_images_of_real_size_arrive_with_the_profile(size, bags, env, idle_node):
     """At least 95 % of the frames reach the idle node; /diagnostics never warns of their arrival."""
@@ -223,7 +212,6 @@ def test_images_of_real_size_arrive_with_the_profile(size, bags, env, idle_node)
     assert all(d["_level"] != WARN for d in during[-2:]), during[-2:]
 
 
-@KNOWN_LOSS
 def test_lost_images_are_reported(bags, env, idle_node):
     """The camera's side without the profile (FastDDS's default 512 kB shared-memory segment, where
     a 922 kB image gets through only when the node frees the segment's buffers in time): every

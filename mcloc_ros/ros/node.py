@@ -19,8 +19,9 @@ Topics (relative, so that namespaces and remaps apply):
     srv  ~/relocalize (std_srvs/Trigger): answers at once with a request id; the next frame
          runs the standalone preset; the outcome goes to ~/relocalize_status and /diagnostics.
 
-Threads: subscriptions, services, parameters and timers run on a multi-threaded executor;
-the renderer, the features and every refinement run in one worker thread that takes the
+Threads: subscriptions, services, parameters and timers run on one single-threaded executor
+(rclpy's multi-threaded one delayed callbacks enough to lose 52-78 % of 10 Hz 640x480 images
+and their camera_info at keep-last 1; benchmarks/bench_transport.py --executor); the renderer, the features and every refinement run in one worker thread that takes the
 newest frame from a one-slot buffer (frames replaced before being taken count as dropped).
 
 Parts (each a small class or module the node owns): :mod:`.worker` (the worker thread and its
@@ -47,10 +48,9 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.clock import JumpThreshold
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNodeMixin, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -93,9 +93,9 @@ class MclocNode(LifecycleNodeMixin, Node):
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
         Node.__init__(self, node_name, **kwargs)
-        # The lifecycle services get a reentrant group of their own, so that a long configure
-        # (loading the network) never blocks parameters, get_state or the other callbacks.
-        LifecycleNodeMixin.__init__(self, callback_group=ReentrantCallbackGroup())
+        # One executor thread runs every callback, so a configure (loading the mesh and the network in
+        # the worker) holds get_state, parameters and /diagnostics until it returns, as in an rclcpp node.
+        LifecycleNodeMixin.__init__(self)
         self._lock = threading.RLock()
         self.worker = Worker(self)              # the worker thread, its frame slot and counters
         self.pose_store = PoseStore(self.get_fully_qualified_name, self.get_logger())
@@ -137,9 +137,9 @@ class MclocNode(LifecycleNodeMixin, Node):
         self._status_pub = self.create_publisher(
             DiagnosticStatus, "~/relocalize_status",
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        self.create_service(Trigger, "~/relocalize", self._on_relocalize, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_service(Trigger, "~/relocalize", self._on_relocalize)
         period = self._p.get("diagnostics_period_s", 1.0)
-        self.create_timer(period, self._publish_diagnostics, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(period, self._publish_diagnostics)
         self._jump_handle = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(seconds=-1.0), on_clock_change=False),
             post_callback=self._on_clock_jump)
@@ -354,7 +354,6 @@ class MclocNode(LifecycleNodeMixin, Node):
 
     def _make_entities(self) -> None:
         p = self._p
-        inputs = MutuallyExclusiveCallbackGroup()
         reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
         best_effort = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
         odom_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -363,14 +362,14 @@ class MclocNode(LifecycleNodeMixin, Node):
         depth1 = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
         sub = self.create_subscription
         if p["image_transport"] == "compressed":
-            self._entities.append(sub(CompressedImage, "image/compressed", self._on_image, SENSOR_QOS, callback_group=inputs))
+            self._entities.append(sub(CompressedImage, "image/compressed", self._on_image, SENSOR_QOS))
         else:
-            self._entities.append(sub(Image, "image", self._on_image, SENSOR_QOS, callback_group=inputs))
+            self._entities.append(sub(Image, "image", self._on_image, SENSOR_QOS))
         self._entities += [
-            sub(CameraInfo, "camera_info", self._on_camera_info, CAMERA_INFO_QOS, callback_group=inputs),
-            sub(PoseWithCovarianceStamped, "prior_pose", self._on_prior, best_effort, callback_group=inputs),
-            sub(PoseWithCovarianceStamped, "initialpose", self._on_initialpose, reliable, callback_group=inputs),
-            sub(Odometry, "odom", self._on_odom, odom_qos, callback_group=inputs),
+            sub(CameraInfo, "camera_info", self._on_camera_info, CAMERA_INFO_QOS),
+            sub(PoseWithCovarianceStamped, "prior_pose", self._on_prior, best_effort),
+            sub(PoseWithCovarianceStamped, "initialpose", self._on_initialpose, reliable),
+            sub(Odometry, "odom", self._on_odom, odom_qos),
         ]
         lp = self.create_lifecycle_publisher
         self._pubs = {
@@ -379,8 +378,7 @@ class MclocNode(LifecycleNodeMixin, Node):
             "particles": lp(PoseArray, "~/particles", depth1),
             "debug_image": lp(Image, "~/debug_image", depth1),
         }
-        self._entities.append(self.create_timer(TF_PERIOD_S, self._resend_map_to_odom,
-                                                callback_group=MutuallyExclusiveCallbackGroup()))
+        self._entities.append(self.create_timer(TF_PERIOD_S, self._resend_map_to_odom))
         self._tf = Tf(self)
 
     def cancel_work(self) -> None:
@@ -776,13 +774,13 @@ def main(args: list[str] | None = None) -> int:
     executor = None
     try:
         node = MclocNode()
-        executor = MultiThreadedExecutor(num_threads=6)
+        executor = SingleThreadedExecutor()  # see the module docstring
         executor.add_node(node)
         if node.autostart:
             def _autostart() -> None:
                 timer.cancel()
                 node.start()
-            timer = node.create_timer(0.0, _autostart, callback_group=MutuallyExclusiveCallbackGroup())
+            timer = node.create_timer(0.0, _autostart)
         spin = threading.Thread(target=_spin, args=(executor,), name="mcloc-executor", daemon=True)
         spin.start()
         while spin.is_alive() and not node.finalized.is_set() and not stop_requested.wait(0.2):
@@ -810,7 +808,7 @@ def main(args: list[str] | None = None) -> int:
     return 0
 
 
-def _spin(executor: MultiThreadedExecutor) -> None:
+def _spin(executor: SingleThreadedExecutor) -> None:
     try:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
