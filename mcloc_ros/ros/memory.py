@@ -9,7 +9,7 @@ import math
 import os
 from pathlib import Path
 
-__all__ = ["MMAP_THRESHOLD_BYTES", "fix_mmap_threshold", "llvmpipe_in_caller_thread", "malloc_trim", "rss_mb"]
+__all__ = ["MMAP_THRESHOLD_BYTES", "fix_mmap_threshold", "malloc_trim", "rss_mb"]
 
 # glibc's mmap threshold is dynamic: it rises to the size of the largest mmapped block freed
 # (up to 32 MiB), and from then on the per-step buffers (render atlases, feature maps: 0.1 to
@@ -50,21 +50,3 @@ def fix_mmap_threshold(nbytes: int = MMAP_THRESHOLD_BYTES) -> bool:
         return bool(ctypes.CDLL("libc.so.6").mallopt(-3, int(nbytes)))  # -3: M_MMAP_THRESHOLD
     except (OSError, AttributeError):
         return False
-
-
-def llvmpipe_in_caller_thread() -> bool:
-    """Make Mesa's llvmpipe rasterize in the thread that draws (``LP_NUM_THREADS=0``) unless the
-    user set ``LP_NUM_THREADS``; True if set. Call before the first GL context is made; no effect
-    on a GPU driver.
-
-    llvmpipe's rasterizer threads keep the bins of the largest draws they served, which glibc's
-    trim cannot give back. Measured on the fused street (issue 40, 320x240, 2 cores): RSS after a
-    refinement 734 -> 1085 MB over 24 refinements with three standalone ones (the first took
-    +300 MB), and 398 -> 1520 MB over six renders of the same 256 views; with ``LP_NUM_THREADS=0``
-    655-663 MB throughout and 511 MB flat. Cost: the tracking refinement the same (0.67 against
-    0.71 s median), a standalone one about 15 % longer (37-38 against 27-35 s)."""
-    if "LP_NUM_THREADS" in os.environ:
-        return False
-    os.environ["LP_NUM_THREADS"] = "0"
-    return True
-

@@ -69,7 +69,7 @@ from . import conversions as cv
 from . import parameters as prm
 from .diagnostics import INPUTS, NodeView, Rate, diagnostics_status, publish_diagnostics
 from .frames import Tf
-from .memory import fix_mmap_threshold, llvmpipe_in_caller_thread, malloc_trim
+from .memory import fix_mmap_threshold, malloc_trim
 from .pose_store import PoseStore
 from .worker import Worker
 
@@ -749,7 +749,6 @@ def main(args: list[str] | None = None) -> int:
     # that the log says where it happened.
     faulthandler.enable()
     fix_mmap_threshold()
-    llvmpipe_in_caller_thread()  # a node runs for days: flat memory over a standalone's 15 %
     try:
         # SIGINT and SIGTERM are handled below, not by rclpy: its handler shuts the context down at
         # once, from a thread of its own, under a running refinement, the executor's threads and
