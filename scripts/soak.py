@@ -2,6 +2,7 @@
 """Soak of ``mcloc_node``: feed it images and odometry for minutes while it refines.
 
     python scripts/soak.py [--mode street|bag] [--minutes 10] [--out runs/soak] [--domain-id 71]
+        [--bag BAG --mesh MESH] [--rate R] [--once]
 
 The real node runs in a subprocess (real mesh, renderer, network, DDS on loopback, its own
 ROS_DOMAIN_ID; ``scripts/soak_node.py``: the node with every frame's outcome recorded), fed by
@@ -20,6 +21,8 @@ one of two modes (inputs: ``scripts/soak_scene.py``):
   one message gap), so the camera appears carried back to the start with its odometry, not a
   clock that jumps back (which resets the track: reset_on_time_jump); this process sends the
   bag's own prior (0.1 m / 5 deg off) for the next image every 2 s until the first pose.
+  ``--once`` plays the bag once (no loop) and stops after it: the held-out check of issue 40
+  (a real bag at ``--rate 0.1``), with the share of its images the node published a pose for.
 
 With ``--after-first-pose`` the minutes start at the node's first pose (its first
 relocalization can take minutes on a loaded CPU): the minute marks, the RSS baseline and the
@@ -68,6 +71,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 DOMAIN_ID = 71  # default; --domain-id sets it
 GOOD_M, GOOD_DEG = 0.05, 2.0  # a failed frame whose refined pose was this close to the truth was a good one
 BAG_TOPICS = ["/camera/image_raw", "/camera/camera_info", "/odom"]
+ONCE_GRACE_S = 15.0  # --once: the soak ends this long after the player, when the last frame has been refined
 
 
 @dataclass
@@ -84,6 +88,7 @@ class Feed:
     stop: Callable[[], None]
     describe: dict = field(default_factory=dict)
     loop_of: Callable[[int], int] | None = None
+    done: Callable[[], bool] = lambda: False   # the inputs ended (a bag played once)
 
 
 def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, width: int = 320, height: int = 240,
@@ -91,7 +96,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
          mode: str = "street", domain_id: int = DOMAIN_ID, work: Path = ROOT / "runs" / "soak_work",
          data: Path = ROOT.parent / "shared" / "data", bag: Path | None = None, mesh: Path | None = None,
          rate: float = 1.0, relocalize_every_s: float = 180.0, shift_strength: float = 1.0,
-         after_first_pose: bool = False, after_first_pose_max_s: float = 900.0) -> dict:
+         after_first_pose: bool = False, after_first_pose_max_s: float = 900.0, once: bool = False) -> dict:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -161,7 +166,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
         feed = _street_feed(node, Path(work), tmp, image_hz, odom_hz, width, height, speed_mps, shift_strength,
                             lock, sent, no_pose, pub_prior, stop, t_start, Image, CameraInfo, Odometry, cv)
     else:
-        feed = _bag_feed(node, Path(work), Path(data), bag, mesh, rate, env, out, lock, sent, no_pose, pub_prior,
+        feed = _bag_feed(node, Path(work), Path(data), bag, mesh, rate, once, env, out, lock, sent, no_pose, pub_prior,
                          CameraInfo, cv, qos_profile_sensor_data)
     p, q = pose_to_pq(feed.base_from_cam)
     params = {"autostart": True, "base_from_cam": [float(v) for v in (*p, *q)],
@@ -224,6 +229,7 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
     bar = tqdm(total=int(total_s), unit="s", desc="soak", disable=not sys.stderr.isatty())
     t_bar = 0
     crashed = False
+    t_done = None
     while True:
         el = time.monotonic() - t_clock0
         if proc.poll() is not None:
@@ -256,6 +262,11 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
             sys.stdout.flush()
         if el >= total_s:
             break
+        if feed.done():
+            if t_done is None:
+                t_done = el
+            elif el - t_done >= ONCE_GRACE_S:
+                break
         if int(el) > t_bar:
             bar.update(int(el) - t_bar)
             t_bar = int(el)
@@ -285,10 +296,18 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
     outcomes = _read_outcomes(outcomes_path)
     with lock:
         got = list(poses)
+        stamps_sent = set(sent)
+    posed = stamps_sent & {st for _, st, _ in got}
+    # every image sent, and those the node published a pose for (--once: the bag's share; the
+    # minute rows count the whole minutes only)
+    coverage = {"images_sent_in_all": len(stamps_sent), "images_with_a_pose": len(posed),
+                "images_after_the_first_posed_one": sum(1 for st in stamps_sent if got and st > min(x for _, x, _ in got)),
+                "images_with_a_pose_after_the_first": sum(1 for st in posed if st > min(x for _, x, _ in got)) if got else 0,
+                "played_once": bool(once)}
     summary = _summary(minutes_rows, service_times, status_in, crashed, rc, "Traceback" in text,
                        [d for _, d in diags])
     summary = {"mode": mode, "inputs": feed.describe, "minutes_started_after_first_pose": bool(after_first_pose),
-               "waited_for_the_first_pose_s": waited, **summary,
+               "waited_for_the_first_pose_s": waited, **coverage, **summary,
                **_localization(diags, got, outcomes, status_in, service_times, t_start[0], t_clock0, t_end, feed,
                                pose_errors)}
     (out / "soak.json").write_text(json.dumps({"minutes": minutes_rows, "summary": summary,
@@ -417,9 +436,10 @@ def _street_feed(node, work, tmp, image_hz, odom_hz, width, height, speed_mps, s
                 lambda s: int((s - t0_ns) * 1e-9 * image_hz) // period)
 
 
-def _bag_feed(node, work, data, bag, mesh, rate, env, out, lock, sent, no_pose, pub_prior, CameraInfo, cv,
+def _bag_feed(node, work, data, bag, mesh, rate, once, env, out, lock, sent, no_pose, pub_prior, CameraInfo, cv,
               qos_sensor) -> Feed:
-    """The bag mode: mcloc play --loop --loop-stamps continue of the bag, the bag's prior, the truth."""
+    """The bag mode: mcloc play --loop --loop-stamps continue of the bag (``once``: played once),
+    the bag's prior, the truth."""
     import soak_scene
 
     from mcloc_ros.queries import bag_up_axis
@@ -448,7 +468,7 @@ def _bag_feed(node, work, data, bag, mesh, rate, env, out, lock, sent, no_pose, 
     node.create_subscription(CameraInfo, BAG_TOPICS[1], on_info, qos_sensor)
     play_log = open(out / "play.log", "w")
     procs: list[subprocess.Popen] = []
-    cmd = [sys.executable, "-m", "mcloc_ros.cli", "play", str(bag), "--loop", "--loop-stamps", "continue",
+    cmd = [sys.executable, "-m", "mcloc_ros.cli", "play", str(bag), *([] if once else ["--loop", "--loop-stamps", "continue"]),
            "--rate", str(rate), "--topics", *BAG_TOPICS, "--wait-for-subscribers", "30"]
 
     def start():
@@ -472,7 +492,7 @@ def _bag_feed(node, work, data, bag, mesh, rate, env, out, lock, sent, no_pose, 
                  "images_per_loop": n_img, "loop_period_s": truth.period_ns * 1e-9, "rate": rate,
                  "image_hz": round(rate * (n_img - 1) / ((truth.stamps[-1] - truth.stamps[0]) * 1e-9), 3)
                  if n_img > 1 else None},
-                lambda s: truth.recorded(s)[0])
+                lambda s: truth.recorded(s)[0], lambda: bool(procs) and procs[-1].poll() is not None)
 
 
 def _minute_row(el, pid, lock, sent, poses, diags, service_times, last, image_hz, settle, truth_base, pose_errors,
@@ -710,6 +730,11 @@ def _print_checks(s: dict) -> None:
     print(f"first pose {'never' if first is None else f'{first:.0f} s'} after the inputs started (the first "
           f"relocalization); {s['frame_outcomes']}")
     print("targets (issue 40):")
+    if s.get("played_once"):
+        n, k = s["images_sent_in_all"], s["images_with_a_pose"]
+        n1, k1 = s["images_after_the_first_posed_one"], s["images_with_a_pose_after_the_first"]
+        print(f"  [{ok(n > 0 and k >= 0.9 * n)}] a pose for {k} of the {n} images played ({100 * k / max(n, 1):.0f} %; "
+              f"after the first posed one {k1} of {n1}; target >= 90 %)")
     print(f"  [{ok(share >= 0.95)}] tracking {100 * share:.1f} % of the time after the first relocalization "
           f"({100 * s['tracking_share_without_requested_relocalizations']:.1f} % without the soak's own "
           f"~/relocalize requests; target >= 95 %)")
@@ -801,6 +826,9 @@ if __name__ == "__main__":
                     help="bag: the bag to loop (default: the SUN3D one, made under --work); needs --mesh")
     ap.add_argument("--mesh", type=Path, default=None, help="bag: the map (default: SUN3D, fused under --work)")
     ap.add_argument("--rate", type=float, default=1.0, help="bag: playback rate")
+    ap.add_argument("--once", action="store_true",
+                    help="bag: play it once (no loop); the soak ends %g s after the player (or at --minutes)"
+                         % ONCE_GRACE_S)
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "soak_work",
                     help="where the fused street and the SUN3D mesh and bag are made (kept for the next run)")
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data", help="the RGB-D sequences")
@@ -821,5 +849,6 @@ if __name__ == "__main__":
         ov[k] = _yaml.safe_load(v)
     s = main(a.minutes, a.image_hz, a.odom_hz, a.width, a.height, a.out, a.speed, ov, mode=a.mode,
              domain_id=a.domain_id, work=a.work, data=a.data, bag=a.bag, mesh=a.mesh, rate=a.rate,
-             relocalize_every_s=a.relocalize_every, shift_strength=a.shift, after_first_pose=a.after_first_pose)
+             relocalize_every_s=a.relocalize_every, shift_strength=a.shift, after_first_pose=a.after_first_pose,
+             once=a.once)
     sys.exit(0 if not s["node_crashed"] and s["node_exit_code"] == 0 else 1)
