@@ -284,6 +284,20 @@ class Localizer:
                up: str | np.ndarray = "z") -> RefineResult:
         return self.refiner.refine(image, camera, world_from_cam_init, conf, seed=seed, prior_cov=prior_cov, up=up)
 
+    def renew_renderer(self) -> None:
+        """Replace the renderer by a new one of the same mesh and options (the network stays), in
+        the calling thread. A software GL driver keeps, per context, the memory of the largest
+        draws it served (llvmpipe: +300 MB after one standalone refinement on the fused street,
+        given back only when the context closes; a new one takes 1.3 s there)."""
+        if self._refiner is None:
+            return
+        from .render import Renderer
+
+        old = self._refiner.scorer.renderer
+        self._refiner.scorer.renderer = Renderer(self.mesh, shading=self.shading, backend=self.renderer_backend,
+                                                 **self.renderer_options)
+        old.close()
+
     def close(self) -> None:
         if self._refiner is not None:
             self._refiner.renderer.close()

@@ -108,6 +108,7 @@ def world(tmp_path_factory, street_walk):
     with Renderer(scene) as r:
         rgb_jump = r.render(invert_pose(jump), cam).rgb
         rgb_far = r.render(invert_pose(far), cam).rgb
+        gl_renderer = str(r.info().get("gl_renderer", ""))
     iE = invert_pose(E)
     t0 = 100_000_000_000
     stamps = [t0 + int(i * 1e9 / FPS) for i in range(N_FRAMES)]
@@ -140,6 +141,7 @@ def world(tmp_path_factory, street_walk):
     bag = write_sequence(d / "bag", seq)
     odom_only = [float(pose_errors(odom[4 * i].world_from_cam @ E, poses[i])[0]) for i in range(N_FRAMES)]
     return {"dir": d, "mesh": mesh, "cam": cam, "E": E, "poses": poses, "rgb": rgb, "jump": jump,
+            "gl_renderer": gl_renderer,
             "rgb_jump": rgb_jump, "far": far, "rgb_far": rgb_far, "stamps": stamps, "bag": bag, "odom": odom,
             "odom_only_err": odom_only, "seq": seq, "scene": scene}
 
@@ -480,6 +482,11 @@ def test_bag_replay_poses_and_map_to_odom(world, running):
         tfs = [_tf_of(m) for m in probe.tf]
     stamps = world["stamps"]
     by_stamp = {s: i for i, s in enumerate(stamps)}
+    # The first frame ran the standalone preset: on llvmpipe (software GL) the worker then renews
+    # its renderer, so that the driver gives back that relocalization's draw memory.
+    renewals = _count(probe.last_diag(), "renderer renewals")
+    software_gl = "llvmpipe" in world["gl_renderer"].lower()
+    assert renewals >= 1 if software_gl else renewals == 0, (renewals, world["gl_renderer"])
     # Every frame of this bag has a prior (the first one from /prior_pose, the others from odometry).
     assert len(got) >= math.ceil(0.9 * N_FRAMES), f"{len(got)} poses for {N_FRAMES} frames: {probe.last_diag()}\n{node.tail()}"
     assert all(s in by_stamp for s, _, _ in got), "published stamps must be image stamps"

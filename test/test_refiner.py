@@ -464,3 +464,30 @@ def test_search_space_from_the_prior_covariance_or_the_preset_defaults():
     np.testing.assert_allclose(scale, [0.25, 0.25, 0.01, np.deg2rad(2.0), np.deg2rad(2.0), np.deg2rad(0.5)])
     assert corr[0, 1] == pytest.approx(0.5, abs=1e-3)
     assert np.linalg.eigvalsh(corr).min() > 0
+
+
+def test_a_renewed_renderer_renders_the_same_and_keeps_the_network(street):
+    """renew_renderer (the node's answer to llvmpipe keeping a relocalization's draw memory):
+    a new renderer of the same mesh and options, the same images, the same network and cancel."""
+    from mcloc_ros.geometry import invert_pose
+    from mcloc_ros.render import RendererError
+
+    _, queries = street
+    q = queries[0]
+    loc = Localizer(street[0])
+    try:
+        refiner = loc.refiner
+        stop = object()
+        refiner.cancel = stop
+        old, extractor = refiner.renderer, refiner.extractor
+        before = old.render(invert_pose(q.gt_world_from_cam[None]), q.camera)
+        loc.renew_renderer()
+        assert loc.refiner is refiner and refiner.renderer is not old
+        assert refiner.extractor is extractor and refiner.cancel is stop
+        after = refiner.renderer.render(invert_pose(q.gt_world_from_cam[None]), q.camera)
+        np.testing.assert_array_equal(before.rgb, after.rgb)
+        np.testing.assert_array_equal(before.mask, after.mask)
+        with pytest.raises(RendererError, match="closed"):
+            old.render(invert_pose(q.gt_world_from_cam[None]), q.camera)  # closed
+    finally:
+        loc.close()

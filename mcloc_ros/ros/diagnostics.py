@@ -155,6 +155,7 @@ def _node_values(v: NodeView, tr: Tracker | None, w: Worker) -> list[tuple[str, 
         ("worker errors", w.errors),
         ("last error", w.last_error),
         ("renderer rebuilds", w.renderer_rebuilds),
+        ("renderer renewals", w.renderer_renewals),  # after standalone refinements on llvmpipe (memory)
         ("map_to_odom", "yes" if v.has_map_to_odom else "no (no pose with odometry yet)"),
         ("relocalize requests pending", len(tr.pending_requests) if tr is not None else 0),
     ]

@@ -81,6 +81,7 @@ class Worker:
         self.errors = 0
         self.last_error = ""
         self.renderer_rebuilds = 0
+        self.renderer_renewals = 0
         self.last_latency_s = float("nan")
         self.rss_after_refinement_mb = float("nan")
         self.last_outcome: FrameOutcome | None = None
@@ -256,6 +257,8 @@ class Worker:
             return
         host.update_extrinsic(msg.header.frame_id)
         o = tr.process_frame(stamp, rgb, cam.camera)
+        if o.preset == "standalone" and o.error is None:
+            self._renew_software_renderer(tr)
         if o.preset is not None:
             # A refinement frees tens of MB of per-step buffers into the heap arenas; give them
             # back so that RSS between refinements is the node's live memory, not the high-water
@@ -287,6 +290,29 @@ class Worker:
             host.get_logger().info(f"frame {stamp * 1e-9:.3f} skipped: {o.reason}", throttle_duration_sec=2.0)
         for rid in o.request_ids:
             host.report_request(rid, o.status, o.reason or f"{o.preset} from {o.prior_source}", o)
+
+    def _renew_software_renderer(self, tr: Any) -> None:
+        """After a standalone refinement, on a software GL driver (llvmpipe), a new renderer: the
+        driver keeps the memory of a relocalization's large draws until its context closes
+        (street soak: RSS after a refinement +130 MB at the first relocalization, 1047 -> 1216 MB
+        in 10 minutes). Costs about 1.3 s a relocalization (of 30-55 s) on the fused street."""
+        loc = tr.localizer
+        if loc is None or "llvmpipe" not in str(self._gl_renderer(loc)).lower():
+            return
+        try:
+            loc.renew_renderer()
+        except (RendererError, MeshLoadError, ValueError, OSError, RuntimeError) as err:
+            # the old renderer is still there (the new one is made first): carry on with it
+            self._host.get_logger().warning(f"renderer not renewed: {type(err).__name__}: {err}")
+            return
+        self.renderer_renewals += 1
+
+    @staticmethod
+    def _gl_renderer(loc: Any) -> str:
+        try:
+            return loc.refiner.renderer.info().get("gl_renderer", "")
+        except Exception:  # noqa: BLE001 - a renderer that cannot say is not renewed
+            return ""
 
     def _maybe_rebuild(self, err: BaseException, stop: threading.Event) -> None:
         """A render that failed leaves pyrender's context unusable: make a new renderer."""
