@@ -556,7 +556,8 @@ def soak_lines(out: Path) -> list[str]:
             f"| {num(100 * sm.get('pose_true_error_median_m', float('nan')), '.1f')} cm / "
             f"{num(sm.get('pose_true_error_median_deg', float('nan')), '.2f')} deg "
             f"| {sm.get('failures_n', 0)} ({sm.get('failures_of_good_frames', 0)}) "
-            f"| {num(sm.get('rss_median_growth_after_minute_1_pct', float('nan')), '+.1f')} % "
+            f"| {num(sm.get('rss_after_refinement_growth_after_minute_1_pct', float('nan')), '+.1f')} % / "
+            f"{num(sm.get('rss_growth_after_minute_1_pct', float('nan')), '+.1f')} % "
             f"| {1000 * sm.get('service_answer_median_s', float('nan')):.0f} / "
             f"{1000 * sm.get('service_answer_max_s', float('nan')):.0f} ms | {meta.get('commit', '?')}, "
             f"{meta.get('date', '?')}, load {meta.get('load_1min', float('nan')):.1f} |")
@@ -567,7 +568,8 @@ def soak_lines(out: Path) -> list[str]:
             "(`scripts/soak.py --after-first-pose`); `~/relocalize` is called every 3 minutes. *Tracking*: share of "
             "/diagnostics samples in the tracking state (in brackets: without the soak's own relocalize requests). "
             "*Failures*: frames refined and not published (in brackets: those whose refused pose was within "
-            "5 cm / 2 deg of the truth).", "",
+            "5 cm / 2 deg of the truth). *RSS*: the node's growth after the first minute, right after a "
+            "refinement (heap trimmed: its live memory) / at the minute marks.", "",
             "| soak | min | first pose | tracking | poses/s | true error, median | failures | RSS after min 1 "
             "| services median / max | commit, date, load at start |", "|" + "---|" * 10, *rows, ""]
 

@@ -723,7 +723,11 @@ def _print_checks(s: dict) -> None:
         good = "  <- a GOOD frame refused" if f["good_frame_refused"] else ""
         loop = f" loop {f['loop']}" if f["loop"] is not None else ""
         print(f"  {f['stamp']:.3f}{loop} {f['preset']} -> {f['state_after']}: true error {e}{good}; {f['reason']}")
-    rss = s.get("rss_median_growth_after_minute_1_pct", math.nan)
+    # Growth of the node's memory: at the minute marks and right after a refinement (heap trimmed:
+    # its live memory, the figures issue 40 quoted); the median over a minute is printed beside
+    # them, high in a minute with a relocalization in progress (its draws and feature maps).
+    rss = max(s.get("rss_growth_after_minute_1_pct", math.nan),
+              s.get("rss_after_refinement_growth_after_minute_1_pct", math.nan))
     ok = lambda c: "ok " if c else "NOT"  # noqa: E731
     share = s["tracking_share_after_first_relocalization"]
     first = s["first_pose_after_s"]
@@ -744,8 +748,10 @@ def _print_checks(s: dict) -> None:
           f"{s['standalone_refinements_s']} s; target >= 1)")
     print(f"  [{ok(s['failures_of_good_frames'] == 0)}] {s['failures_of_good_frames']} of {s['failures_n']} failures "
           f"refused a pose within {100 * GOOD_M:.0f} cm / {GOOD_DEG:g} deg of the truth (target 0)")
-    print(f"  [{ok(math.isfinite(rss) and rss < 5.0)}] RSS growth after the first minute {rss:.1f} % "
-          f"(medians over the minute; at the marks {s['rss_growth_after_minute_1_pct']:.1f} %; target < 5 %)")
+    print(f"  [{ok(math.isfinite(rss) and rss < 5.0)}] RSS growth after the first minute: at the marks "
+          f"{s['rss_growth_after_minute_1_pct']:.1f} %, after a refinement "
+          f"{s.get('rss_after_refinement_growth_after_minute_1_pct', math.nan):.1f} % (medians over the minute "
+          f"{s.get('rss_median_growth_after_minute_1_pct', math.nan):.1f} %, peaks in relocalizations; target < 5 %)")
     srv = s["service_answer_max_s"]
     print(f"  [{ok(srv < 1.0)}] services answered in {1e3 * s['service_answer_median_s']:.0f} ms median, "
           f"{1e3 * srv:.0f} ms max (target < 1 s)")
