@@ -298,11 +298,12 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
         got = list(poses)
         stamps_sent = set(sent)
     posed = stamps_sent & {st for _, st, _ in got}
+    first_posed = min((st for _, st, _ in got), default=math.inf)
     # every image sent, and those the node published a pose for (--once: the bag's share; the
     # minute rows count the whole minutes only)
     coverage = {"images_sent_in_all": len(stamps_sent), "images_with_a_pose": len(posed),
-                "images_after_the_first_posed_one": sum(1 for st in stamps_sent if got and st > min(x for _, x, _ in got)),
-                "images_with_a_pose_after_the_first": sum(1 for st in posed if st > min(x for _, x, _ in got)) if got else 0,
+                "images_after_the_first_posed_one": sum(1 for st in stamps_sent if st > first_posed),
+                "images_with_a_pose_after_the_first": sum(1 for st in posed if st > first_posed),
                 "played_once": bool(once)}
     summary = _summary(minutes_rows, service_times, status_in, crashed, rc, "Traceback" in text,
                        [d for _, d in diags])

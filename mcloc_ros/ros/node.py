@@ -21,8 +21,9 @@ Topics (relative, so that namespaces and remaps apply):
 
 Threads: subscriptions, services, parameters and timers run on one single-threaded executor
 (rclpy's multi-threaded one delayed callbacks enough to lose 52-78 % of 10 Hz 640x480 images
-and their camera_info at keep-last 1; benchmarks/bench_transport.py --executor); the renderer, the features and every refinement run in one worker thread that takes the
-newest frame from a one-slot buffer (frames replaced before being taken count as dropped).
+and their camera_info at keep-last 1; benchmarks/bench_transport.py --executor); the renderer,
+the features and every refinement run in one worker thread that takes the newest frame from a
+one-slot buffer (frames replaced before being taken count as dropped).
 
 Parts (each a small class or module the node owns): :mod:`.worker` (the worker thread and its
 frame slot), :mod:`.pose_store` (the start pose and the saved pose), :mod:`.diagnostics`

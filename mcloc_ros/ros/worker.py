@@ -294,8 +294,8 @@ class Worker:
     def _renew_software_renderer(self, tr: Any) -> None:
         """After a standalone refinement, on a software GL driver (llvmpipe), a new renderer: the
         driver keeps the memory of a relocalization's large draws until its context closes
-        (street soak: RSS after a refinement +130 MB at the first relocalization, 1047 -> 1216 MB
-        in 10 minutes). Costs about 1.3 s a relocalization (of 30-55 s) on the fused street."""
+        (street soak, RSS after a refinement over 10 minutes: 1047 -> 1216 MB without, 832 -> 849 MB
+        with it). Costs about 1.3 s a relocalization (of 30-55 s) on the fused street."""
         loc = tr.localizer
         if loc is None or "llvmpipe" not in str(self._gl_renderer(loc)).lower():
             return
