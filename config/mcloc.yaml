@@ -24,6 +24,7 @@
     image_transport: "raw"  # [configure] raw: subscribe to image; compressed: to image/compressed
     rectified_input: false  # [configure] the image is already rectified (image_rect): use camera_info P, no distortion
     input_settle_s: 0.05  # wait this long after an image arrives, then take the newest one, so that its prior / odometry arrive too (s)
+    frame_queue_size: 30  # frames kept while the worker is busy, taken oldest first while it keeps pace with the images (mean time per frame under the mean image period: a slow camera, a relocalization's backlog at a slowed replay), else only the newest; memory up to this many images (1: only the newest)
     autostart: false  # [start] configure and activate by itself at start (for 'ros2 run'; leave false under a lifecycle manager)
     tf_broadcast: true  # broadcast map->odom on TF (when tf2_ros imports); ~/map_to_odom is always published
     transform_tolerance: 1.0  # map->odom is stamped image stamp + this (s), as in AMCL

@@ -452,6 +452,10 @@ def _bag_feed(node, work, data, bag, mesh, rate, once, env, out, lock, sent, no_
     truth = soak_scene.BagTruth(Path(bag), BAG_TOPICS)
     last_prior = [-math.inf]
 
+    def send_prior(nxt):
+        ps, T, C = nxt
+        pub_prior.publish(cv.pose_with_cov_to_msg(T, np.zeros((6, 6)) if C is None else C, ps, "map"))
+
     def on_info(m):
         s = cv.stamp_to_ns(m.header.stamp)
         now = time.monotonic()
@@ -463,8 +467,7 @@ def _bag_feed(node, work, data, bag, mesh, rate, once, env, out, lock, sent, no_
             nxt = truth.next_prior(s)
             if nxt is not None:
                 last_prior[0] = now
-                ps, T, C = nxt
-                pub_prior.publish(cv.pose_with_cov_to_msg(T, np.zeros((6, 6)) if C is None else C, ps, "map"))
+                send_prior(nxt)
 
     node.create_subscription(CameraInfo, BAG_TOPICS[1], on_info, qos_sensor)
     play_log = open(out / "play.log", "w")
@@ -473,6 +476,12 @@ def _bag_feed(node, work, data, bag, mesh, rate, once, env, out, lock, sent, no_
            "--rate", str(rate), "--topics", *BAG_TOPICS, "--wait-for-subscribers", "30"]
 
     def start():
+        first = truth.first_prior()
+        if first is not None:   # the first image's prior, before it (no image before it can carry it)
+            t = time.monotonic()
+            while pub_prior.get_subscription_count() == 0 and time.monotonic() - t < 10.0:
+                time.sleep(0.05)
+            send_prior(first)
         procs.append(subprocess.Popen(cmd, env=env, stdout=play_log, stderr=subprocess.STDOUT, cwd=str(ROOT)))
 
     def stop_feed():

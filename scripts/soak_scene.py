@@ -198,6 +198,13 @@ class BagTruth:
         j += 1
         if j == len(self.stamps):
             j, k = 0, k + 1
+        return self._prior_of(j, k)
+
+    def first_prior(self) -> tuple[int, np.ndarray, np.ndarray | None] | None:
+        """The bag's prior of its first image (as :meth:`next_prior`), to send before playing."""
+        return self._prior_of(0, 0) if self.stamps else None
+
+    def _prior_of(self, j: int, k: int) -> tuple[int, np.ndarray, np.ndarray | None] | None:
         s = self.stamps[j]
         for p in self.priors:
             if abs(p.stamp_ns - s) <= 1_000_000:

@@ -663,6 +663,17 @@ def test_relocalize_answers_at_once(world, running):
     t = time.monotonic()
     r = probe.call(GetParameters, f"{NODE}/get_parameters", GetParameters.Request(names=["global_frame_id"]), 10.0)
     assert r.values[0].string_value == "map" and time.monotonic() - t < 1.0
+    # The next two frames arrive during the relocalization (odometry moves with the camera again):
+    # they wait in the worker's queue, and both are tracked after it, oldest first (the node keeps
+    # pace with this camera: its frames so far came seconds apart).
+    for i in (1, 2):
+        probe.pub_odom.publish(_odom_msg(odom_last @ invert_pose(_base(world, jump[0])) @ _base(world, jump[i]), stamps[i]))
+        time.sleep(0.1)
+        probe.pub_info.publish(_info_msg(cam, stamps[i]))
+        probe.pub_image.publish(_image_msg(rgb[i], stamps[i]))
+    d = probe.wait_diag(lambda d: _count(d, "frames queued") == 2, 10.0, "both frames in the queue", node)
+    assert d["state"] == "relocalizing", d
+    dropped = _count(d, "frames dropped")
     _, T, _ = _wait_pose(probe, stamps[0], node, timeout=120.0)
     te, re = pose_errors(T, _base(world, jump[0]))
     assert te < 0.25 and re < 2.5, (te, re)
@@ -674,16 +685,16 @@ def test_relocalize_answers_at_once(world, running):
         kv = {k.key: k.value for k in st.values}
         assert kv["status"] == "published" and "prior_pose" in st.message, (st.message, kv)
         assert int(kv["stamp"].split(".")[0]) == stamps[0] // 1_000_000_000 and "position" in kv
-    # And tracking goes on from there (odometry now moves with the camera again).
+    # And tracking goes on from there, through both queued frames in order.
     for i in (1, 2):
-        probe.pub_odom.publish(_odom_msg(odom_last @ invert_pose(_base(world, jump[0])) @ _base(world, jump[i]), stamps[i]))
-        time.sleep(0.1)
-        probe.pub_info.publish(_info_msg(cam, stamps[i]))
-        probe.pub_image.publish(_image_msg(rgb[i], stamps[i]))
-        _wait_pose(probe, stamps[i], node)
-    _, T, _ = _wait_pose(probe, stamps[2], node)
-    te, re = pose_errors(T, _base(world, jump[2]))
-    assert te < 0.25 and re < 2.5, (te, re)
+        _, T, _ = _wait_pose(probe, stamps[i], node)
+        te, re = pose_errors(T, _base(world, jump[i]))
+        assert te < 0.25 and re < 2.5, (i, te, re)
+    with probe.lock:
+        order = [_pose_of(m)[0] for m in probe.poses if _pose_of(m)[0] in stamps]
+    assert order == stamps[:3], order
+    d = probe.last_diag()
+    assert _count(d, "frames dropped") == dropped and d["keeping pace with the images"].startswith("yes"), d
 
 
 def test_bad_inputs_leave_the_node_publishing(world, running):

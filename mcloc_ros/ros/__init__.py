@@ -1,7 +1,7 @@
 """The ROS 2 side of mcloc_ros: the managed node ``mcloc_node`` and what adapts ROS to the core.
 
     node         MclocNode (rclpy lifecycle node), main() (console script ``mcloc_node``)
-    worker       the worker thread: localizer, one-slot frame buffer, map reloads
+    worker       the worker thread: localizer, frame queue, map reloads
     pose_store   the start pose: initial_pose parameters or the saved pose (YAML)
     diagnostics  /diagnostics: input rates and the node's DiagnosticStatus
     memory       the process's RSS and glibc heap settings

@@ -150,6 +150,9 @@ def _node_values(v: NodeView, tr: Tracker | None, w: Worker) -> list[tuple[str, 
         ("image arrival", image_arrival(v.rates).text()),
         ("frames ignored while inactive", v.ignored_inactive),
         ("frames dropped", w.dropped),
+        ("frames queued", w.queued),
+        ("keeping pace with the images", {None: "not measured yet", True: "yes: oldest frame first",
+                                          False: "no: newest frame only"}[w.catching_up()]),
         ("latency (s)", w.last_latency_s),  # image arrival -> pose published, wall clock
         ("RSS after the last refinement (MB)", w.rss_after_refinement_mb),  # heap trimmed: live memory
         ("worker errors", w.errors),

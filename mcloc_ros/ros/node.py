@@ -6,7 +6,8 @@ transition with a message naming it) and loads mesh, renderer and network in the
 thread; frames are processed only while active; cleanup frees them; shutdown exits.
 
 Topics (relative, so that namespaces and remaps apply):
-    in   image (sensor_msgs/Image) or image/compressed (CompressedImage), best effort, keep last 1;
+    in   image (sensor_msgs/Image) or image/compressed (CompressedImage), best effort, keep last 1 (the
+         node's own frame queue is in the worker, see below);
          camera_info (best effort, keep last 5, the latest used); prior_pose (PoseWithCovarianceStamped,
          best effort: matches reliable and best-effort publishers); initialpose (reliable,
          as AMCL / rviz); odom (nav_msgs/Odometry, best effort)
@@ -22,11 +23,12 @@ Topics (relative, so that namespaces and remaps apply):
 Threads: subscriptions, services, parameters and timers run on one single-threaded executor
 (rclpy's multi-threaded one delayed callbacks enough to lose 52-78 % of 10 Hz 640x480 images
 and their camera_info at keep-last 1; benchmarks/bench_transport.py --executor); the renderer,
-the features and every refinement run in one worker thread that takes the newest frame from a
-one-slot buffer (frames replaced before being taken count as dropped).
+the features and every refinement run in one worker thread that takes frames from a queue of at
+most frame_queue_size: oldest first while it keeps pace with the images, else the newest (frames
+dropped from the queue are counted; see :mod:`.worker`).
 
 Parts (each a small class or module the node owns): :mod:`.worker` (the worker thread and its
-frame slot), :mod:`.pose_store` (the start pose and the saved pose), :mod:`.diagnostics`
+frame queue), :mod:`.pose_store` (the start pose and the saved pose), :mod:`.diagnostics`
 (/diagnostics), :mod:`.memory` (glibc heap), :mod:`.parameters`, :mod:`.conversions`,
 :mod:`.frames` (TF). The node keeps the lifecycle, the parameters, the subscriptions and
 services and what it publishes.
@@ -79,8 +81,8 @@ __all__ = ["MclocNode", "main", "NODE_NAME"]
 NODE_NAME = prm.NODE_NAME
 TF_PERIOD_S = 0.1          # map->odom is re-sent at this period with the newest image stamp
 # Images: best effort (matches a camera driver's best-effort sensor-data publisher and a reliable one alike; a
-# reliable subscription would not match the former), keep last 1 (only the newest frame is wanted: the worker
-# takes the newest, and a deeper queue would hold stale images of up to MBs each).
+# reliable subscription would not match the former), keep last 1 (the callback moves each image to the worker's
+# own queue at once, see worker.py).
 SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                         durability=DurabilityPolicy.VOLATILE)
 # camera_info: a few kept, so that one arriving right behind its image is not overwritten before it is
@@ -98,7 +100,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         # the worker) holds get_state, parameters and /diagnostics until it returns, as in an rclcpp node.
         LifecycleNodeMixin.__init__(self)
         self._lock = threading.RLock()
-        self.worker = Worker(self)              # the worker thread, its frame slot and counters
+        self.worker = Worker(self)              # the worker thread, its frame queue and counters
         self.pose_store = PoseStore(self.get_fully_qualified_name, self.get_logger())
         self.finalized = threading.Event()
         self.tracker: Tracker | None = None
@@ -418,7 +420,7 @@ class MclocNode(LifecycleNodeMixin, Node):
         if self._tf is not None:
             self._tf.close()
             self._tf = None
-        self.worker.clear_slot()
+        self.worker.clear_queue()
         self.tracker = None
         self._camera = None
         self.worker.last_outcome = None  # holds the last result (particles) and exception

@@ -137,6 +137,10 @@ def _input_specs() -> list[ParamSpec]:
         S("rectified_input", False, "the image is already rectified (image_rect): use camera_info P, no distortion"),
         S("input_settle_s", 0.05, "wait this long after an image arrives, then take the newest one, so that its "
           "prior / odometry arrive too (s)", (0.0, 10.0), when="runtime"),
+        S("frame_queue_size", 30, "frames kept while the worker is busy, taken oldest first while it keeps pace "
+          "with the images (mean time per frame under the mean image period: a slow camera, a relocalization's "
+          "backlog at a slowed replay), else only the newest; memory up to this many images (1: only the newest)",
+          (1, 1000), when="runtime"),
     ]
 
 

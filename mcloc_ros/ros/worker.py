@@ -1,12 +1,18 @@
-"""The node's worker thread: builds the localizer, takes frames from a one-slot buffer, reloads maps.
+"""The node's worker thread: builds the localizer, takes frames from a bounded queue, reloads maps.
 
 Mesh, renderer and network are made in this thread (EGL contexts are bound to the thread that
-made them), and every refinement runs in it. The node owns one :class:`Worker` for its life
+made them), and every refinement runs in it. Frames that arrive while the worker is busy wait
+in a queue of at most ``frame_queue_size``. The worker takes them oldest first while it can
+catch up (its mean time per frame, relocalizations left out, is under the mean image period:
+a queue drains only then), so that a slow camera or a slowed replay gets a pose for every
+frame, the backlog of a relocalization included; otherwise it takes the newest and drops the
+rest (a 30 Hz camera against 1 s refinements, where a backlog would only grow stale). The node owns one :class:`Worker` for its life
 and starts a thread of it at each configure; the node is reached only through
 :class:`WorkerHost`.
 """
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from pathlib import Path
@@ -22,6 +28,8 @@ from .conversions import CameraModel
 from .memory import malloc_trim, rss_mb
 
 __all__ = ["LoadError", "Worker", "WorkerHost", "close_quietly"]
+
+PACE_WINDOW = 10   # frames over which the mean handling time and the mean image period are taken
 
 
 class LoadError(RuntimeError):
@@ -62,14 +70,16 @@ def close_quietly(loc: Any, logger: Any) -> None:
 
 
 class Worker:
-    """The frame slot and the worker thread of ``host`` (one thread per configure), with the
+    """The frame queue and the worker thread of ``host`` (one thread per configure), with the
     counters that /diagnostics reports (kept over configure cycles)."""
 
     def __init__(self, host: WorkerHost) -> None:
         self._host = host
         self._cond = threading.Condition()
-        self._slot: tuple[Any, float] | None = None     # (message, arrival time)
-        self._slot_seen: float | None = None
+        self._queue: collections.deque[tuple[Any, float]] = collections.deque()   # (message, arrival time)
+        self._slot_seen: float | None = None            # when the queue last went from empty to not
+        self._arrivals: collections.deque[float] = collections.deque(maxlen=PACE_WINDOW + 1)
+        self._handling_s: collections.deque[float] = collections.deque(maxlen=PACE_WINDOW)
         self._reload: str | None = None
         self.stop = threading.Event()                   # the running thread's own stop event
         self.thread: threading.Thread | None = None
@@ -126,20 +136,44 @@ class Worker:
         return t is not None and not t.is_alive() and not self.stop.is_set()
 
     def offer(self, msg: Any) -> None:
-        """Put an image in the slot; one not yet taken is replaced (counted as dropped)."""
+        """Queue an image. Past ``frame_queue_size`` (1 while the worker cannot catch up) the
+        oldest waiting frame is dropped (counted)."""
         with self._cond:
             now = time.monotonic()
-            if self._slot is not None:
-                self.dropped += 1
-                self._host.settle(self._slot[0])
-            else:
+            self._arrivals.append(now)
+            if not self._queue:
                 self._slot_seen = now
-            self._slot = (msg, now)
+            self._queue.append((msg, now))
+            keep = self._queue_size() if self.catching_up() is not False else 1
+            while len(self._queue) > keep:
+                self._drop(self._queue.popleft())
             self._cond.notify_all()
 
-    def clear_slot(self) -> None:
+    def clear_queue(self) -> None:
         with self._cond:
-            self._slot = None
+            self._queue.clear()
+
+    @property
+    def queued(self) -> int:
+        """Frames waiting now."""
+        return len(self._queue)
+
+    def catching_up(self) -> bool | None:
+        """Whether the worker keeps pace with the images: its mean time per frame (the last
+        PACE_WINDOW handled, standalone refinements left out) under the mean interval between
+        the last images (a queue drains only then); None until both are measured."""
+        if len(self._handling_s) == 0 or len(self._arrivals) < 3:
+            return None
+        a = self._arrivals
+        period = (a[-1] - a[0]) / (len(a) - 1)
+        return sum(self._handling_s) / len(self._handling_s) < period
+
+    def _queue_size(self) -> int:
+        return max(1, int(self._host.params.get("frame_queue_size", 1)))
+
+    def _drop(self, entry: tuple[Any, float]) -> None:
+        self.dropped += 1
+        self._host.settle(entry[0])
 
     def request_reload(self, path: str) -> None:
         """Load the mesh at ``path`` in the worker; the current map stays until it is ready."""
@@ -170,7 +204,7 @@ class Worker:
         try:
             while not stop.is_set():
                 with self._cond:
-                    while not stop.is_set() and self._reload is None and not (self._slot and host.active):
+                    while not stop.is_set() and self._reload is None and not (self._queue and host.active):
                         self._cond.wait(0.5)
                     if stop.is_set():
                         break
@@ -190,26 +224,36 @@ class Worker:
             close_quietly(loc, host.get_logger())
 
     def _take_and_handle(self, stop: threading.Event) -> bool:
-        """Wait input_settle_s after the slot filled, then take the newest frame and handle it."""
+        """Wait input_settle_s after the queue filled, then take a frame (the oldest while
+        catching up, else the newest) and handle it."""
         host = self._host
         settle = float(host.params.get("input_settle_s", 0.0))
         with self._cond:
             seen = self._slot_seen or time.monotonic()
             while not stop.is_set() and time.monotonic() < seen + settle:
                 self._cond.wait(seen + settle - time.monotonic())
-            if stop.is_set() or self._slot is None or not host.active:
+            if stop.is_set() or not self._queue or not host.active:
                 return False
-            msg, arrived = self._slot
-            self._slot = None
-            self._slot_seen = None
+            if self.catching_up() is False:
+                msg, arrived = self._queue.pop()
+                while self._queue:
+                    self._drop(self._queue.popleft())
+            else:
+                msg, arrived = self._queue.popleft()
+            self._slot_seen = self._queue[0][1] if self._queue else None
+        t0 = time.monotonic()
+        standalone = False
         try:
-            self._handle(msg, arrived, stop)
+            standalone = self._handle(msg, arrived, stop)
         except Exception as err:  # noqa: BLE001 - reported; the node keeps running
             self.errors += 1
             self.last_error = f"{type(err).__name__}: {err}"
             host.get_logger().error(f"frame failed: {self.last_error}")
         finally:
             host.settle(msg)
+            if not standalone:   # a relocalization is not the pace of tracking
+                with self._cond:
+                    self._handling_s.append(time.monotonic() - t0)
         return True
 
     def _build_localizer(self, mesh_path: str, stop: threading.Event) -> Localizer:
@@ -241,11 +285,12 @@ class Worker:
             tr.reset(f"new map '{path}'")
         return new
 
-    def _handle(self, msg: Any, arrived: float, stop: threading.Event) -> None:
+    def _handle(self, msg: Any, arrived: float, stop: threading.Event) -> bool:
+        """Refine one frame and report it; True if it ran the standalone preset."""
         host = self._host
         tr = host.tracker
         if tr is None:
-            return
+            return False
         try:
             stamp, rgb, cam = host.frame_from_msg(msg)
         except ValueError as err:
@@ -254,7 +299,7 @@ class Worker:
                 reason = "image encoding: " + reason
             tr.note_skipped(reason)
             host.get_logger().warning(f"frame skipped: {reason}", throttle_duration_sec=2.0)
-            return
+            return False
         host.update_extrinsic(msg.header.frame_id)
         o = tr.process_frame(stamp, rgb, cam.camera)
         if o.preset == "standalone" and o.error is None:
@@ -266,13 +311,15 @@ class Worker:
             # That RSS, on /diagnostics, is the figure a leak would raise whatever the workload.
             malloc_trim()
             self.rss_after_refinement_mb = rss_mb()
+        standalone = o.preset == "standalone"
         if stop.is_set() or not host.context.ok():
-            return  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
+            return standalone  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
         self.last_outcome = o
         if o.error is not None:
             self.last_error = f"{type(o.error).__name__}: {o.error}"
             self._maybe_rebuild(o.error, stop)
         self._report(o, stamp, msg, rgb, cam, arrived)
+        return standalone
 
     def _report(self, o: FrameOutcome, stamp: int, msg: Any, rgb: np.ndarray, cam: CameraModel,
                 arrived: float) -> None:
