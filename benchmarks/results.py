@@ -115,13 +115,21 @@ class SoakSet:
     mode: str         # "street" or "bag"
     label: str
     domain_id: int
+    args: tuple[str, ...] = ()    # beyond --mode and --domain-id ({work}: the --work folder)
 
 
-SOAK_SETS = (
-    SoakSet("soak_street", "street", "street fused from simulated RGB-D, shifted renders at 30 Hz", 73),
-    SoakSet("soak_bag", "bag", "SUN3D bag looped (mcloc play --loop --loop-stamps continue)", 74),
-)
 SOAK_MINUTES = 10.0
+SOAK_SETS = (
+    SoakSet("soak_street", "street", "street fused from simulated RGB-D, shifted renders at 30 Hz", 73,
+            ("--minutes", f"{SOAK_MINUTES:g}", "--after-first-pose", "--work", "{work}/soak")),
+    SoakSet("soak_bag", "bag", "SUN3D bag looped (mcloc play --loop --loop-stamps continue)", 74,
+            ("--minutes", f"{SOAK_MINUTES:g}", "--after-first-pose", "--work", "{work}/soak")),
+    # The held-out check: a real 640x480 bag played once at 0.1x (a frame every 1.75 s) must get a
+    # pose for (almost) every frame, its first relocalization's backlog included.
+    SoakSet("soak_heldout", "bag", "TUM fr3 teddy held-out frames, 640x480, played once at 0.1x", 75,
+            ("--bag", "{work}/tum/q01_vga/bag", "--mesh", "{work}/tum/mesh.ply", "--rate", "0.1", "--once",
+             "--minutes", "5", "--relocalize-every", "0")),
+)
 ALL_KEYS = tuple(s.key for s in QUERY_SETS + BAG_SETS + SOAK_SETS)
 
 # What step 1 runs for a missing path (relative to --work). The bag of q01 has no odometry and a
@@ -146,7 +154,10 @@ def make_steps(work: Path, data: Path) -> list[tuple[Path, list[str]]]:
         steps.append((mesh, ["mcloc", "mesh-from-rgbd", "--frames", str(data / frames), "--out", str(mesh),
                              "--exclude-every", "5", "--no-progress"]))
         q01 = Q01_ARGS + ["--bag-prior-every", str(BAG_PRIOR_EVERY[scene])]
-        for sub, extra in (("q03", Q03_ARGS), ("q01", q01)):
+        subs = [("q03", Q03_ARGS), ("q01", q01)]
+        if scene == "tum":   # soak_heldout's bag: the q01 frames at full size, with odometry
+            subs.append(("q01_vga", [*q01, "--bag-odom-drift", "1", "--width", "640", "--height", "480"]))
+        for sub, extra in subs:
             steps.append((work / scene / sub / "queries.json",
                           ["mcloc", "make-queries", "--mesh-info", f"{mesh}.json", "--out", str(work / scene / sub),
                            *extra, "--no-progress"]))
@@ -177,6 +188,7 @@ def needed(keys: set[str], path: Path, work: Path) -> bool:
     want = [work / s.mesh for s in QUERY_SETS + BAG_SETS if s.key in keys]
     want += [work / s.queries for s in QUERY_SETS if s.key in keys]
     want += [work / b.bag for b in BAG_SETS if b.key in keys]
+    want += [Path(a.format(work=work)) for k in SOAK_SETS if k.key in keys for a in k.args if a.startswith("{work}")]
     return any(w == path or w.parent == path.parent or w == path.parent for w in want)
 
 
@@ -258,8 +270,8 @@ def run_sets(keys: list[str], work: Path, out: Path, n: int | None, command: str
         if k.key not in keys:
             continue
         meta = {**stamp(command, mach), "work": str(work), "made": made}
-        cmd = [py, "scripts/soak.py", "--mode", k.mode, "--minutes", f"{SOAK_MINUTES:g}", "--after-first-pose",
-               "--work", str(work / "soak"), "--domain-id", str(k.domain_id), "--out", str(out / k.key)]
+        cmd = [py, "scripts/soak.py", "--mode", k.mode, *(a.format(work=work) for a in k.args),
+               "--domain-id", str(k.domain_id), "--out", str(out / k.key)]
         run(cmd, log)
         (out / f"{k.key}.meta.json").write_text(json.dumps({**meta, "run": shlex.join(cmd)}, indent=1))
 
@@ -542,12 +554,15 @@ def max_seconds(out: Path, r: Row) -> float:
 
 def soak_lines(out: Path) -> list[str]:
     """The soaks' section: one row per soak run found in ``out``."""
-    rows = []
+    rows, once = [], []
     for k in SOAK_SETS:
         f = out / k.key / "soak.json"
         if not f.is_file():
             continue
         sm, meta = json.loads(f.read_text())["summary"], read_meta(out, k.key)
+        if "--once" in k.args:
+            once += heldout_lines(k, sm, meta)
+            continue
         rows.append(
             f"| {k.label} | {sm.get('minutes', float('nan')):.0f} | {sm.get('first_pose_after_s') or float('nan'):.0f} s "
             f"| {pct(sm.get('tracking_share_after_first_relocalization', float('nan')))} "
@@ -562,7 +577,7 @@ def soak_lines(out: Path) -> list[str]:
             f"{1000 * sm.get('service_answer_max_s', float('nan')):.0f} ms | {meta.get('commit', '?')}, "
             f"{meta.get('date', '?')}, load {meta.get('load_1min', float('nan')):.1f} |")
     if not rows:
-        return []
+        return once
     return ["## Staying on track (10-minute soaks)", "",
             "The real node over DDS, fed images, camera_info and odometry for ten minutes from its first pose "
             "(`scripts/soak.py --after-first-pose`); `~/relocalize` is called every 3 minutes. *Tracking*: share of "
@@ -571,7 +586,21 @@ def soak_lines(out: Path) -> list[str]:
             "5 cm / 2 deg of the truth). *RSS*: the node's growth after the first minute, right after a "
             "refinement (heap trimmed: its live memory) / at the minute marks.", "",
             "| soak | min | first pose | tracking | poses/s | true error, median | failures | RSS after min 1 "
-            "| services median / max | commit, date, load at start |", "|" + "---|" * 10, *rows, ""]
+            "| services median / max | commit, date, load at start |", "|" + "---|" * 10, *rows, "", *once]
+
+
+def heldout_lines(k: SoakSet, sm: dict, meta: dict) -> list[str]:
+    """A bag played once into the node: the share of its images that got a pose."""
+    n, got = sm.get("images_sent_in_all", 0), sm.get("images_with_a_pose", 0)
+    first = sm.get("first_pose_after_s") or float("nan")
+    return [f"**Every frame at a slow rate.** {k.label} (`scripts/soak.py --mode {k.mode} {' '.join(a.format(work='W') for a in k.args)}`): "
+            f"**{got} of {n} images got a pose** ({pct(got / n if n else float('nan'))}); the first {first:.0f} s "
+            f"after the player started (the first relocalization; the frames meanwhile waited in the node's queue, "
+            f"latest pose {sm.get('latency_max_s', float('nan')):.0f} s after its image); true error median "
+            f"{num(100 * sm.get('pose_true_error_median_m', float('nan')), '.1f')} cm / "
+            f"{num(sm.get('pose_true_error_median_deg', float('nan')), '.2f')} deg; {sm.get('failures_n', 0)} "
+            f"failures. At {meta.get('commit', '?')}, {meta.get('date', '?')}, load "
+            f"{meta.get('load_1min', float('nan')):.1f}.", ""]
 
 
 def regenerate_lines() -> list[str]:
@@ -584,7 +613,8 @@ def regenerate_lines() -> list[str]:
             "- meshes: `mcloc mesh-from-rgbd --frames ../shared/data/<scene> --out W/<scene>/mesh.ply "
             "--exclude-every 5` (SUN3D: fragment 2; 2 cm voxels);",
             f"- queries: `mcloc make-queries --mesh-info W/<scene>/mesh.ply.json --out W/<scene>/q03 {q03}` "
-            f"and `... --out W/<scene>/q01 {q01} --bag-prior-every 7|4` (SUN3D, TUM; no odometry);",
+            f"and `... --out W/<scene>/q01 {q01} --bag-prior-every 7|4` (SUN3D, TUM; no odometry); TUM's "
+            "`q01_vga` (the held-out soak's bag) adds `--bag-odom-drift 1 --width 640 --height 480`;",
             f"- retrieval-like starts: `... --out W/<scene>/near {shlex.join(NEAR_ARGS)}` (each query starts at "
             "the true pose of its nearest mapping frame);",
             "- split: `mcloc mesh-from-rgbd ... --out W/<scene>_split/mesh.ply --use 0:25|0:94`, the same three "
@@ -595,7 +625,9 @@ def regenerate_lines() -> list[str]:
             "--json runs/results/KEY.json --plot runs/results/KEY.png`;",
             "- a bag: `mcloc refine-bag --mesh M --bag B --out runs/results/KEY --up-axis U`, then "
             "`mcloc evaluate --gt B --est runs/results/KEY/poses.tum --results runs/results/KEY/results.json "
-            "--out runs/results/KEY/eval`.", "",
+            "--out runs/results/KEY/eval`;",
+            "- a soak: `python scripts/soak.py --mode street|bag ... --out runs/results/KEY` (its arguments are "
+            "in the soak's row).", "",
             "Why the presets are as they are: [DECISIONS.md](DECISIONS.md). The lab notebook these choices came "
             "from (3,355 lines, issues 2-9) is in git: `git show b37583d:docs/RESULTS.md`.", ""]
 
