@@ -71,7 +71,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 DOMAIN_ID = 71  # default; --domain-id sets it
 GOOD_M, GOOD_DEG = 0.05, 2.0  # a failed frame whose refined pose was this close to the truth was a good one
 BAG_TOPICS = ["/camera/image_raw", "/camera/camera_info", "/odom"]
-ONCE_GRACE_S = 15.0  # --once: the soak ends this long after the player, when the last frame has been refined
+ONCE_GRACE_S = 15.0  # --once: the soak ends this long after the player ended and the node handled every frame
 
 
 @dataclass
@@ -263,7 +263,11 @@ def main(minutes: float = 10.0, image_hz: float = 30.0, odom_hz: float = 100.0, 
         if el >= total_s:
             break
         if feed.done():
-            if t_done is None:
+            with lock:
+                d = dict(diags[-1][1]) if diags else {}
+            if not _drained(d):
+                t_done = None      # the node still has frames queued or in hand
+            elif t_done is None:
                 t_done = el
             elif el - t_done >= ONCE_GRACE_S:
                 break
@@ -329,6 +333,20 @@ def _params_yaml(params: dict) -> str:
 
     Dumper.add_representer(str, lambda d, v: d.represent_scalar("tag:yaml.org,2002:str", v, style='"'))
     return yaml.dump({"/**/mcloc_node": {"ros__parameters": params}}, Dumper=Dumper)
+
+
+def _drained(d: dict) -> bool:
+    """From a /diagnostics sample: the node has no frame queued or in hand (every frame it
+    received was refined, propagated, skipped, dropped or ignored)."""
+    def n(key: str) -> int:
+        try:
+            return int(d.get(key, "0"))
+        except ValueError:
+            return 0
+
+    handled = sum(n(k) for k in ("frames processed", "frames propagated", "frames skipped", "frames dropped",
+                                 "frames ignored while inactive"))
+    return bool(d) and n("frames queued") == 0 and handled >= n("frames received")
 
 
 def _wait_first_pose(proc, no_pose, diags, lock, max_s: float, t0: float) -> float:
@@ -843,7 +861,8 @@ if __name__ == "__main__":
     ap.add_argument("--mesh", type=Path, default=None, help="bag: the map (default: SUN3D, fused under --work)")
     ap.add_argument("--rate", type=float, default=1.0, help="bag: playback rate")
     ap.add_argument("--once", action="store_true",
-                    help="bag: play it once (no loop); the soak ends %g s after the player (or at --minutes)"
+                    help="bag: play it once (no loop); the soak ends %g s after the player ended and the node "
+                         "handled every frame (or at --minutes)"
                          % ONCE_GRACE_S)
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "soak_work",
                     help="where the fused street and the SUN3D mesh and bag are made (kept for the next run)")
