@@ -82,6 +82,10 @@ QUERY_SETS = (
              "sun3d_split/q03/queries.json", "standalone"),
     QuerySet("tum_split_q03", "real", "TUM fr3 teddy, split", "0.3 m / 10 deg", "tum_split/mesh.ply",
              "tum_split/q03/queries.json", "standalone"),
+    # The same queries with their truth registered to the map (make-queries --truth map): SUN3D's
+    # poses come from its own reconstruction and drift off the half they were not fused from.
+    QuerySet("sun3d_split_map_q03", "real", "SUN3D study room, split, truth registered to the map",
+             "0.3 m / 10 deg", "sun3d_split/mesh.ply", "sun3d_split/q03_map/queries.json", "standalone"),
     QuerySet("sun3d_split_near", "real", "SUN3D study room, split", "nearest mapping frame", "sun3d_split/mesh.ply",
              "sun3d_split/near/queries.json", "standalone"),
     QuerySet("tum_split_near", "real", "TUM fr3 teddy, split", "nearest mapping frame", "tum_split/mesh.ply",
@@ -168,8 +172,11 @@ def make_steps(work: Path, data: Path) -> list[tuple[Path, list[str]]]:
         split = work / f"{scene}_split"
         steps.append((split / "mesh.ply", ["mcloc", "mesh-from-rgbd", "--frames", str(data / frames), "--out",
                                            str(split / "mesh.ply"), "--use", fuse, "--no-progress"]))
-        for sub, extra in (("q03", [*Q03_ARGS, "--use", queries]), ("near", [*NEAR_ARGS, "--use", queries]),
-                           ("q01", [*q01, "--use", bag])):
+        subs = [("q03", [*Q03_ARGS, "--use", queries]), ("near", [*NEAR_ARGS, "--use", queries]),
+                ("q01", [*q01, "--use", bag])]
+        if scene == "sun3d":
+            subs.append(("q03_map", [*Q03_ARGS, "--use", queries, "--truth", "map"]))
+        for sub, extra in subs:
             steps.append((split / sub / "queries.json",
                           ["mcloc", "make-queries", "--mesh-info", f"{split / 'mesh.ply'}.json", "--out",
                            str(split / sub), *extra, "--no-progress"]))
@@ -618,7 +625,8 @@ def regenerate_lines() -> list[str]:
             f"- retrieval-like starts: `... --out W/<scene>/near {shlex.join(NEAR_ARGS)}` (each query starts at "
             "the true pose of its nearest mapping frame);",
             "- split: `mcloc mesh-from-rgbd ... --out W/<scene>_split/mesh.ply --use 0:25|0:94`, the same three "
-            "query sets with `--use 25:50:2|94:188:8` (q01 and its bag: `--use 25:50|94:188`);",
+            "query sets with `--use 25:50:2|94:188:8` (q01 and its bag: `--use 25:50|94:188`); SUN3D's `q03_map` "
+            "adds `--truth map`;",
             "- synthetic: `mcloc make-scene --kind street|room --out W/<kind>` (20 queries from 1.5 m / 10 deg), "
             f"`mcloc make-bag --scene W/street --out W/bag --frames {STREET_BAG_FRAMES}`;",
             "- a query set: `python benchmarks/bench_truth.py --set KEY:MESH:QUERIES --preset P [--n N] "

@@ -44,11 +44,12 @@ from .queries import Query, pose_to_json, prior_covariance, save_queries
 from .rgbd import (RGBDError, estimate_up_axis, frames_to_mesh_distance, fuse_tsdf, load_sequence,
                    parse_frame_ranges, read_intrinsics, simplify_mesh, split_every)
 
-__all__ = ["fuse_rgbd_mesh", "make_query_set", "neighbour_priors", "nearest_views", "mesh_coverage",
+__all__ = ["TRUTH_KINDS", "fuse_rgbd_mesh", "make_query_set", "neighbour_priors", "nearest_views", "mesh_coverage",
            "resize_query_image", "COVER_M", "START_KINDS"]
 
 COVER_M = 0.05  # a query's depth pixel is covered when a mesh surface lies within this (m)
 START_KINDS = ("offset", "nearest-mapping")
+TRUTH_KINDS = ("dataset", "map")   # the queries' true poses: the sequence's own, or registered to the mesh
 
 
 def fuse_rgbd_mesh(frames: str | Path, intrinsics: str | Path | None, out: str | Path, voxel_m: float = 0.02,
@@ -333,14 +334,53 @@ def _write_queries(out: Path, held: list, init: np.ndarray, gt: np.ndarray, K: n
     return queries, bag_frames
 
 
+def _map_truth(mesh_path: Path, held: list, K: np.ndarray, gt: np.ndarray, max_depth_m: float,
+               mesh_info: Path) -> tuple[np.ndarray, dict]:
+    """Each held frame's pose registered to the mesh by its depth where trusted, else its own
+    pose; and the record of info.json's ``truth``."""
+    import trimesh
+
+    from .rgbd import REGISTER_DISTANCES_M, REGISTER_MAX_SHIFT, REGISTER_MIN_FITNESS, _registration_target, \
+        frame_to_mesh_registration
+
+    if not mesh_path.is_file():
+        raise RGBDError(f"mesh info '{mesh_info}': no mesh at '{mesh_path}' to register the queries' depth to")
+    mesh = trimesh.load(mesh_path, force="mesh", process=False)
+    target = _registration_target(mesh)
+    out, per = gt.copy(), []
+    for k, f in enumerate(held):
+        r = frame_to_mesh_registration(mesh, f, K, gt[k], max_depth_m=max_depth_m, _target=target)
+        if r["trusted"]:
+            out[k] = r["world_from_cam"]
+        per.append({"registered": r["trusted"], "shift_m": r["trans_m"], "shift_deg": r["rot_deg"],
+                    "fitness": r["fitness"], "dataset_world_from_cam": gt[k].reshape(-1).tolist()})
+    used = [p for p in per if p["registered"]]
+    return out, {"kind": "map", "method": f"point-to-plane ICP of each frame's depth (every 2nd pixel, up to "
+                                          f"{max_depth_m:g} m) to the mesh's vertices, at "
+                                          f"{', '.join(f'{d:g}' for d in REGISTER_DISTANCES_M)} m",
+                 "trusted_when": {"min_fitness": REGISTER_MIN_FITNESS, "max_shift_m": REGISTER_MAX_SHIFT[0],
+                                  "max_shift_deg": REGISTER_MAX_SHIFT[1]},
+                 "registered": len(used), "kept": len(per) - len(used),
+                 "shift_m": _summary([p["shift_m"] for p in used]) if used else None,
+                 "shift_deg": _summary([p["shift_deg"] for p in used]) if used else None,
+                 "per_query": per}
+
+
 def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | Path, trans_m: float = 0.3,
                    rot_deg: float = 10.0, seed: int = 0, width: int = 320, height: int = 240,
                    up_axis: str = "auto", bag: bool = False, rate_hz: float | None = None,
                    intrinsics: str | Path | None = None, with_prior_covariance: bool = True,
                    prior_from_neighbour_s: float | None = None, bag_odom_drift: float | None = None,
                    bag_prior_every: int = 1, overwrite: bool = False, progress: bool = True,
-                   use: str | None = None, start: str = "offset") -> dict:
+                   use: str | None = None, start: str = "offset", truth: str = "dataset") -> dict:
     """Write the queries of the held-out frames of ``mesh_info`` into ``out``; returns info.
+
+    ``truth="map"``: each query's true pose is its frame's pose registered to the mesh by its
+    own depth (:func:`mcloc_ros.rgbd.frame_to_mesh_registration`), where that registration is
+    trusted, else the sequence's pose; a robot's pose is wanted in the map's frame, and a
+    sequence's poses drift against a map fused from another stretch of it. The starts are drawn
+    around it; per query, queries.json and info.json's ``truth`` give the correction, the
+    fitness and the sequence's own pose.
 
     ``use``: only the frames at these positions of the sequence (Python-slice-like ranges,
     :func:`mcloc_ros.rgbd.parse_frame_ranges`; each must be held out of the mesh).
@@ -364,6 +404,8 @@ def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | 
                    bag_prior_every)
     if start not in START_KINDS:
         raise ValueError(f"invalid start {start!r}: expected one of {', '.join(START_KINDS)}")
+    if truth not in TRUTH_KINDS:
+        raise ValueError(f"invalid truth {truth!r}: expected one of {', '.join(TRUTH_KINDS)}")
     if start != "offset" and prior_from_neighbour_s is not None:
         raise ValueError(f"start={start!r} and prior_from_neighbour_s={prior_from_neighbour_s} both choose the "
                          "initial poses; give one")
@@ -403,6 +445,9 @@ def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | 
     stamps = np.array([f.stamp_s for f in held])
     rng = np.random.default_rng(seed)
     mesh_path = mesh_info.parent / info_in.get("mesh", mesh_info.name[:-len(".json")])
+    truth_rec = None
+    if truth == "map":
+        gt, truth_rec = _map_truth(mesh_path, held, K, gt, float(info_in.get("max_depth_m") or 6.0), mesh_info)
     views = _views(held, gt, info_in, by_name, mesh_path, K, mesh_info) if new_views else None
     if start == "nearest-mapping":
         init = views["_start_T"]
@@ -419,6 +464,10 @@ def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | 
         if start == "nearest-mapping":
             for v, name in zip(per_query, views["start_frames"]):
                 v["prior_frame"] = name
+    if truth_rec is not None:
+        per_query = per_query or [{} for _ in held]
+        for v, t in zip(per_query, truth_rec["per_query"]):
+            v["truth"] = t
 
     queries, bag_frames = _write_queries(out, held, init, gt, K, width, height, up, neighbour, cov,
                                          with_prior_covariance, progress, per_query)
@@ -441,6 +490,8 @@ def make_query_set(frames: str | Path | None, mesh_info: str | Path, out: str | 
     }
     if use is not None:
         info["use"] = use
+    if truth_rec is not None:
+        info["truth"] = truth_rec
     if views is not None:
         info["views"] = {k: v for k, v in views.items() if not k.startswith("_")}
     if bag:

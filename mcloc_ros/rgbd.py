@@ -28,6 +28,7 @@ import numpy as np
 
 __all__ = [
     "RGBDError",
+    "frame_to_mesh_registration",
     "Open3DMissingError",
     "LAYOUTS",
     "SUN3D_RATE_HZ",
@@ -721,6 +722,55 @@ def frame_to_mesh_distance(mesh, frame: RGBDFrame, K: np.ndarray, stride: int = 
     """(M,) distances (m) from one frame's depth points to the mesh (see
     :func:`frames_to_mesh_distance`)."""
     return frames_to_mesh_distance(mesh, [frame], K, stride, max_depth_m, to)[0]
+
+
+# Registration of a frame's own depth to the map (make-queries --truth map): point-to-plane ICP
+# at shrinking correspondence distances; a result is trusted when at least REGISTER_MIN_FITNESS
+# of the frame's points lie within the last distance of the mesh and the correction stays under
+# REGISTER_MAX_SHIFT (beyond, ICP has likely slid along a surface: the frame keeps its pose).
+REGISTER_DISTANCES_M = (0.10, 0.05, 0.02)
+REGISTER_MIN_FITNESS = 0.5
+REGISTER_MAX_SHIFT = (0.15, 5.0)   # m, deg
+
+
+def frame_to_mesh_registration(mesh, frame: RGBDFrame, K: np.ndarray, world_from_cam: np.ndarray | None = None,
+                               stride: int = 2, max_depth_m: float = 6.0, _target=None) -> dict:
+    """The pose that puts one frame's depth points (every ``stride``-th pixel, up to
+    ``max_depth_m``) onto the mesh: Open3D point-to-plane ICP from ``world_from_cam`` (default
+    the frame's own pose) against the mesh's vertices and normals, at
+    :data:`REGISTER_DISTANCES_M`. Returns {"world_from_cam": (4, 4), "trans_m", "rot_deg" (the
+    correction), "fitness" (share of the points within the last distance), "rmse_m",
+    "trusted" (fitness and correction within :data:`REGISTER_MIN_FITNESS` /
+    :data:`REGISTER_MAX_SHIFT`)}."""
+    from .geometry import pose_errors
+
+    o3d = _import_open3d()
+    T0 = frame.world_from_cam() if world_from_cam is None else np.asarray(world_from_cam, dtype=float)
+    target = _target if _target is not None else _registration_target(mesh)
+    P = backproject(frame.depth_m(), K, None, stride=stride, max_depth_m=max_depth_m)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(P, dtype=float)))
+    T = T0.copy()
+    reg = None
+    for d in REGISTER_DISTANCES_M:
+        reg = o3d.pipelines.registration.registration_icp(
+            src, target, d, T, o3d.pipelines.registration.TransformationEstimationPointToPlane())
+        T = np.asarray(reg.transformation).copy()
+    t, r = pose_errors(T, T0)
+    fit = float(reg.fitness) if reg is not None and len(P) else 0.0
+    return {"world_from_cam": T, "trans_m": float(t), "rot_deg": float(r), "fitness": fit,
+            "rmse_m": float(reg.inlier_rmse) if reg is not None else float("nan"),
+            "trusted": bool(fit >= REGISTER_MIN_FITNESS and t <= REGISTER_MAX_SHIFT[0] and r <= REGISTER_MAX_SHIFT[1])}
+
+
+def _registration_target(mesh):
+    """The mesh as an Open3D point cloud of its vertices with their normals (ICP's target)."""
+    o3d = _import_open3d()
+    import trimesh
+
+    m = mesh if isinstance(mesh, trimesh.Trimesh) else trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(m.vertices, dtype=float)))
+    pc.normals = o3d.utility.Vector3dVector(np.array(m.vertex_normals, dtype=float))
+    return pc
 
 
 def mesh_alignment(mesh_src, mesh_dst, max_dist_m: float = 0.1, sample_m: float = 0.03) -> dict:

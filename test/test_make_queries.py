@@ -322,3 +322,49 @@ def test_nearest_mapping_start_and_plain_queries_unchanged(split, tmp_path, caps
     assert len(doc["queries"]) == 42 and all("nearest_view" not in q and "mesh_coverage" not in q
                                              for q in doc["queries"])
     assert "views" not in json.loads((plain / "info.json").read_text())
+
+
+def test_truth_registered_to_the_map(split, tmp_path):
+    """--truth map: each query's true pose is its frame's depth registered to the mesh (ICP);
+    the registration lands on the same pose from a start 3 cm / 1.5 deg off, and queries.json,
+    gt.tum and info.json carry the registered pose, the correction and the sequence's own pose."""
+    import trimesh
+
+    from mcloc_ros.geometry import make_pose
+    from mcloc_ros.rgbd import frame_to_mesh_registration
+    from scipy.spatial.transform import Rotation
+
+    frames_dir, info_path, _ = split
+    frames = list_frames(frames_dir)
+    K = read_intrinsics(_data() / "camera-intrinsics.txt")
+    mesh = trimesh.load(info_path.parent / "mesh.ply", force="mesh", process=False)
+    f = frames[9]
+    a = frame_to_mesh_registration(mesh, f, K)
+    T0 = f.world_from_cam()
+    off = make_pose(Rotation.from_rotvec(np.radians(1.5) * np.array([0.0, 1.0, 0.0])).as_matrix() @ T0[:3, :3],
+                    T0[:3, 3] + [0.03, 0.0, 0.0])
+    b = frame_to_mesh_registration(mesh, f, K, off)
+    assert a["trusted"] and b["trusted"] and a["fitness"] > 0.7, (a["fitness"], b["fitness"])
+    t, r = pose_errors(a["world_from_cam"], b["world_from_cam"])
+    assert t < 0.01 and r < 0.3, (t, r)
+    assert b["trans_m"] > 0.02  # it did move the perturbed start back
+    out = tmp_path / "q"
+    res = make_queries(None, info_path, out, use="9:12", width=64, height=48, truth="map", progress=False)
+    qs = load_queries(out / "queries.json")
+    rec = res["truth"]
+    assert rec["kind"] == "map" and rec["registered"] + rec["kept"] == 3 and rec["registered"] >= 1
+    _, gt_tum = read_tum(out / "gt.tum")
+    for q, i, T_tum in zip(qs, (9, 10, 11), gt_tum):
+        tq = q.extra["truth"]
+        own = frames[i].world_from_cam()
+        assert np.allclose(np.asarray(tq["dataset_world_from_cam"]).reshape(4, 4), own)
+        assert np.allclose(T_tum, q.gt_world_from_cam, atol=1e-5)
+        ts, rs = pose_errors(q.gt_world_from_cam, own)
+        if tq["registered"]:
+            assert ts == pytest.approx(tq["shift_m"], abs=1e-6) and ts < 0.15
+        else:
+            assert ts < 1e-9
+        t, r = pose_errors(q.world_from_cam, q.gt_world_from_cam)  # starts drawn around the registered truth
+        assert t == pytest.approx(0.3) and r == pytest.approx(10.0, abs=1e-4)
+    with pytest.raises(ValueError, match="'nope'"):
+        make_queries(None, info_path, tmp_path / "bad", truth="nope", progress=False)

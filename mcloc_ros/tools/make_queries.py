@@ -9,7 +9,7 @@ import argparse
 from pathlib import Path
 
 from ..queries import prior_covariance
-from ..realsets import START_KINDS, make_query_set, neighbour_priors
+from ..realsets import START_KINDS, TRUTH_KINDS, make_query_set, neighbour_priors
 from ..rgbd import SUN3D_RATE_HZ, RGBDError
 
 __all__ = ["add_arguments", "run", "main", "prior_covariance", "neighbour_priors", "SUN3D_RATE_HZ"]
@@ -21,14 +21,14 @@ def main(frames: str | Path | None, mesh_info: str | Path, out: str | Path, tran
          intrinsics: str | Path | None = None, with_prior_covariance: bool = True,
          prior_from_neighbour_s: float | None = None, bag_odom_drift: float | None = None,
          bag_prior_every: int = 1, overwrite: bool = False, progress: bool = True, use: str | None = None,
-         start: str = "offset") -> dict:
+         start: str = "offset", truth: str = "dataset") -> dict:
     """:func:`mcloc_ros.realsets.make_query_set` (same arguments); returns its info dict."""
     return make_query_set(frames, mesh_info, out, trans_m=trans_m, rot_deg=rot_deg, seed=seed, width=width,
                           height=height, up_axis=up_axis, bag=bag, rate_hz=rate_hz, intrinsics=intrinsics,
                           with_prior_covariance=with_prior_covariance,
                           prior_from_neighbour_s=prior_from_neighbour_s, bag_odom_drift=bag_odom_drift,
                           bag_prior_every=bag_prior_every, overwrite=overwrite, progress=progress, use=use,
-                          start=start)
+                          start=start, truth=truth)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="offset: the exact --trans-m / --rot-deg offsets (default); nearest-mapping: the true "
                              "pose of the mapping frame nearest to each query (by camera-centre distance), as an "
                              "image-retrieval node gives")
+    parser.add_argument("--truth", choices=TRUTH_KINDS, default="dataset",
+                        help="dataset: the sequence's own poses (default); map: each query's pose registered to "
+                             "the mesh by its own depth (ICP) where that is trusted, as the map's frame has it "
+                             "(a sequence's poses drift against a map fused from another stretch of it)")
     parser.add_argument("--no-prior-covariance", action="store_true",
                         help="write no prior_covariance (bag priors: unknown covariance), as from a retrieval prior")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation directions")
@@ -88,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
                     with_prior_covariance=not args.no_prior_covariance,
                     prior_from_neighbour_s=args.prior_from_neighbour_s,
                     bag_odom_drift=args.bag_odom_drift, bag_prior_every=args.bag_prior_every,
-                    overwrite=args.overwrite, progress=not args.no_progress, use=args.use, start=args.start)
+                    overwrite=args.overwrite, progress=not args.no_progress, use=args.use, start=args.start,
+                    truth=args.truth)
     except (RGBDError, ValueError, FileExistsError, ImportError) as err:
         print(f"mcloc make-queries: error: {err}")
         return 1
@@ -104,6 +109,13 @@ def run(args: argparse.Namespace) -> int:
           f"{sr['median']:.1f} deg, max {100 * st['max']:.1f} cm / {sr['max']:.1f} deg; "
           + ("with" if info["prior_covariance"] else "without") + " prior covariance)"
           + (", bag" if info["bag"] else ""))
+    t = info.get("truth")
+    if t:
+        moved = (f"; corrections median {100 * t['shift_m']['median']:.1f} cm / {t['shift_deg']['median']:.2f} deg "
+                 f"(max {100 * t['shift_m']['max']:.1f} cm / {t['shift_deg']['max']:.2f} deg)") if t["registered"] else ""
+        print(f"truth registered to the map for {t['registered']} of {t['registered'] + t['kept']} queries{moved}; "
+              f"{t['kept']} kept the sequence's pose (fitness under {t['trusted_when']['min_fitness']:g} or a "
+              f"correction over {100 * t['trusted_when']['max_shift_m']:g} cm / {t['trusted_when']['max_shift_deg']:g} deg)")
     v = info.get("views")
     if v:
         d, a, ma, c = v["dist_m"], v["angle_deg"], v["min_angle_deg"], v["mesh_coverage"]
