@@ -340,13 +340,13 @@ def _map_truth(mesh_path: Path, held: list, K: np.ndarray, gt: np.ndarray, max_d
     pose; and the record of info.json's ``truth``."""
     import trimesh
 
-    from .rgbd import REGISTER_DISTANCES_M, REGISTER_MAX_SHIFT, REGISTER_MIN_FITNESS, _registration_target, \
+    from .rgbd import REGISTER_DISTANCES_M, REGISTER_MAX_SHIFT, REGISTER_MIN_FITNESS, registration_target, \
         frame_to_mesh_registration
 
     if not mesh_path.is_file():
         raise RGBDError(f"mesh info '{mesh_info}': no mesh at '{mesh_path}' to register the queries' depth to")
     mesh = trimesh.load(mesh_path, force="mesh", process=False)
-    target = _registration_target(mesh)
+    target = registration_target(mesh)
     out, per = gt.copy(), []
     for k, f in enumerate(held):
         r = frame_to_mesh_registration(mesh, f, K, gt[k], max_depth_m=max_depth_m, _target=target)

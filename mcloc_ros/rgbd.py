@@ -29,6 +29,7 @@ import numpy as np
 __all__ = [
     "RGBDError",
     "frame_to_mesh_registration",
+    "registration_target",
     "Open3DMissingError",
     "LAYOUTS",
     "SUN3D_RATE_HZ",
@@ -746,7 +747,7 @@ def frame_to_mesh_registration(mesh, frame: RGBDFrame, K: np.ndarray, world_from
 
     o3d = _import_open3d()
     T0 = frame.world_from_cam() if world_from_cam is None else np.asarray(world_from_cam, dtype=float)
-    target = _target if _target is not None else _registration_target(mesh)
+    target = _target if _target is not None else registration_target(mesh)
     P = backproject(frame.depth_m(), K, None, stride=stride, max_depth_m=max_depth_m)
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(P, dtype=float)))
     T = T0.copy()
@@ -762,7 +763,7 @@ def frame_to_mesh_registration(mesh, frame: RGBDFrame, K: np.ndarray, world_from
             "trusted": bool(fit >= REGISTER_MIN_FITNESS and t <= REGISTER_MAX_SHIFT[0] and r <= REGISTER_MAX_SHIFT[1])}
 
 
-def _registration_target(mesh):
+def registration_target(mesh):
     """The mesh as an Open3D point cloud of its vertices with their normals (ICP's target)."""
     o3d = _import_open3d()
     import trimesh

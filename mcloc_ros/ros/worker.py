@@ -6,9 +6,9 @@ in a queue of at most ``frame_queue_size``. The worker takes them oldest first w
 catch up (its mean time per frame, relocalizations left out, is under the mean image period:
 a queue drains only then), so that a slow camera or a slowed replay gets a pose for every
 frame, the backlog of a relocalization included; otherwise it takes the newest and drops the
-rest (a 30 Hz camera against 1 s refinements, where a backlog would only grow stale). The node owns one :class:`Worker` for its life
-and starts a thread of it at each configure; the node is reached only through
-:class:`WorkerHost`.
+rest (a 30 Hz camera against 1 s refinements, where a backlog would only grow stale). The node
+owns one :class:`Worker` for its life and starts a thread of it at each configure; the node is
+reached only through :class:`WorkerHost`.
 """
 from __future__ import annotations
 
@@ -162,11 +162,12 @@ class Worker:
         """Whether the worker keeps pace with the images: its mean time per frame (the last
         PACE_WINDOW handled, standalone refinements left out) under the mean interval between
         the last images (a queue drains only then); None until both are measured."""
-        if len(self._handling_s) == 0 or len(self._arrivals) < 3:
-            return None
-        a = self._arrivals
-        period = (a[-1] - a[0]) / (len(a) - 1)
-        return sum(self._handling_s) / len(self._handling_s) < period
+        with self._cond:   # re-entrant: also called under it (offer, take)
+            if len(self._handling_s) == 0 or len(self._arrivals) < 3:
+                return None
+            a = self._arrivals
+            period = (a[-1] - a[0]) / (len(a) - 1)
+            return sum(self._handling_s) / len(self._handling_s) < period
 
     def _queue_size(self) -> int:
         return max(1, int(self._host.params.get("frame_queue_size", 1)))
