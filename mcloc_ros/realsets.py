@@ -349,7 +349,7 @@ def _map_truth(mesh_path: Path, held: list, K: np.ndarray, gt: np.ndarray, max_d
     target = registration_target(mesh)
     out, per = gt.copy(), []
     for k, f in enumerate(held):
-        r = frame_to_mesh_registration(mesh, f, K, gt[k], max_depth_m=max_depth_m, _target=target)
+        r = frame_to_mesh_registration(mesh, f, K, gt[k], max_depth_m=max_depth_m, target=target)
         if r["trusted"]:
             out[k] = r["world_from_cam"]
         per.append({"registered": r["trusted"], "shift_m": r["trans_m"], "shift_deg": r["rot_deg"],

@@ -266,13 +266,16 @@ class Localizer:
     def refiner(self) -> Refiner:
         if self._refiner is None:
             from .features import FeatureExtractor
-            from .render import Renderer
 
-            renderer = Renderer(self.mesh, shading=self.shading, backend=self.renderer_backend,
-                                **self.renderer_options)
             extractor = FeatureExtractor(self.backbone, device=self.device, checkpoint=self.checkpoint)
-            self._refiner = Refiner(renderer, extractor)
+            self._refiner = Refiner(self._new_renderer(), extractor)
         return self._refiner
+
+    def _new_renderer(self):
+        """A renderer of this localizer's mesh, shading, backend and options (in the calling thread)."""
+        from .render import Renderer
+
+        return Renderer(self.mesh, shading=self.shading, backend=self.renderer_backend, **self.renderer_options)
 
     @property
     def scorer(self) -> Scorer:
@@ -291,11 +294,8 @@ class Localizer:
         given back only when the context closes; a new one takes 1.3 s there)."""
         if self._refiner is None:
             return
-        from .render import Renderer
-
         old = self._refiner.scorer.renderer
-        self._refiner.scorer.renderer = Renderer(self.mesh, shading=self.shading, backend=self.renderer_backend,
-                                                 **self.renderer_options)
+        self._refiner.scorer.renderer = self._new_renderer()
         old.close()
 
     def close(self) -> None:

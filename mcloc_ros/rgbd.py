@@ -735,19 +735,20 @@ REGISTER_MAX_SHIFT = (0.15, 5.0)   # m, deg
 
 
 def frame_to_mesh_registration(mesh, frame: RGBDFrame, K: np.ndarray, world_from_cam: np.ndarray | None = None,
-                               stride: int = 2, max_depth_m: float = 6.0, _target=None) -> dict:
+                               stride: int = 2, max_depth_m: float = 6.0, target=None) -> dict:
     """The pose that puts one frame's depth points (every ``stride``-th pixel, up to
     ``max_depth_m``) onto the mesh: Open3D point-to-plane ICP from ``world_from_cam`` (default
     the frame's own pose) against the mesh's vertices and normals, at
     :data:`REGISTER_DISTANCES_M`. Returns {"world_from_cam": (4, 4), "trans_m", "rot_deg" (the
     correction), "fitness" (share of the points within the last distance), "rmse_m",
     "trusted" (fitness and correction within :data:`REGISTER_MIN_FITNESS` /
-    :data:`REGISTER_MAX_SHIFT`)}."""
+    :data:`REGISTER_MAX_SHIFT`)}. ``target``: :func:`registration_target` of ``mesh``, made
+    once for many frames (default: made here)."""
     from .geometry import pose_errors
 
     o3d = _import_open3d()
     T0 = frame.world_from_cam() if world_from_cam is None else np.asarray(world_from_cam, dtype=float)
-    target = _target if _target is not None else registration_target(mesh)
+    target = target if target is not None else registration_target(mesh)
     P = backproject(frame.depth_m(), K, None, stride=stride, max_depth_m=max_depth_m)
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(P, dtype=float)))
     T = T0.copy()

@@ -303,7 +303,8 @@ class Worker:
             return False
         host.update_extrinsic(msg.header.frame_id)
         o = tr.process_frame(stamp, rgb, cam.camera)
-        if o.preset == "standalone" and o.error is None:
+        standalone = o.preset == "standalone"
+        if standalone and o.error is None:
             self._renew_software_renderer(tr)
         if o.preset is not None:
             # A refinement frees tens of MB of per-step buffers into the heap arenas; give them
@@ -312,7 +313,6 @@ class Worker:
             # That RSS, on /diagnostics, is the figure a leak would raise whatever the workload.
             malloc_trim()
             self.rss_after_refinement_mb = rss_mb()
-        standalone = o.preset == "standalone"
         if stop.is_set() or not host.context.ok():
             return standalone  # stopped (cleanup, shutdown, Ctrl-C) while this frame was refined: nothing to publish
         self.last_outcome = o
